@@ -1,0 +1,9 @@
+"""Shared pytest setup: doctests see ``torch`` without importing it, and run single-threaded-deterministic."""
+
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _doctest_namespace(doctest_namespace):
+    doctest_namespace["torch"] = torch

@@ -1,0 +1,87 @@
+"""Input checks shared by the library: each raises a ``ValueError`` that names the argument.
+
+They run before any work, so a bad call fails fast with a message instead of a shape error deep
+inside a matrix product.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+
+def check_tensor(name: str, x, ndim_min: int | None = None) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` is a tensor (with at least ``ndim_min`` dimensions)."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if ndim_min is not None and x.ndim < ndim_min:
+        raise ValueError(f"{name} must have at least {ndim_min} dimensions, got shape {tuple(x.shape)}")
+    return x
+
+
+def check_last_dims(name: str, x: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
+    """Raise ``ValueError`` unless the trailing dimensions of ``x`` equal ``dims``.
+
+    >>> check_last_dims("uv", torch.zeros(5, 2), (2,)).shape
+    torch.Size([5, 2])
+    """
+    check_tensor(name, x)
+    dims = tuple(dims)
+    if x.ndim < len(dims) or tuple(x.shape[x.ndim - len(dims):]) != dims:
+        want = "(..., " + ", ".join(str(d) for d in dims) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+    return x
+
+
+def check_finite(name: str, x: torch.Tensor) -> torch.Tensor:
+    """Raise ``ValueError`` if ``x`` holds NaN or inf."""
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} holds NaN or inf values")
+    return x
+
+
+def check_rigid(name: str, T: torch.Tensor, atol: float = 1e-3) -> torch.Tensor:
+    """Raise ``ValueError`` unless every ``(..., 4, 4)`` matrix in ``T`` is a rigid transform.
+
+    Rigid means: finite, last row ``[0, 0, 0, 1]``, rotation block orthonormal with determinant +1
+    (to within ``atol``).
+
+    >>> check_rigid("c2w", torch.eye(4)).shape
+    torch.Size([4, 4])
+    >>> check_rigid("c2w", 2 * torch.eye(4))
+    Traceback (most recent call last):
+    ...
+    ValueError: c2w is not a rigid transform: last row must be [0, 0, 0, 1]
+    """
+    check_last_dims(name, T, (4, 4))
+    check_finite(name, T)
+    Td = T.detach().to(torch.float64)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=T.device)
+    if not torch.allclose(Td[..., 3, :], bottom.expand_as(Td[..., 3, :]), atol=atol):
+        raise ValueError(f"{name} is not a rigid transform: last row must be [0, 0, 0, 1]")
+    R = Td[..., :3, :3]
+    eye = torch.eye(3, dtype=torch.float64, device=T.device)
+    err = (R.transpose(-1, -2) @ R - eye).abs().amax() if R.numel() else torch.tensor(0.0)
+    if float(err) > atol:
+        raise ValueError(
+            f"{name} is not a rigid transform: its rotation block is not orthonormal "
+            f"(max |R^T R - I| = {float(err):.3g}); scaled or sheared poses are not supported"
+        )
+    if R.numel() and bool((torch.linalg.det(R) < 0).any()):
+        raise ValueError(f"{name} is not a rigid transform: its rotation block is a reflection (det < 0)")
+    return T
+
+
+def check_nonnegative_int(name: str, value) -> int:
+    """Raise ``ValueError`` unless ``value`` is an integer >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    return value
+
+
+def check_positive_int(name: str, value) -> int:
+    """Raise ``ValueError`` unless ``value`` is an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return value

@@ -1,0 +1,203 @@
+r"""Volume rendering: quadrature weights from densities, and renderers that reuse them.
+
+For samples ``i = 1..S`` on a ray with densities :math:`\sigma_i` and interval lengths
+:math:`\delta_i`, the optical depth of each interval is :math:`\tau_i = \sigma_i \delta_i` and
+
+.. math::
+
+    w_i = T_i \, (1 - e^{-\tau_i}), \qquad T_i = \exp\Big(-\sum_{j<i} \tau_j\Big).
+
+:func:`volume_weights` computes :math:`T_i` from an *exclusive cumulative sum* in the exponent,
+never as a cumulative product of :math:`e^{-\tau_j}` (a product of many factors underflows to 0
+and its gradient divides by them), and :math:`1 - e^{-\tau}` with ``expm1`` (exact for tiny
+:math:`\tau`). Densities ``0..1e10`` and interval lengths ``0..1e10`` give finite weights and
+gradients; bfloat16/float16 inputs are promoted to float32 for the sums. Weights are computed once
+per ray batch and shared by every renderer: colour :math:`\sum_i w_i c_i + (1 - \sum_i w_i) c_{bg}`,
+expected depth :math:`\sum_i w_i t_i`, opacity :math:`\sum_i w_i`.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Optional, Union
+
+import torch
+from torch import nn
+
+from ._checks import check_tensor
+
+__all__ = [
+    "volume_weights",
+    "render_rgb",
+    "render_depth",
+    "render_opacity",
+    "VolumeRenderer",
+    "RENDER_OUTPUTS",
+]
+
+RENDER_OUTPUTS = ("rgb", "depth", "opacity", "weights")
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def volume_weights(sigmas: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    r"""Volume-rendering weights :math:`w_i = T_i (1 - e^{-\sigma_i \delta_i})`.
+
+    Args:
+        sigmas: ``(..., S)`` densities (negative values are treated as 0).
+        deltas: ``(..., S)`` interval lengths (``>= 0``).
+
+    Returns:
+        ``(..., S)`` weights in float32 (float64 for float64 input); each ray's weights are
+        non-negative and sum to at most 1 (up to rounding).
+
+    Example:
+        >>> w = volume_weights(torch.tensor([[0.0, 1e10, 5.0]]), torch.tensor([[1.0, 1.0, 1.0]]))
+        >>> w   # nothing in empty space, everything at the first opaque sample, nothing behind it
+        tensor([[0., 1., 0.]])
+        >>> volume_weights(torch.zeros(3, 0), torch.zeros(3, 0)).shape   # rays with no samples
+        torch.Size([3, 0])
+    """
+    check_tensor("sigmas", sigmas)
+    check_tensor("deltas", deltas)
+    if sigmas.shape != deltas.shape:
+        raise ValueError(f"sigmas and deltas must have the same shape (..., S), got {tuple(sigmas.shape)} and {tuple(deltas.shape)}")
+    dtype = _compute_dtype(torch.promote_types(sigmas.dtype, deltas.dtype))
+    tau = sigmas.to(dtype).clamp_min(0.0) * deltas.to(dtype).clamp_min(0.0)
+    # exclusive cumulative sum: sum_{j<i} tau_j, with a leading zero (no subtraction, no cancellation)
+    excl = torch.cat([torch.zeros_like(tau[..., :1]), torch.cumsum(tau[..., :-1], dim=-1)], dim=-1)
+    return torch.exp(-excl) * -torch.expm1(-tau)
+
+
+def render_opacity(weights: torch.Tensor) -> torch.Tensor:
+    """Accumulated opacity ``sum_i w_i``: ``(..., S) -> (..., 1)``.
+
+    Example:
+        >>> render_opacity(torch.tensor([[0.25, 0.5]]))
+        tensor([[0.7500]])
+    """
+    return weights.sum(dim=-1, keepdim=True)
+
+
+def render_rgb(weights: torch.Tensor, rgbs: torch.Tensor, background: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Composited colour ``sum_i w_i c_i``, blended over ``background`` by the remaining transmittance.
+
+    Args:
+        weights: ``(..., S)``.
+        rgbs: ``(..., S, C)`` per-sample colours.
+        background: ``None`` (black, nothing added), a ``(C,)`` colour, or per-ray ``(..., C)``.
+
+    Returns:
+        ``(..., C)`` colours.
+
+    Example:
+        >>> w = torch.tensor([[0.5, 0.0]])
+        >>> render_rgb(w, torch.ones(1, 2, 3), background=torch.tensor([0.0, 0.0, 1.0]))
+        tensor([[0.5000, 0.5000, 1.0000]])
+    """
+    check_tensor("rgbs", rgbs)
+    if rgbs.shape[:-1] != weights.shape:
+        raise ValueError(f"rgbs must have shape (..., S, C) for weights (..., S), got {tuple(rgbs.shape)} and {tuple(weights.shape)}")
+    rgb = (weights[..., None] * rgbs.to(weights.dtype)).sum(dim=-2)
+    if background is not None:
+        bg = torch.as_tensor(background, dtype=weights.dtype, device=weights.device)
+        rgb = rgb + (1.0 - render_opacity(weights)).clamp_min(0.0) * bg
+    return rgb
+
+
+def render_depth(
+    weights: torch.Tensor,
+    t_mids: torch.Tensor,
+    normalize: bool = False,
+    acc_thresh: Optional[float] = None,
+    fill: float = 0.0,
+) -> torch.Tensor:
+    """Expected depth ``sum_i w_i t_i`` along each ray: ``(..., S) -> (..., 1)``.
+
+    Args:
+        weights, t_mids: ``(..., S)`` weights and sample distances.
+        normalize: divide by the opacity (the expected depth of the surface *given* a hit) instead
+            of the seeds' unnormalised sum, which pulls half-transparent rays towards 0.
+        acc_thresh: rays whose opacity is below it get ``fill`` instead (masks floaters and
+            background; the seeds use 0.3).
+        fill: the value of masked rays.
+
+    Example:
+        >>> w = torch.tensor([[0.0, 0.5, 0.0], [0.1, 0.0, 0.0]])
+        >>> t = torch.tensor([[2.0, 3.0, 4.0], [2.0, 3.0, 4.0]])
+        >>> render_depth(w, t).flatten().tolist(), render_depth(w, t, normalize=True, acc_thresh=0.3).flatten().tolist()
+        ([1.5, 0.20000000298023224], [3.0, 0.0])
+    """
+    check_tensor("t_mids", t_mids)
+    if t_mids.shape != weights.shape:
+        raise ValueError(f"t_mids must have the shape of weights, got {tuple(t_mids.shape)} and {tuple(weights.shape)}")
+    depth = (weights * t_mids.to(weights.dtype)).sum(dim=-1, keepdim=True)
+    acc = None
+    if normalize or acc_thresh is not None:
+        acc = render_opacity(weights)
+    if normalize:
+        depth = depth / acc.clamp_min(1e-10)
+    if acc_thresh is not None:
+        depth = torch.where(acc >= acc_thresh, depth, torch.full_like(depth, fill))
+    return depth
+
+
+class VolumeRenderer(nn.Module):
+    """Render the requested outputs of a ray batch from per-sample densities and colours.
+
+    The weights are computed once and shared; each output is computed only if asked for
+    (``outputs`` is any subset of ``"rgb"``, ``"depth"``, ``"opacity"``, ``"weights"``), so a depth-only
+    or opacity-only render never touches colours, and ``rgbs`` may be ``None`` then.
+
+    Args:
+        background: default background colour ``(3,)`` (``None``: black, no blend).
+        depth_normalize, acc_thresh: defaults for the depth output (see :func:`render_depth`).
+
+    Call: ``renderer(sigmas (N, S), rgbs (N, S, 3) or None, samples, outputs=("rgb",), background=None)``
+    returns a dict of ``(N, 3)`` / ``(N, 1)`` / ``(N, S)`` tensors.
+
+    Example:
+        >>> from toolkit.rays import RayBundle
+        >>> from toolkit.samplers import StratifiedSampler
+        >>> rays = RayBundle.from_tensors(torch.zeros(2, 3), torch.tensor([[0.0, 0, 1]]).expand(2, 3), 2.0, 6.0)
+        >>> samples = StratifiedSampler(8, jitter=False)(rays)
+        >>> out = VolumeRenderer()(torch.full((2, 8), 1e10), None, samples, outputs=("depth", "opacity"))
+        >>> sorted(out), out["depth"].flatten().tolist(), out["opacity"].flatten().tolist()
+        (['depth', 'opacity'], [2.25, 2.25], [1.0, 1.0])
+    """
+
+    def __init__(self, background: Optional[Iterable[float]] = None, depth_normalize: bool = False, acc_thresh: Optional[float] = None):
+        super().__init__()
+        self.background = None if background is None else torch.as_tensor(background, dtype=torch.float32)
+        self.depth_normalize = depth_normalize
+        self.acc_thresh = acc_thresh
+
+    def forward(
+        self,
+        sigmas: torch.Tensor,
+        rgbs: Optional[torch.Tensor],
+        samples,
+        outputs: Iterable[str] = ("rgb",),
+        background: Union[None, torch.Tensor] = None,
+        weights: Optional[torch.Tensor] = None,
+    ) -> dict:
+        outputs = tuple(outputs)
+        unknown = set(outputs) - set(RENDER_OUTPUTS)
+        if unknown:
+            raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {RENDER_OUTPUTS}")
+        if weights is None:
+            weights = volume_weights(sigmas, samples.deltas)
+        result = {}
+        if "rgb" in outputs:
+            if rgbs is None:
+                raise ValueError("rgb output requested but rgbs is None")
+            bg = background if background is not None else self.background
+            result["rgb"] = render_rgb(weights, rgbs, bg)
+        if "depth" in outputs:
+            result["depth"] = render_depth(weights, samples.t_mids, self.depth_normalize, self.acc_thresh)
+        if "opacity" in outputs:
+            result["opacity"] = render_opacity(weights)
+        if "weights" in outputs:
+            result["weights"] = weights
+        return result
