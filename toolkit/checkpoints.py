@@ -1,0 +1,65 @@
+"""Checkpoints: ``torch.save`` of tensors and plain config only, written atomically.
+
+A checkpoint is a dict with ``"format": "toolkit.nerf"``, a ``"version"``, the model ``"config"``
+(plain dict), the model and optimizer state dicts, the step, the training seconds and the metric
+history. It is written to a temporary file in the same folder and renamed over the old one, so an
+interrupted write never leaves a broken checkpoint, and it loads with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from .errors import ToolkitError
+
+__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint"]
+
+CHECKPOINT_FORMAT = "toolkit.nerf"
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(path, payload: dict) -> Path:
+    """Atomically write ``payload`` (plus format and version) to ``path``.
+
+    Example:
+        >>> import tempfile, os
+        >>> p = save_checkpoint(os.path.join(tempfile.mkdtemp(), "c.pt"), {"config": {"model": "vanilla"}, "step": 3})
+        >>> load_checkpoint(p)["step"]
+        3
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = dict(payload, format=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(data, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Load a toolkit checkpoint with ``weights_only=True``.
+
+    Raises:
+        ToolkitError: the file is missing, unreadable, or not a toolkit checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ToolkitError(f"no such checkpoint: {path}")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # pickle/zip errors of several kinds
+        raise ToolkitError(f"cannot read checkpoint {path}: {e}") from None
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise ToolkitError(f"{path} is not a toolkit checkpoint")
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise ToolkitError(f"{path} has checkpoint version {data.get('version')}, this toolkit reads {CHECKPOINT_VERSION}")
+    return data

@@ -1,0 +1,93 @@
+"""The dataset type every loader returns, and :func:`load_dataset`, which dispatches on the path."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from ..cameras import Cameras
+from ..errors import ToolkitError
+
+__all__ = ["Split", "SceneDataset", "load_dataset"]
+
+
+@dataclass
+class Split:
+    """One split of a dataset: its cameras and, except for pose-only splits, its images.
+
+    Attributes:
+        cameras: ``N`` cameras (OpenCV axes, pixel centres at +0.5).
+        images: ``(N, H, W, 3)`` float32 in ``[0, 1]``, or ``None`` (e.g. CS180's test poses).
+    """
+
+    cameras: Cameras
+    images: Optional[torch.Tensor] = None
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+
+@dataclass
+class SceneDataset:
+    """Posed images of one scene, split into train / val / test.
+
+    Attributes:
+        train, val, test: the splits (``val``/``test`` may be ``None``).
+        near, far: the ray interval to render.
+        background: the colour the images were composited on, ``(3,)`` floats, or ``None``.
+        source: where it was loaded from.
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> cams = Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8)
+        >>> ds = SceneDataset(train=Split(cams, torch.zeros(3, 8, 8, 3)), near=2.0, far=6.0)
+        >>> ds.split("train").images.shape, ds.image_size
+        (torch.Size([3, 8, 8, 3]), (8, 8))
+    """
+
+    train: Split
+    val: Optional[Split] = None
+    test: Optional[Split] = None
+    near: float = 2.0
+    far: float = 6.0
+    background: Optional[tuple] = None
+    source: str = ""
+    extras: dict = field(default_factory=dict)
+
+    def split(self, name: str) -> Split:
+        s = getattr(self, name, None) if name in ("train", "val", "test") else None
+        if s is None:
+            raise ToolkitError(f"{self.source or 'dataset'} has no {name!r} split")
+        return s
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.train.cameras.height, self.train.cameras.width
+
+
+def load_dataset(path, background=None, **kwargs) -> SceneDataset:
+    """Load a CS180-layout ``.npz`` file or a Blender-format folder (``transforms_*.json``).
+
+    Args:
+        path: the file or folder.
+        background: for RGBA images (Blender), the colour to composite on (default white for
+            Blender folders, as in NeRF's synthetic scenes).
+
+    Raises:
+        ToolkitError: the path is missing or is not a dataset the toolkit can read.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ToolkitError(f"no such file or folder: {p}")
+    if p.is_dir():
+        from .blender import load_blender
+
+        return load_blender(p, background=background, **kwargs)
+    if p.suffix == ".npz":
+        from .npz import load_npz
+
+        return load_npz(p, **kwargs)
+    raise ToolkitError(f"{p} is neither a .npz dataset nor a folder with transforms_*.json")

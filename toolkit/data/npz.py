@@ -1,0 +1,148 @@
+"""The CS180 ``.npz`` layout: ``images_train``, ``c2ws_train``, ``images_val``, ``c2ws_val``,
+``c2ws_test`` and ``focal``.
+
+Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in CS180's own file, and
+``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
+``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..cameras import Cameras, intrinsics_from_focal
+from ..errors import ToolkitError
+from .dataset import SceneDataset, Split
+
+__all__ = ["load_npz", "save_npz", "REQUIRED_KEYS"]
+
+REQUIRED_KEYS = ("images_train", "c2ws_train", "focal")
+
+
+def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
+    if images.ndim != 4 or images.shape[-1] not in (3, 4):
+        raise ToolkitError(f"{name} must have shape (N, H, W, 3), got {images.shape}")
+    if images.dtype == np.uint8:
+        out = torch.from_numpy(images.astype(np.float32) / 255.0)
+    else:
+        out = torch.from_numpy(images.astype(np.float32))
+        if not torch.isfinite(out).all():
+            raise ToolkitError(f"{name} holds NaN or inf values")
+        if out.numel() and float(out.max()) > 1.0 + 1e-6:  # float images stored in 0..255
+            out = out / 255.0
+    return out[..., :3].contiguous()
+
+
+def _cameras(name: str, c2ws: np.ndarray, K: torch.Tensor, height: int, width: int) -> Cameras:
+    if c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4):
+        raise ToolkitError(f"{name} must have shape (N, 4, 4), got {c2ws.shape}")
+    try:
+        return Cameras.from_K(K, torch.from_numpy(c2ws.astype(np.float32)), height, width)
+    except ValueError as e:
+        raise ToolkitError(f"{name}: {e}") from None
+
+
+def load_npz(path, near: float | None = None, far: float | None = None) -> SceneDataset:
+    """Load a CS180-layout ``.npz`` dataset.
+
+    Args:
+        path: the file.
+        near, far: override the file's ``near``/``far`` (default 2 and 6 when the file has none).
+
+    Raises:
+        ToolkitError: missing keys, images and poses of different counts, bad poses.
+    """
+    path = Path(path)
+    try:
+        data = np.load(path, allow_pickle=False)
+        keys = set(data.files)
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise ToolkitError(f"cannot read {path} as an .npz file: {e}") from None
+    missing = [k for k in REQUIRED_KEYS if k not in keys]
+    if missing:
+        raise ToolkitError(f"{path} lacks the keys {missing} (a CS180 dataset has {list(REQUIRED_KEYS)} and the val/test splits)")
+    images_train = _images_to_float("images_train", data["images_train"])
+    _, H, W, _ = images_train.shape
+    if "K" in keys:
+        K = torch.from_numpy(np.asarray(data["K"], dtype=np.float32))
+        if K.shape != (3, 3):
+            raise ToolkitError(f"K must be 3x3, got {tuple(K.shape)}")
+    else:
+        focal = float(np.asarray(data["focal"]).reshape(-1)[0])
+        if not np.isfinite(focal) or focal <= 0:
+            raise ToolkitError(f"focal must be a positive number, got {focal}")
+        K = intrinsics_from_focal(focal, H, W)
+
+    def split(name: str) -> Split | None:
+        ck, ik = f"c2ws_{name}", f"images_{name}"
+        if ck not in keys:
+            if ik in keys:
+                raise ToolkitError(f"{path} has {ik} but no {ck}")
+            return None
+        c2ws = data[ck]
+        images = _images_to_float(ik, data[ik]) if ik in keys else None
+        if images is not None and images.shape[0] != c2ws.shape[0]:
+            raise ToolkitError(f"{path}: {ik} holds {images.shape[0]} images but {ck} holds {c2ws.shape[0]} poses")
+        if images is not None and images.shape[1:3] != (H, W):
+            raise ToolkitError(f"{path}: {ik} are {images.shape[1]}x{images.shape[2]}, train images are {H}x{W}")
+        return Split(_cameras(ck, c2ws, K, H, W), images)
+
+    train = split("train")
+    n = float(np.asarray(data["near"])) if "near" in keys else 2.0
+    f = float(np.asarray(data["far"])) if "far" in keys else 6.0
+    n = n if near is None else near
+    f = f if far is None else far
+    if not 0 <= n < f:
+        raise ToolkitError(f"need 0 <= near < far, got near={n}, far={f}")
+    return SceneDataset(train=train, val=split("val"), test=split("test"), near=n, far=f, source=str(path))
+
+
+def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
+             K=None, near=None, far=None) -> Path:
+    """Write a CS180-layout dataset (images as uint8, poses as float32, OpenCV axes).
+
+    The file is written to a temporary name and renamed, so a reader never sees half a file.
+
+    Example:
+        >>> import tempfile, os
+        >>> from toolkit.cameras import orbit_poses
+        >>> d = tempfile.mkdtemp()
+        >>> p = save_npz(os.path.join(d, "s.npz"), np.zeros((2, 8, 8, 3), np.uint8), orbit_poses(2, 4.0).numpy(), 10.0)
+        >>> load_npz(p).train.images.shape
+        torch.Size([2, 8, 8, 3])
+    """
+    def u8(x):
+        x = np.asarray(x)
+        return x if x.dtype == np.uint8 else (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+    arrays = {"images_train": u8(images_train), "c2ws_train": np.asarray(c2ws_train, np.float32), "focal": np.float32(focal)}
+    if images_val is not None:
+        arrays["images_val"] = u8(images_val)
+    if c2ws_val is not None:
+        arrays["c2ws_val"] = np.asarray(c2ws_val, np.float32)
+    if c2ws_test is not None:
+        arrays["c2ws_test"] = np.asarray(c2ws_test, np.float32)
+    if K is not None:
+        arrays["K"] = np.asarray(K, np.float32)
+    if near is not None:
+        arrays["near"] = np.float32(near)
+    if far is not None:
+        arrays["far"] = np.float32(far)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path

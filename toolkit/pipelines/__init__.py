@@ -1,0 +1,1 @@
+"""End-to-end jobs behind the ``toolkit`` command: fit an image, train a NeRF, render, evaluate, demo."""

@@ -1,0 +1,60 @@
+"""``toolkit demo``: the whole NeRF job on a scene the toolkit makes itself (no download, no data folder).
+
+Renders the analytic scene of :mod:`toolkit.data.demo_scene` from known poses, trains a model on it
+for a few minutes, and renders an orbit: curves, validation renders and GIFs in one folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..data import load_dataset
+from ..data.demo_scene import make_demo_dataset
+from ..models import MODEL_PRESETS, _ensure_registered, model_config
+from .render import render_path, scene_orbit
+from .train_nerf import train_nerf
+
+__all__ = ["run_demo", "demo_config"]
+
+
+def demo_config(model: str | None = None) -> dict:
+    """The model the demo trains: the fast grid model where available, else a small MLP NeRF."""
+    _ensure_registered("fast")
+    if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
+        return model_config("fast")
+    if model not in (None, "fast", "small"):
+        return model_config(model)
+    return model_config("vanilla", width=128, depth=4, skips=[2], num_samples=48, batch_rays=1024, lr=2e-3, lr_final=2e-4,
+                        position_frequencies=8)
+
+
+def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int = 64, model: str | None = None,
+             orbit_frames: int = 36, progress: bool = True, seed: int = 0) -> dict:
+    """Generate the scene, train, render; returns a dict of what went where and the final val PSNR."""
+    out = Path(out_dir)
+    data_path = out / "data" / f"demo_{size}.npz"
+    if not data_path.exists():
+        make_demo_dataset(data_path, size=size, seed=seed)
+    dataset = load_dataset(data_path)
+    cfg = demo_config(model)
+    result = train_nerf(dataset, cfg, out / "train", steps=steps, minutes=minutes, val_every=max(10, steps // 10) if steps else 100,
+                        progress=progress, data_path=str(data_path), seed=seed, lr_decay_steps=steps or 3000)
+    model_ = result.model.eval()
+    poses = scene_orbit(dataset.train.cameras.c2w, orbit_frames)
+    from ..cameras import Cameras
+
+    cams = Cameras.from_K(dataset.train.cameras.K[0], poses, dataset.train.cameras.height, dataset.train.cameras.width)
+    videos = render_path(model_, cams, dataset.near, dataset.far, out / "orbit", ("rgb", "depth"), progress=progress)
+    return {
+        "model": cfg["model"],
+        "data": str(data_path),
+        "metrics": str(out / "train" / "metrics.csv"),
+        "curves": str(out / "train" / "psnr.png"),
+        "checkpoint": str(out / "train" / "checkpoint.pt"),
+        "validation_renders": str(out / "train" / "val"),
+        "orbit_gif": str(out / "orbit" / "rgb.gif"),
+        "depth_gif": str(out / "orbit" / "depth.gif"),
+        "steps": result.step,
+        "seconds": round(result.seconds, 1),
+        "val_psnr": None if result.val_psnr is None else round(result.val_psnr, 2),
+    }

@@ -1,0 +1,47 @@
+"""Evaluate a trained checkpoint on a split with images: PSNR, SSIM (kornia) and seconds per frame."""
+
+from __future__ import annotations
+
+import time
+
+from ..data import SceneDataset, load_dataset
+from ..errors import ToolkitError
+from ..metrics import psnr, ssim
+from .render import model_from_checkpoint, render_image
+
+__all__ = ["evaluate_checkpoint"]
+
+
+def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192) -> dict:
+    """Render every view of ``split`` (``images_<split>`` with ``c2ws_<split>``) and score it.
+
+    Returns a JSON-able dict: ``split``, ``num_images``, ``psnr`` (mean of per-image PSNR, as
+    training's validation reports it), ``ssim``, ``psnr_per_image``, ``seconds_per_frame``.
+    """
+    model, ckpt = model_from_checkpoint(checkpoint, device)
+    dataset = data if isinstance(data, SceneDataset) else load_dataset(data)
+    sp = dataset.split(split)
+    if sp.images is None:
+        raise ToolkitError(f"the {split!r} split of {dataset.source} has no images to compare against")
+    scene = ckpt["scene"]
+    if (sp.cameras.height, sp.cameras.width) != (scene["height"], scene["width"]):
+        print(f"note: evaluating at {sp.cameras.height}x{sp.cameras.width}; the model was trained at {scene['height']}x{scene['width']}")
+    bg = scene.get("background")
+    import torch
+
+    background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
+    psnrs, ssims, t0 = [], [], time.perf_counter()
+    for i in range(len(sp)):
+        out = render_image(model, sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        psnrs.append(psnr(out["rgb"], sp.images[i]))
+        ssims.append(ssim(out["rgb"], sp.images[i]))
+    elapsed = time.perf_counter() - t0
+    return {
+        "split": split,
+        "num_images": len(sp),
+        "psnr": sum(psnrs) / len(psnrs),
+        "ssim": sum(ssims) / len(ssims),
+        "psnr_per_image": psnrs,
+        "seconds_per_frame": elapsed / len(sp),
+        "checkpoint_step": int(ckpt["step"]),
+    }

@@ -1,0 +1,167 @@
+"""Fit a 2D neural field to one image: PSNR against steps and seconds, snapshots, sweeps.
+
+Coordinates are pixel centres normalised to ``[0, 1]`` (``((col + 0.5) / W, (row + 0.5) / H)``);
+each step trains on ``batch`` pixels drawn at random with Adam on the MSE; PSNR is measured on the
+whole image (in eval, outside the training clock).
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from ..errors import ToolkitError
+from ..fields import NeuralField2D
+from ..metrics import psnr
+from ..plots import image_grid, plot_curves, to_uint8
+from ..rays import pixel_centers
+
+__all__ = ["FitResult", "fit_image", "load_image", "default_image", "image_coordinates"]
+
+
+@dataclass
+class FitResult:
+    model: torch.nn.Module
+    history: list = field(default_factory=list)  # rows of step, seconds, psnr
+    final: Optional[torch.Tensor] = None  # (H, W, 3)
+    psnr: float = float("nan")
+    seconds: float = 0.0
+
+
+def default_image() -> np.ndarray:
+    """The built-in photograph: scikit-image's ``astronaut`` (512x512 RGB, no download)."""
+    from skimage import data
+
+    return data.astronaut()
+
+
+def load_image(path) -> np.ndarray:
+    """Read an RGB image as ``(H, W, 3)`` uint8 (EXIF orientation applied; alpha dropped)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ToolkitError(f"no such image: {p}")
+    try:
+        from PIL import Image, ImageOps
+
+        with Image.open(p) as im:
+            im = ImageOps.exif_transpose(im).convert("RGB")
+            return np.asarray(im)
+    except Exception as e:
+        raise ToolkitError(f"cannot read image {p}: {e}") from None
+
+
+def image_coordinates(height: int, width: int) -> torch.Tensor:
+    """Normalised pixel-centre coordinates ``(H * W, 2)`` in ``[0, 1]`` (x then y).
+
+    Example:
+        >>> image_coordinates(2, 2)
+        tensor([[0.2500, 0.2500],
+                [0.7500, 0.2500],
+                [0.2500, 0.7500],
+                [0.7500, 0.7500]])
+    """
+    uv = pixel_centers(height, width)
+    return (uv / torch.tensor([width, height], dtype=uv.dtype)).reshape(-1, 2)
+
+
+@torch.no_grad()
+def _predict(model, coords: torch.Tensor, H: int, W: int, chunk: int = 65536) -> torch.Tensor:
+    model.eval()
+    out = torch.cat([model(c) for c in coords.split(chunk)]).reshape(H, W, 3)
+    model.train()
+    return out
+
+
+def fit_image(
+    image: np.ndarray,
+    out_dir=None,
+    steps: int = 2000,
+    width: int = 256,
+    num_layers: int = 4,
+    num_frequencies: int = 10,
+    lr: float = 1e-2,
+    batch: int = 10000,
+    log_every: int = 25,
+    snapshots: Sequence[int] = (1, 100, 500),
+    encoding: str = "sinusoidal",
+    seed: int = 0,
+    progress: bool = True,
+    device: Optional[str] = None,
+) -> FitResult:
+    """Fit :class:`~toolkit.fields.NeuralField2D` to ``image`` ``(H, W, 3)`` (uint8 or float in ``[0, 1]``).
+
+    ``encoding="grid"`` uses the multiresolution grid encoding of :mod:`toolkit.grid_encodings`.
+    With ``out_dir``, writes ``metrics.csv`` (``step,seconds,psnr``; seconds of training wall clock),
+    ``psnr.png``, ``step_XXXXX.png`` snapshots and ``final.png``.
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[-1] < 3:
+        raise ToolkitError(f"image must be (H, W, 3), got {img.shape}")
+    target = torch.from_numpy(img[..., :3].astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0))
+    H, W, _ = target.shape
+    for name, v in (("steps", steps), ("width", width), ("batch", batch), ("log_every", log_every)):
+        if not isinstance(v, int) or v < 1:
+            raise ToolkitError(f"{name} must be a positive integer, got {v}")
+    if num_frequencies < 0:
+        raise ToolkitError(f"L must be >= 0, got {num_frequencies}")
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.manual_seed(seed)
+    if encoding == "grid":
+        try:
+            from ..grid_encodings import image_grid_encoding
+        except ImportError as e:
+            raise ToolkitError(f"the grid encoding is not available: {e}") from None
+        model = NeuralField2D(width=width, num_layers=num_layers, encoding=image_grid_encoding(H, W))
+    elif encoding == "sinusoidal":
+        model = NeuralField2D(num_frequencies=num_frequencies, width=width, num_layers=num_layers)
+    else:
+        raise ToolkitError(f"encoding must be 'sinusoidal' or 'grid', got {encoding!r}")
+    model = model.to(device)
+    coords = image_coordinates(H, W).to(device)
+    colours = target.reshape(-1, 3).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    history, seconds, snaps = [], 0.0, {}
+    from tqdm import tqdm
+
+    bar = tqdm(range(1, steps + 1), disable=not progress, unit="step", desc="fit-image", dynamic_ncols=True)
+    for step in bar:
+        t0 = time.perf_counter()
+        idx = torch.randint(H * W, (min(batch, H * W),), generator=g).to(device)
+        loss = F.mse_loss(model(coords[idx]), colours[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        seconds += time.perf_counter() - t0
+        if step % log_every == 0 or step == steps or step == 1 or step in snapshots:
+            pred = _predict(model, coords, H, W)
+            history.append({"step": step, "seconds": round(seconds, 4), "psnr": round(psnr(pred, target.to(device)), 4)})
+            bar.set_postfix(psnr=history[-1]["psnr"])
+            if step in snapshots or step == steps:
+                snaps[step] = pred.cpu()
+    final = _predict(model, coords, H, W).cpu()
+    result = FitResult(model, history, final, history[-1]["psnr"], seconds)
+    if out is not None:
+        import imageio.v3 as iio
+
+        with open(out / "metrics.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["step", "seconds", "psnr"])
+            w.writeheader()
+            w.writerows(history)
+        plot_curves(out / "psnr.png", history, ["psnr"], title=f"2D field ({encoding}), {H}x{W}")
+        for s, im in snaps.items():
+            iio.imwrite(out / f"step_{s:05d}.png", to_uint8(im))
+        iio.imwrite(out / "final.png", to_uint8(final))
+        image_grid(out / "progress.png", [snaps[s] for s in sorted(snaps)] + [target],
+                   [f"step {s}" for s in sorted(snaps)] + ["target"])
+    return result

@@ -1,0 +1,144 @@
+"""Rendering trained models: whole images in constant-memory chunks, pose paths, frames and videos."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..cameras import Cameras, orbit_poses
+from ..checkpoints import load_checkpoint
+from ..errors import ToolkitError
+from ..models import build_model
+from ..plots import colorize, to_uint8
+from ..rays import RayBundle, camera_rays
+
+__all__ = ["render_rays", "render_image", "model_from_checkpoint", "scene_orbit", "render_path", "write_video"]
+
+
+@torch.no_grad()
+def render_rays(model, rays: RayBundle, outputs: Iterable[str] = ("rgb",), chunk: int = 8192, background=None) -> dict:
+    """Render a bundle of any shape in chunks of ``chunk`` rays (memory stays flat with image size).
+
+    Returns a dict of tensors shaped ``(*rays.shape, C)`` on the CPU.
+    """
+    outputs = tuple(outputs)
+    parts: dict[str, list] = {k: [] for k in outputs}
+    for c in rays.split(chunk):
+        out = model(c, outputs=outputs, background=background)
+        for k in outputs:
+            parts[k].append(out[k].float().cpu())
+    return {k: torch.cat(v).reshape(*rays.shape, -1) for k, v in parts.items()}
+
+
+def render_image(model, cameras: Cameras, index: int, near: float, far: float, outputs=("rgb",), chunk: int = 8192, background=None) -> dict:
+    """Render camera ``index``: a dict of ``(H, W, C)`` tensors (``rgb`` C=3, ``depth``/``opacity`` C=1)."""
+    was_training = model.training
+    model.eval()
+    try:
+        dev = next(model.parameters()).device
+        rays = camera_rays(cameras.to(dev), index, near, far)
+        return render_rays(model, rays, outputs, chunk, background)
+    finally:
+        model.train(was_training)
+
+
+def model_from_checkpoint(path, device="cpu"):
+    """Rebuild the model of a training checkpoint: ``(model, checkpoint_dict)``.
+
+    Raises:
+        ToolkitError: not a checkpoint, or its weights do not fit its model config.
+    """
+    ckpt = load_checkpoint(path, map_location=device)
+    for key in ("config", "model", "scene"):
+        if key not in ckpt:
+            raise ToolkitError(f"{path} is not a NeRF training checkpoint (no {key!r})")
+    try:
+        model = build_model(ckpt["config"])
+        model.load_state_dict(ckpt["model"])
+    except (ValueError, RuntimeError, KeyError) as e:
+        raise ToolkitError(f"checkpoint {path} does not match its model config: {str(e).splitlines()[0]}") from None
+    return model.to(device).eval(), ckpt
+
+
+def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:
+    """An orbit around the scene seen by cameras ``c2ws`` ``(N, 4, 4)`` (OpenCV axes).
+
+    The target is the point nearest to all optical axes (least squares), the up direction is the
+    cameras' mean up (-y), the radius and elevation are the cameras' mean distance and elevation.
+    """
+    c2w = c2ws.double()
+    o, z = c2w[:, :3, 3], c2w[:, :3, 2]
+    A = torch.eye(3, dtype=torch.float64)[None] - z[:, :, None] * z[:, None, :]
+    target = torch.linalg.lstsq(A.sum(0), (A @ o[:, :, None]).sum(0)).solution[:, 0]
+    up = -c2w[:, :3, 1].mean(0)
+    up = up / up.norm().clamp_min(1e-9)
+    rel = o - target
+    radius = float(rel.norm(dim=-1).mean())
+    elev = float(torch.rad2deg(torch.asin((rel @ up / rel.norm(dim=-1)).clamp(-0.99, 0.99))).mean())
+    elev = max(min(elev, 80.0), -80.0)
+    return orbit_poses(n, radius, elev, target=tuple(target.tolist()), up=tuple(up.tolist()), dtype=c2ws.dtype)
+
+
+def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outputs: Sequence[str] = ("rgb",),
+                background=None, acc_thresh: Optional[float] = None, chunk: int = 8192, progress: bool = True,
+                fps: int = 15) -> dict:
+    """Render every camera to ``out_dir`` as PNG frames and one GIF (and MP4 where imageio can) per output.
+
+    Depth is shown with a colour map over ``[near, far]``; with ``acc_thresh`` rays whose opacity is
+    below it are masked (black). Returns ``{output: [paths]}``.
+    """
+    import imageio.v3 as iio
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    need = set(outputs) | ({"opacity"} if "depth" in outputs else set())
+    frames: dict[str, list] = {k: [] for k in outputs}
+    for i in tqdm(range(len(cameras)), desc="render", disable=not progress, unit="frame"):
+        out = render_image(model, cameras, i, near, far, tuple(sorted(need)), chunk, background)
+        for k in outputs:
+            if k == "rgb":
+                img = to_uint8(out["rgb"])
+            elif k == "depth":
+                acc = out["opacity"][..., 0]
+                depth = out["depth"][..., 0] / acc.clamp_min(1e-6)
+                mask = acc >= (acc_thresh if acc_thresh is not None else 1e-3)
+                img = colorize(depth, near, far, mask)
+            else:
+                img = to_uint8(out[k][..., 0:1].expand(*out[k].shape[:-1], 3))
+            frames[k].append(img)
+    written: dict[str, list] = {}
+    for k, fr in frames.items():
+        d = out_dir / k
+        d.mkdir(parents=True, exist_ok=True)
+        paths = []
+        for i, img in enumerate(fr):
+            p = d / f"{i:04d}.png"
+            iio.imwrite(p, img)
+            paths.append(p)
+        paths.append(write_video(out_dir / f"{k}.gif", fr, fps))
+        mp4 = write_video(out_dir / f"{k}.mp4", fr, fps)
+        if mp4 is not None:
+            paths.append(mp4)
+        written[k] = paths
+    return written
+
+
+def write_video(path, frames: Sequence[np.ndarray], fps: int = 15):
+    """Write frames as a GIF (always) or an MP4 (when imageio has an ffmpeg backend; else ``None``)."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if path.suffix == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
+        return path
+    try:
+        iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264")
+        return path
+    except Exception:  # no ffmpeg plugin installed: the GIF is the video
+        if path.exists():
+            path.unlink()
+        return None

@@ -1,0 +1,263 @@
+"""Train a radiance-field model on a :class:`~toolkit.data.SceneDataset`, with curves and checkpoints.
+
+Every step draws ``batch_rays`` rays at random over all pixels of all training images, renders them
+and takes an Adam step on the MSE (plus the coarse pass's MSE for a hierarchical model); the
+learning rate decays exponentially from ``lr`` to ``lr_final`` over the run's step budget.
+
+Written to ``out_dir``:
+
+* ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr`` (``seconds``: wall-clock seconds spent
+  training since the run began, validation and I/O excluded; ``val_psnr`` empty except on validation
+  steps);
+* ``checkpoint.pt`` every ``checkpoint_every`` steps (atomic; ``weights_only`` loadable; model
+  config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
+  exactly from it;
+* ``val/step_XXXXXX.png`` (prediction beside ground truth) at each validation; ``psnr.png`` curves.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import torch
+from torch.nn import functional as F
+
+from ..checkpoints import load_checkpoint, save_checkpoint
+from ..data import SceneDataset
+from ..errors import ToolkitError
+from ..metrics import mse_to_psnr, psnr
+from ..models import build_model, model_config
+from ..plots import image_grid, plot_curves
+from ..rays import PixelRaySampler
+from .render import render_image
+
+__all__ = ["train_nerf", "TrainResult", "validate", "METRICS_COLUMNS"]
+
+METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr")
+
+
+@dataclass
+class TrainResult:
+    """What a run produced: the model, the last step, training seconds, metric rows and the last val PSNR."""
+
+    model: torch.nn.Module
+    step: int
+    seconds: float
+    history: list = field(default_factory=list)
+    val_psnr: Optional[float] = None
+    out_dir: Optional[Path] = None
+    interrupted: bool = False
+
+
+def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192) -> tuple[float, list, list]:
+    """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``."""
+    val = dataset.split("val")
+    if val.images is None:
+        raise ToolkitError("the val split has no images")
+    psnrs, renders = [], []
+    for i in views:
+        out = render_image(model, val.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        renders.append(out["rgb"])
+        psnrs.append(psnr(out["rgb"], val.images[i]))
+    return float(sum(psnrs) / len(psnrs)), psnrs, renders
+
+
+def _lr_at(cfg: dict, step: int, total_steps: int) -> float:
+    lr, lr_final = float(cfg["lr"]), float(cfg.get("lr_final", cfg["lr"]))
+    frac = min(step / max(total_steps, 1), 1.0)
+    return lr * (lr_final / lr) ** frac
+
+
+def _make_optimizer(model, lr0: float) -> torch.optim.Adam:
+    """Adam over the model's parameter groups (``model.param_groups(lr)`` if it defines them).
+
+    Each group remembers its lr relative to ``lr0`` so the schedule scales all groups together.
+    """
+    groups = model.param_groups(lr0) if hasattr(model, "param_groups") else [{"params": list(model.parameters()), "lr": lr0}]
+    for g in groups:
+        g.setdefault("lr", lr0)
+        g["base_lr_scale"] = g["lr"] / lr0
+    return torch.optim.Adam(groups, lr=lr0)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _write_metrics(path: Path, rows: list) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=METRICS_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in METRICS_COLUMNS})
+    tmp.replace(path)
+
+
+def _append_metrics(path: Path, row: dict) -> None:
+    with open(path, "a", newline="") as fh:
+        csv.DictWriter(fh, fieldnames=METRICS_COLUMNS).writerow({k: ("" if row.get(k) is None else row[k]) for k in METRICS_COLUMNS})
+
+
+def train_nerf(
+    dataset: SceneDataset,
+    config: dict,
+    out_dir,
+    steps: Optional[int] = 5000,
+    minutes: Optional[float] = None,
+    val_every: int = 250,
+    val_views: Optional[int] = None,
+    checkpoint_every: Optional[int] = None,
+    log_every: int = 10,
+    resume: bool = False,
+    seed: int = 0,
+    progress: bool = True,
+    device: Optional[str] = None,
+    data_path: Optional[str] = None,
+    lr_decay_steps: Optional[int] = None,
+) -> TrainResult:
+    """Train ``config``'s model on ``dataset``; stop after ``steps`` or ``minutes``, whichever first.
+
+    Args:
+        dataset: the scene (needs a train split; val images for validation).
+        config: a model config (:func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and
+            ``lr_final`` are read from it.
+        out_dir: where metrics, renders and the checkpoint go.
+        steps, minutes: the budget (either may be ``None``, not both).
+        val_every: validate (and log a ``val_psnr``) every so many steps.
+        val_views: how many val images to render each time (default: all).
+        checkpoint_every: checkpoint interval (default ``val_every``).
+        resume: continue from ``out_dir/checkpoint.pt`` (its config must match ``config``'s model).
+        data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
+        lr_decay_steps: steps over which the lr decays to ``lr_final`` (default ``steps``).
+    """
+    if steps is None and minutes is None:
+        raise ValueError("give steps or minutes (or both)")
+    if steps is not None and steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    if val_every < 1 or log_every < 1:
+        raise ValueError("val_every and log_every must be >= 1")
+    checkpoint_every = checkpoint_every or val_every
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path, metrics_path = out_dir / "checkpoint.pt", out_dir / "metrics.csv"
+
+    cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
+    if cfg.get("background") is None and dataset.background is not None:
+        cfg["background"] = list(dataset.background)
+    background = None if cfg.get("background") is None else torch.tensor(cfg["background"], dtype=torch.float32, device=device)
+
+    torch.manual_seed(seed)
+    model = build_model(cfg).to(device)
+    lr0 = float(cfg["lr"])
+    optimizer = _make_optimizer(model, lr0)
+    generator = torch.Generator().manual_seed(seed)
+    start_step, seconds, history = 0, 0.0, []
+
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path, map_location=device)
+        if ckpt.get("config", {}).get("model") != cfg["model"]:
+            raise ToolkitError(f"{ckpt_path} is from a {ckpt.get('config', {}).get('model')!r} model, not {cfg['model']!r}")
+        cfg = ckpt["config"]
+        model = build_model(cfg).to(device)
+        try:
+            model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise ToolkitError(f"{ckpt_path} does not match its model config: {str(e).splitlines()[0]}") from None
+        optimizer = _make_optimizer(model, lr0)
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start_step, seconds, history = int(ckpt["step"]), float(ckpt["seconds"]), list(ckpt["history"])
+        generator.set_state(ckpt["generator_state"])
+        torch.set_rng_state(ckpt["torch_rng_state"])
+    elif resume:
+        raise ToolkitError(f"nothing to resume: {ckpt_path} does not exist")
+    _write_metrics(metrics_path, history)
+
+    train = dataset.split("train")
+    if train.images is None:
+        raise ToolkitError("the train split has no images")
+    sampler = PixelRaySampler(train.images.to(device), train.cameras.to(device), dataset.near, dataset.far, generator)
+    has_val = dataset.val is not None and dataset.val.images is not None
+    views = list(range(len(dataset.val))) if has_val else []
+    if has_val and val_views is not None:
+        views = views[: max(1, val_views)]
+    total_for_lr = lr_decay_steps or steps or 5000
+    batch = int(cfg["batch_rays"])
+    scene = {
+        "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
+        "K": train.cameras.K[0].cpu(), "train_c2ws": train.cameras.c2w.cpu(), "data": data_path or dataset.source,
+        "background": cfg.get("background"),
+    }
+
+    def checkpoint(step: int) -> None:
+        save_checkpoint(ckpt_path, {
+            "config": cfg, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+            "seconds": seconds, "history": history, "scene": scene, "generator_state": generator.get_state(),
+            "torch_rng_state": torch.get_rng_state(),
+        })
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=steps, initial=start_step, disable=not progress, unit="step", dynamic_ncols=True,
+               desc=f"train {cfg['model']}")
+    step, last_val, interrupted = start_step, None, False
+    model.train()
+    # SIGTERM (a stopped job) is turned into KeyboardInterrupt so the last state is saved
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread: leave signals alone
+        previous = None
+    try:
+        while (steps is None or step < steps) and (minutes is None or seconds < minutes * 60):
+            t0 = time.perf_counter()
+            step += 1
+            lr = _lr_at(cfg, step, total_for_lr)
+            for g in optimizer.param_groups:
+                g["lr"] = lr * g.get("base_lr_scale", 1.0)
+            if hasattr(model, "before_step"):
+                model.before_step(step)
+            rays, target = sampler.sample(batch)
+            out = model(rays, outputs=("rgb",), background=background, generator=generator)
+            mse = F.mse_loss(out["rgb"], target)
+            loss = mse
+            if "coarse" in out and "rgb" in out["coarse"]:
+                loss = loss + F.mse_loss(out["coarse"]["rgb"], target)
+            if hasattr(model, "extra_loss"):
+                loss = loss + model.extra_loss(out)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            seconds += time.perf_counter() - t0
+            is_val = has_val and (step % val_every == 0 or step == steps)
+            if step % log_every == 0 or is_val or step == 1:
+                row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3), "val_psnr": None}
+                if is_val:
+                    last_val, _, renders = validate(model, dataset, views, background)
+                    row["val_psnr"] = round(last_val, 3)
+                    (out_dir / "val").mkdir(exist_ok=True)
+                    image_grid(out_dir / "val" / f"step_{step:06d}.png", [renders[0], dataset.val.images[views[0]]],
+                               [f"step {step}: {psnr(renders[0], dataset.val.images[views[0]]):.2f} dB", "ground truth"])
+                    model.train()
+                history.append(row)
+                _append_metrics(metrics_path, row)
+                bar.set_postfix(psnr=row["train_psnr"], val=last_val if last_val is None else round(last_val, 2))
+            if step % checkpoint_every == 0:
+                checkpoint(step)
+            bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    checkpoint(step)
+    if history:
+        plot_curves(out_dir / "psnr.png", history, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF")
+    return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted)

@@ -1,0 +1,89 @@
+"""Matplotlib figures the pipelines write: metric curves against steps and seconds, image grids."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["plot_curves", "image_grid", "to_uint8", "colorize"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = "", ylabel: str = "PSNR (dB)") -> Path:
+    """Plot ``series`` (keys of ``rows``) against ``step`` and against ``seconds``, side by side.
+
+    Rows whose value is missing or not finite are skipped per series.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for key in series:
+        pts = [(r["step"], r["seconds"], r[key]) for r in rows if r.get(key) is not None and math.isfinite(float(r[key]))]
+        if not pts:
+            continue
+        st, sec, val = zip(*pts)
+        axes[0].plot(st, val, label=key, marker="." if len(pts) < 30 else None)
+        axes[1].plot(sec, val, label=key, marker="." if len(pts) < 30 else None)
+    axes[0].set_xlabel("step")
+    axes[1].set_xlabel("seconds (wall clock, training)")
+    for ax in axes:
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def to_uint8(img) -> np.ndarray:
+    """``(..., 3)`` float image in ``[0, 1]`` (tensor or array) to uint8."""
+    a = img.detach().cpu().numpy() if hasattr(img, "detach") else np.asarray(img)
+    return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def colorize(values, vmin: float, vmax: float, mask=None, cmap: str = "turbo") -> np.ndarray:
+    """Map a ``(H, W)`` array to a ``(H, W, 3)`` uint8 colour image; ``mask == False`` pixels are black."""
+    import matplotlib
+
+    a = values.detach().cpu().numpy() if hasattr(values, "detach") else np.asarray(values)
+    t = np.clip((a - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
+    rgb = matplotlib.colormaps[cmap](t)[..., :3]
+    if mask is not None:
+        m = mask.detach().cpu().numpy() if hasattr(mask, "detach") else np.asarray(mask)
+        rgb = rgb * m[..., None]
+    return to_uint8(rgb)
+
+
+def image_grid(path, images: Sequence, labels: Sequence[str], ncols: int | None = None, title: str = "") -> Path:
+    """Save labelled images (uint8 or float ``(H, W, 3)``) in a grid."""
+    plt = _pyplot()
+    n = len(images)
+    ncols = ncols or n
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3 * ncols, 3 * nrows + (0.4 if title else 0)), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, img, lab in zip(axes.flat, images, labels):
+        ax.imshow(img if np.asarray(img).dtype == np.uint8 else to_uint8(img))
+        ax.set_title(lab, fontsize=9)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
