@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except ToolkitError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # always one line
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -150,6 +150,8 @@ class NeRFField(nn.Module):
         self.position_encoding = SinusoidalEncoding(3, position_frequencies)
         self.trunk = MLP(self.position_encoding.out_dim, width, depth, skips=skips)
         self.density_head = nn.Linear(width, 1)
+        # a small positive bias keeps a ReLU density alive at initialisation (a dead ReLU has no gradient)
+        nn.init.constant_(self.density_head.bias, 0.1)
         self._density_act = get_density_activation(density_activation)
         self.view_dependent = view_dependent
         half = max(width // 2, 1)

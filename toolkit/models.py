@@ -139,7 +139,7 @@ def _nerf_field(cfg: dict) -> NeRFField:
         direction_frequencies=cfg["direction_frequencies"],
         width=cfg["width"],
         depth=cfg["depth"],
-        skips=tuple(cfg["skips"]),
+        skips=tuple(s for s in cfg["skips"] if 0 < s < cfg["depth"]),  # a skip past the last layer is dropped
         density_activation=cfg["density_activation"],
         view_dependent=cfg["view_dependent"],
     )
