@@ -46,7 +46,8 @@ class SinusoidalEncoding(nn.Module):
             raise ValueError(f"num_frequencies (L) must be >= 0, got {num_frequencies}")
         self.num_frequencies = check_nonnegative_int("num_frequencies", num_frequencies)
         self.include_input = include_input
-        freqs = (2.0 ** torch.arange(num_frequencies, dtype=torch.float32)) * math.pi
+        # float64 so that a float64 input gets exact frequencies (cast to the input's dtype on use)
+        freqs = (2.0 ** torch.arange(num_frequencies, dtype=torch.float64)) * math.pi
         self.register_buffer("freqs", freqs, persistent=False)
 
     @property
@@ -58,8 +59,7 @@ class SinusoidalEncoding(nn.Module):
         parts = [x] if self.include_input else []
         if self.num_frequencies:
             xf = x[..., None, :] * self.freqs.to(x.dtype)[:, None]  # (..., L, d)
-            # one sin call for both terms: cos(a) = sin(a + pi/2); layout (..., L, 2, d)
-            sc = torch.sin(torch.stack([xf, xf + 0.5 * math.pi], dim=-2))
+            sc = torch.stack([torch.sin(xf), torch.cos(xf)], dim=-2)  # (..., L, 2, d)
             parts.append(sc.flatten(-3))
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 

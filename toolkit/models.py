@@ -39,7 +39,7 @@ def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) ->
         >>> samples = StratifiedSampler(4, jitter=False)(rays)
         >>> mask = torch.tensor([[True, False, False, False], [False, False, False, False]])
         >>> out = query_field(NeRFField(width=16, depth=2, skips=()), samples.with_mask(mask))
-        >>> out.density.shape, out.rgb.shape, float(out.density[1].abs().sum())
+        >>> out.density.shape, out.rgb.shape, float(out.density[1].detach().abs().sum())
         (torch.Size([2, 4]), torch.Size([2, 4, 3]), 0.0)
     """
     N, S = samples.t_starts.shape
