@@ -35,6 +35,7 @@ __all__ = [
 ]
 
 RENDER_OUTPUTS = ("rgb", "depth", "opacity", "weights")
+_TAU_MAX = 1e30  # exp(-1e30) == 0 in every dtype; finite in float32
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -64,7 +65,10 @@ def volume_weights(sigmas: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
     if sigmas.shape != deltas.shape:
         raise ValueError(f"sigmas and deltas must have the same shape (..., S), got {tuple(sigmas.shape)} and {tuple(deltas.shape)}")
     dtype = _compute_dtype(torch.promote_types(sigmas.dtype, deltas.dtype))
-    tau = sigmas.to(dtype).clamp_min(0.0) * deltas.to(dtype).clamp_min(0.0)
+    # sigma = inf (e.g. a float16 overflow upstream) becomes a huge finite density, and tau is capped,
+    # so a zero-length interval gives 0 (not inf * 0 = NaN) and gradients stay finite
+    sig = torch.nan_to_num(sigmas.to(dtype).clamp_min(0.0), nan=0.0, posinf=_TAU_MAX)
+    tau = (sig * deltas.to(dtype).clamp_min(0.0)).clamp(max=_TAU_MAX)
     # exclusive cumulative sum: sum_{j<i} tau_j, with a leading zero (no subtraction, no cancellation)
     excl = torch.cat([torch.zeros_like(tau[..., :1]), torch.cumsum(tau[..., :-1], dim=-1)], dim=-1)
     return torch.exp(-excl) * -torch.expm1(-tau)

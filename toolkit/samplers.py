@@ -29,6 +29,8 @@ class RaySamples:
         directions: ``(N, 3)`` unit ray directions.
         t_starts, t_ends: ``(N, S)`` interval bounds along each ray (sorted, contiguous).
         mask: optional ``(N, S)`` bool, the samples a field must evaluate (``None``: all).
+        ray_near: optional ``(N, 1)`` start of the sampled segment; it gives rays with no samples
+            (``S == 0``) their one edge, so ``edges`` is ``(N, S + 1)`` in every case.
 
     Derived (never stored): ``positions`` ``(N, S, 3)`` at the interval midpoints, ``t_mids`` and
     ``deltas`` ``(N, S)``, and ``edges`` ``(N, S + 1)``.
@@ -45,6 +47,7 @@ class RaySamples:
     t_starts: torch.Tensor
     t_ends: torch.Tensor
     mask: Optional[torch.Tensor] = None
+    ray_near: Optional[torch.Tensor] = None
 
     @property
     def t_mids(self) -> torch.Tensor:
@@ -56,6 +59,8 @@ class RaySamples:
 
     @property
     def edges(self) -> torch.Tensor:
+        if self.num_samples == 0:
+            return self.ray_near if self.ray_near is not None else self.t_starts.new_zeros(*self.t_starts.shape[:-1], 1)
         return torch.cat([self.t_starts, self.t_ends[..., -1:]], dim=-1)
 
     @property
@@ -117,7 +122,7 @@ class StratifiedSampler(nn.Module):
         dtype, dev = rays.origins.dtype, rays.origins.device
         if S == 0:
             empty = torch.zeros(N, 0, dtype=dtype, device=dev)
-            return RaySamples(rays.origins, rays.directions, empty, empty.clone())
+            return RaySamples(rays.origins, rays.directions, empty, empty.clone(), ray_near=rays.near)
         u = torch.linspace(0.0, 1.0, S + 1, dtype=dtype, device=dev).expand(N, S + 1)
         if self.training and self.jitter:
             mids = 0.5 * (u[:, 1:] + u[:, :-1])

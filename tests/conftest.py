@@ -1,0 +1,43 @@
+"""Shared fixtures for the test suite: the real-data path helper and the Lego fixture.
+
+The data folder is ``../shared/data`` beside the repository root (``<repo>/../shared/data``),
+overridable with the environment variable ``TOOLKIT_DATA``. Tests that need a file skip with a
+reason when it is absent.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+LEGO_FILE = "lego_200x200.npz"
+
+
+def data_dir() -> Path:
+    """The folder holding the real data (``$TOOLKIT_DATA`` or ``<repo>/../shared/data``)."""
+    env = os.environ.get("TOOLKIT_DATA")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def lego_npz():
+    """The Lego 200x200 arrays as a dict of numpy arrays; skips if the file is absent."""
+    path = data_dir() / LEGO_FILE
+    if not path.is_file():
+        pytest.skip(f"real data {path} not found (set TOOLKIT_DATA to the folder holding {LEGO_FILE})")
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    """Every test starts from the same global seed (tests that draw random numbers also pass their own generators)."""
+    torch.manual_seed(0)
+    np.random.seed(0)
+    yield
