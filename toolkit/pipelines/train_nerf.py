@@ -44,7 +44,14 @@ METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr")
 
 @dataclass
 class TrainResult:
-    """What a run produced: the model, the last step, training seconds, metric rows and the last val PSNR."""
+    """What a run produced: the model, the last step, training seconds, metric rows and the last val PSNR.
+
+
+    Example:
+        >>> r = TrainResult(model=torch.nn.Linear(1, 1), step=3, seconds=0.5)
+        >>> r.step, r.history, r.interrupted
+        (3, [], False)
+    """
 
     model: torch.nn.Module
     step: int
@@ -56,7 +63,19 @@ class TrainResult:
 
 
 def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192) -> tuple[float, list, list]:
-    """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``."""
+    """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``.
+
+
+    Example:
+        >>> from toolkit.cameras import Cameras, orbit_poses
+        >>> from toolkit.data import Split
+        >>> cams = Cameras.from_focal(5.0, orbit_poses(2, 4.0), 4, 4)
+        >>> ds = SceneDataset(train=Split(cams, torch.zeros(2, 4, 4, 3)), val=Split(cams, torch.zeros(2, 4, 4, 3)))
+        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
+        >>> mean, per_image, renders = validate(model, ds, [0, 1])
+        >>> len(per_image), renders[0].shape
+        (2, torch.Size([4, 4, 3]))
+    """
     val = dataset.split("val")
     if val.images is None:
         raise ToolkitError("the val split has no images")
@@ -136,6 +155,18 @@ def train_nerf(
         resume: continue from ``out_dir/checkpoint.pt`` (its config must match ``config``'s model).
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
         lr_decay_steps: steps over which the lr decays to ``lr_final`` (default ``steps``).
+
+    Example:
+        >>> import tempfile, os
+        >>> from toolkit.cameras import Cameras, orbit_poses
+        >>> from toolkit.data import Split
+        >>> cams = Cameras.from_focal(5.0, orbit_poses(3, 4.0), 4, 4)
+        >>> ds = SceneDataset(train=Split(cams, torch.rand(3, 4, 4, 3)), val=Split(cams[:1], torch.rand(1, 4, 4, 3)))
+        >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "batch_rays": 16}
+        >>> out = tempfile.mkdtemp()
+        >>> r = train_nerf(ds, cfg, out, steps=2, val_every=2, progress=False)
+        >>> r.step, sorted(os.listdir(out)), list(r.history[-1])
+        (2, ['checkpoint.pt', 'metrics.csv', 'psnr.png', 'val'], ['step', 'seconds', 'loss', 'train_psnr', 'val_psnr'])
     """
     if steps is None and minutes is None:
         raise ValueError("give steps or minutes (or both)")
@@ -184,7 +215,7 @@ def train_nerf(
     if train.images is None:
         raise ToolkitError("the train split has no images")
     sampler = PixelRaySampler(train.images.to(device), train.cameras.to(device), dataset.near, dataset.far, generator)
-    has_val = dataset.val is not None and dataset.val.images is not None
+    has_val = dataset.val is not None and dataset.val.images is not None and len(dataset.val) > 0
     views = list(range(len(dataset.val))) if has_val else []
     if has_val and val_views is not None:
         views = views[: max(1, val_views)]
