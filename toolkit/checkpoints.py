@@ -50,6 +50,17 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 
     Raises:
         ToolkitError: the file is missing, unreadable, or not a toolkit checkpoint.
+
+    Example:
+        >>> import tempfile, os
+        >>> p = os.path.join(tempfile.mkdtemp(), "c.pt")
+        >>> ckpt = load_checkpoint(save_checkpoint(p, {"step": 7, "model": {"w": torch.ones(2)}}))
+        >>> ckpt["step"], ckpt["format"], ckpt["model"]["w"].tolist()
+        (7, 'toolkit.nerf', [1.0, 1.0])
+        >>> torch.save({"step": 1}, p); load_checkpoint(p)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: ... is not a toolkit checkpoint
     """
     path = Path(path)
     if not path.is_file():

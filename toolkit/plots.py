@@ -24,6 +24,12 @@ def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = 
     """Plot ``series`` (keys of ``rows``) against ``step`` and against ``seconds``, side by side.
 
     Rows whose value is missing or not finite are skipped per series.
+
+    Example:
+        >>> import tempfile, os
+        >>> rows = [{"step": 1, "seconds": 0.1, "psnr": 10.0}, {"step": 2, "seconds": 0.2, "psnr": float("nan")}]
+        >>> plot_curves(os.path.join(tempfile.mkdtemp(), "psnr.png"), rows, ["psnr"]).name
+        'psnr.png'
     """
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -50,13 +56,25 @@ def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = 
 
 
 def to_uint8(img) -> np.ndarray:
-    """``(..., 3)`` float image in ``[0, 1]`` (tensor or array) to uint8."""
+    """``(..., 3)`` float image in ``[0, 1]`` (tensor or array) to uint8.
+
+    Example:
+        >>> import torch
+        >>> to_uint8(torch.tensor([[-0.5, 0.5, 2.0]]))
+        array([[  0, 128, 255]], dtype=uint8)
+    """
     a = img.detach().cpu().numpy() if hasattr(img, "detach") else np.asarray(img)
     return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def colorize(values, vmin: float, vmax: float, mask=None, cmap: str = "turbo") -> np.ndarray:
-    """Map a ``(H, W)`` array to a ``(H, W, 3)`` uint8 colour image; ``mask == False`` pixels are black."""
+    """Map a ``(H, W)`` array to a ``(H, W, 3)`` uint8 colour image; ``mask == False`` pixels are black.
+
+    Example:
+        >>> img = colorize(np.array([[2.0, 6.0]]), 2.0, 6.0, mask=np.array([[True, False]]))
+        >>> img.shape, img.dtype, img[0, 1].tolist()
+        ((1, 2, 3), dtype('uint8'), [0, 0, 0])
+    """
     import matplotlib
 
     a = values.detach().cpu().numpy() if hasattr(values, "detach") else np.asarray(values)
@@ -69,7 +87,14 @@ def colorize(values, vmin: float, vmax: float, mask=None, cmap: str = "turbo") -
 
 
 def image_grid(path, images: Sequence, labels: Sequence[str], ncols: int | None = None, title: str = "") -> Path:
-    """Save labelled images (uint8 or float ``(H, W, 3)``) in a grid."""
+    """Save labelled images (uint8 or float ``(H, W, 3)``) in a grid.
+
+    Example:
+        >>> import tempfile, os, torch
+        >>> p = image_grid(os.path.join(tempfile.mkdtemp(), "grid.png"), [np.zeros((4, 4, 3)), torch.ones(4, 4, 3)], ["a", "b"])
+        >>> p.exists()
+        True
+    """
     plt = _pyplot()
     n = len(images)
     ncols = ncols or n

@@ -44,6 +44,18 @@ def load_blender(folder, background=None, downscale: int = 1, near: float = 2.0,
 
     Raises:
         ToolkitError: no transforms file, a missing or corrupt image, bad poses.
+
+    Example:
+        >>> import json, tempfile, os
+        >>> import imageio.v3 as iio
+        >>> d = tempfile.mkdtemp(); os.mkdir(os.path.join(d, "train"))
+        >>> iio.imwrite(os.path.join(d, "train", "r_0.png"), np.zeros((4, 4, 4), np.uint8))   # RGBA, fully transparent
+        >>> pose = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]
+        >>> with open(os.path.join(d, "transforms_train.json"), "w") as f:
+        ...     json.dump({"camera_angle_x": 0.69, "frames": [{"file_path": "./train/r_0.png", "transform_matrix": pose}]}, f)
+        >>> ds = load_blender(d)
+        >>> ds.image_size, ds.train.images[0, 0, 0].tolist(), ds.val is None   # composited on white
+        ((4, 4), [1.0, 1.0, 1.0], True)
     """
     folder = Path(folder)
     bg = np.asarray((1.0, 1.0, 1.0) if background is None else background, dtype=np.float32)

@@ -21,6 +21,12 @@ class Split:
     Attributes:
         cameras: ``N`` cameras (OpenCV axes, pixel centres at +0.5).
         images: ``(N, H, W, 3)`` float32 in ``[0, 1]``, or ``None`` (e.g. CS180's test poses).
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> test = Split(Cameras.from_focal(20.0, orbit_poses(5, 4.0), 8, 8))   # poses only
+        >>> len(test), test.images is None
+        (5, True)
     """
 
     cameras: Cameras
@@ -78,6 +84,18 @@ def load_dataset(path, background=None, **kwargs) -> SceneDataset:
 
     Raises:
         ToolkitError: the path is missing or is not a dataset the toolkit can read.
+
+    Example:
+        >>> import tempfile, os
+        >>> from toolkit.data.demo_scene import make_demo_dataset
+        >>> p = make_demo_dataset(os.path.join(tempfile.mkdtemp(), "demo.npz"), size=4, n_train=2, n_val=1, n_test=2)
+        >>> ds = load_dataset(p)
+        >>> len(ds.train), ds.image_size, (ds.near, ds.far)
+        (2, (4, 4), (2.0, 6.0))
+        >>> load_dataset("no/such/file.npz")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: no such file or folder: no/such/file.npz
     """
     p = Path(path)
     if not p.exists():

@@ -59,7 +59,14 @@ class AnalyticScene(nn.Module):
 
 @torch.no_grad()
 def render_analytic(scene: nn.Module, cameras: Cameras, near: float, far: float, num_samples: int = 256) -> torch.Tensor:
-    """Render every camera of ``cameras`` with ``num_samples`` stratified samples: ``(B, H, W, 3)``."""
+    """Render every camera of ``cameras`` with ``num_samples`` stratified samples: ``(B, H, W, 3)``.
+
+    Example:
+        >>> cams = Cameras.from_focal(6.0, orbit_poses(2, 4.0), 4, 4)
+        >>> img = render_analytic(AnalyticScene(), cams, 2.0, 6.0, num_samples=16)
+        >>> img.shape, bool(img.min() >= 0 and img.max() <= 1)
+        (torch.Size([2, 4, 4, 3]), True)
+    """
     from ..models import RadianceFieldModel
 
     model = RadianceFieldModel(scene, num_samples=num_samples).eval()

@@ -57,6 +57,16 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
 
     Raises:
         ToolkitError: missing keys, images and poses of different counts, bad poses.
+
+    Example:
+        >>> import tempfile, os
+        >>> import numpy as np
+        >>> from toolkit.cameras import orbit_poses
+        >>> p = save_npz(os.path.join(tempfile.mkdtemp(), "s.npz"), np.zeros((3, 4, 6, 3), np.uint8),
+        ...              orbit_poses(3, 4.0).numpy(), 5.0, c2ws_test=orbit_poses(2, 4.0).numpy())
+        >>> ds = load_npz(p, near=1.0)
+        >>> ds.image_size, ds.train.cameras.K[0, 0, 0].item(), ds.near, len(ds.test), ds.test.images is None
+        ((4, 6), 5.0, 1.0, 2, True)
     """
     path = Path(path)
     try:

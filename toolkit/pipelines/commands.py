@@ -190,6 +190,15 @@ def _demo(args) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the NeRF commands (``fit-image``, ``train``, ``render``, ``eval``, ``demo``) to an argparse subparsers object.
+
+    Example:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="toolkit").add_subparsers(dest="command")
+        >>> register(sub)
+        >>> sorted(sub.choices)
+        ['demo', 'eval', 'fit-image', 'render', 'train']
+    """
     p = subparsers.add_parser("fit-image", help="fit a 2D neural field to an image",
                               description="Fit a 2D neural field (positional encoding + MLP) to an image; with no IMAGE, "
                               "a photograph shipped with scikit-image. Defaults follow CS180.")

@@ -18,7 +18,14 @@ __all__ = ["run_demo", "demo_config"]
 
 
 def demo_config(model: str | None = None) -> dict:
-    """The model the demo trains: the fast grid model where available, else a small MLP NeRF."""
+    """The model the demo trains: the fast grid model where available, else a small MLP NeRF.
+
+
+    Example:
+        >>> small = demo_config("small")
+        >>> small["model"], small["width"], small["num_samples"]
+        ('vanilla', 128, 48)
+    """
     _ensure_registered("fast")
     if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
         return model_config("fast")
@@ -30,7 +37,15 @@ def demo_config(model: str | None = None) -> dict:
 
 def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int = 64, model: str | None = None,
              orbit_frames: int = 36, progress: bool = True, seed: int = 0) -> dict:
-    """Generate the scene, train, render; returns a dict of what went where and the final val PSNR."""
+    """Generate the scene, train, render; returns a dict of what went where and the final val PSNR.
+
+
+    Example:
+        >>> import tempfile
+        >>> r = run_demo(tempfile.mkdtemp(), steps=1, size=8, model="small", orbit_frames=2, progress=False)
+        >>> r["model"], r["steps"], r["orbit_gif"].endswith("rgb.gif")
+        ('vanilla', 1, True)
+    """
     out = Path(out_dir)
     data_path = out / "data" / f"demo_{size}.npz"
     if not data_path.exists():

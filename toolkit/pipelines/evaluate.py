@@ -17,6 +17,20 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
 
     Returns a JSON-able dict: ``split``, ``num_images``, ``psnr`` (mean of per-image PSNR, as
     training's validation reports it), ``ssim``, ``psnr_per_image``, ``seconds_per_frame``.
+
+    Example:
+        >>> import tempfile, os
+        >>> from toolkit.cameras import Cameras, orbit_poses
+        >>> from toolkit.data import Split
+        >>> from toolkit.pipelines.train_nerf import train_nerf
+        >>> cams = Cameras.from_focal(5.0, orbit_poses(2, 4.0), 4, 4)
+        >>> ds = SceneDataset(train=Split(cams, torch.rand(2, 4, 4, 3)), val=Split(cams, torch.rand(2, 4, 4, 3)))
+        >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "batch_rays": 16}
+        >>> out = tempfile.mkdtemp()
+        >>> _ = train_nerf(ds, cfg, out, steps=1, progress=False)
+        >>> report = evaluate_checkpoint(os.path.join(out, "checkpoint.pt"), ds, split="val")
+        >>> report["num_images"], len(report["psnr_per_image"]), report["checkpoint_step"]
+        (2, 2, 1)
     """
     model, ckpt = model_from_checkpoint(checkpoint, device)
     dataset = data if isinstance(data, SceneDataset) else load_dataset(data)

@@ -28,6 +28,15 @@ __all__ = ["FitResult", "fit_image", "load_image", "default_image", "image_coord
 
 @dataclass
 class FitResult:
+    """What :func:`fit_image` returns: the model, ``history`` rows (``step``, ``seconds``, ``psnr``), the final
+    ``(H, W, 3)`` prediction, its PSNR and the training seconds.
+
+    Example:
+        >>> r = fit_image(np.random.default_rng(0).random((4, 4, 3)), steps=2, width=8, batch=8, progress=False, device="cpu")
+        >>> isinstance(r, FitResult), r.final.shape, [row["step"] for row in r.history]
+        (True, torch.Size([4, 4, 3]), [1, 2])
+    """
+
     model: torch.nn.Module
     history: list = field(default_factory=list)  # rows of step, seconds, psnr
     final: Optional[torch.Tensor] = None  # (H, W, 3)
@@ -36,14 +45,27 @@ class FitResult:
 
 
 def default_image() -> np.ndarray:
-    """The built-in photograph: scikit-image's ``astronaut`` (512x512 RGB, no download)."""
+    """The built-in photograph: scikit-image's ``astronaut`` (512x512 RGB, no download).
+
+    Example:
+        >>> img = default_image(); img.shape, img.dtype
+        ((512, 512, 3), dtype('uint8'))
+    """
     from skimage import data
 
     return data.astronaut()
 
 
 def load_image(path) -> np.ndarray:
-    """Read an RGB image as ``(H, W, 3)`` uint8 (EXIF orientation applied; alpha dropped)."""
+    """Read an RGB image as ``(H, W, 3)`` uint8 (EXIF orientation applied; alpha dropped).
+
+    Example:
+        >>> import tempfile, os
+        >>> import imageio.v3 as iio
+        >>> p = os.path.join(tempfile.mkdtemp(), "rgba.png"); iio.imwrite(p, np.full((3, 5, 4), 200, np.uint8))
+        >>> load_image(p).shape
+        (3, 5, 3)
+    """
     p = Path(path)
     if not p.is_file():
         raise ToolkitError(f"no such image: {p}")
@@ -100,6 +122,13 @@ def fit_image(
     ``encoding="grid"`` uses the multiresolution grid encoding of :mod:`toolkit.grid_encodings`.
     With ``out_dir``, writes ``metrics.csv`` (``step,seconds,psnr``; seconds of training wall clock),
     ``psnr.png``, ``step_XXXXX.png`` snapshots and ``final.png``.
+
+    Example:
+        >>> import tempfile, os
+        >>> out = tempfile.mkdtemp()
+        >>> r = fit_image(np.zeros((8, 8, 3), np.uint8), out, steps=3, width=8, batch=16, snapshots=(1,), progress=False, device="cpu")
+        >>> r.final.shape, sorted(os.listdir(out))
+        (torch.Size([8, 8, 3]), ['final.png', 'metrics.csv', 'progress.png', 'psnr.png', 'step_00001.png', 'step_00003.png'])
     """
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[-1] < 3:

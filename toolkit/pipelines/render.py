@@ -24,6 +24,13 @@ def render_rays(model, rays: RayBundle, outputs: Iterable[str] = ("rgb",), chunk
     """Render a bundle of any shape in chunks of ``chunk`` rays (memory stays flat with image size).
 
     Returns a dict of tensors shaped ``(*rays.shape, C)`` on the CPU.
+
+    Example:
+        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
+        >>> rays = RayBundle.from_tensors(torch.zeros(2, 3, 3), torch.tensor([0.0, 0, 1]).expand(2, 3, 3), 2.0, 6.0)
+        >>> out = render_rays(model.eval(), rays, ("rgb", "depth"), chunk=4)
+        >>> out["rgb"].shape, out["depth"].shape
+        (torch.Size([2, 3, 3]), torch.Size([2, 3, 1]))
     """
     outputs = tuple(outputs)
     parts: dict[str, list] = {k: [] for k in outputs}
@@ -35,7 +42,14 @@ def render_rays(model, rays: RayBundle, outputs: Iterable[str] = ("rgb",), chunk
 
 
 def render_image(model, cameras: Cameras, index: int, near: float, far: float, outputs=("rgb",), chunk: int = 8192, background=None) -> dict:
-    """Render camera ``index``: a dict of ``(H, W, C)`` tensors (``rgb`` C=3, ``depth``/``opacity`` C=1)."""
+    """Render camera ``index``: a dict of ``(H, W, C)`` tensors (``rgb`` C=3, ``depth``/``opacity`` C=1).
+
+    Example:
+        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
+        >>> cams = Cameras.from_focal(5.0, orbit_poses(2, 4.0), 4, 6)
+        >>> {k: tuple(v.shape) for k, v in render_image(model, cams, 1, 2.0, 6.0, ("rgb", "opacity")).items()}
+        {'rgb': (4, 6, 3), 'opacity': (4, 6, 1)}
+    """
     was_training = model.training
     model.eval()
     try:
@@ -51,6 +65,16 @@ def model_from_checkpoint(path, device="cpu"):
 
     Raises:
         ToolkitError: not a checkpoint, or its weights do not fit its model config.
+
+    Example:
+        >>> import tempfile, os
+        >>> from toolkit.checkpoints import save_checkpoint
+        >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4}
+        >>> p = save_checkpoint(os.path.join(tempfile.mkdtemp(), "c.pt"),
+        ...                     {"config": cfg, "model": build_model(cfg).state_dict(), "scene": {"near": 2.0, "far": 6.0}})
+        >>> model, ckpt = model_from_checkpoint(p)
+        >>> type(model).__name__, model.training, ckpt["scene"]["far"]
+        ('RadianceFieldModel', False, 6.0)
     """
     ckpt = load_checkpoint(path, map_location=device)
     for key in ("config", "model", "scene"):
@@ -69,6 +93,11 @@ def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:
 
     The target is the point nearest to all optical axes (least squares), the up direction is the
     cameras' mean up (-y), the radius and elevation are the cameras' mean distance and elevation.
+
+    Example:
+        >>> c2w = scene_orbit(orbit_poses(8, 4.0, elevation_deg=30.0), n=5)
+        >>> c2w.shape, [round(v, 3) for v in c2w[:, :3, 3].norm(dim=-1).tolist()]
+        (torch.Size([5, 4, 4]), [4.0, 4.0, 4.0, 4.0, 4.0])
     """
     c2w = c2ws.double()
     o, z = c2w[:, :3, 3], c2w[:, :3, 2]
@@ -90,6 +119,14 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
 
     Depth is shown with a colour map over ``[near, far]``; with ``acc_thresh`` rays whose opacity is
     below it are masked (black). Returns ``{output: [paths]}``.
+
+    Example:
+        >>> import tempfile
+        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
+        >>> cams = Cameras.from_focal(5.0, orbit_poses(2, 4.0), 4, 4)
+        >>> written = render_path(model, cams, 2.0, 6.0, tempfile.mkdtemp(), ("rgb", "depth"), acc_thresh=0.3, progress=False)
+        >>> sorted(written), [p.name for p in written["rgb"][:3]]
+        (['depth', 'rgb'], ['0000.png', '0001.png', 'rgb.gif'])
     """
     import imageio.v3 as iio
     from tqdm import tqdm
@@ -128,7 +165,14 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
 
 
 def write_video(path, frames: Sequence[np.ndarray], fps: int = 15):
-    """Write frames as a GIF (always) or an MP4 (when imageio has an ffmpeg backend; else ``None``)."""
+    """Write frames as a GIF (always) or an MP4 (when imageio has an ffmpeg backend; else ``None``).
+
+    Example:
+        >>> import tempfile, os
+        >>> frames = [np.zeros((4, 4, 3), np.uint8), np.full((4, 4, 3), 255, np.uint8)]
+        >>> write_video(os.path.join(tempfile.mkdtemp(), "v.gif"), frames).name
+        'v.gif'
+    """
     import imageio.v3 as iio
 
     path = Path(path)
