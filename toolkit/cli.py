@@ -12,6 +12,13 @@ COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands"]
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``toolkit`` argument parser with every registered subcommand.
+
+    Example:
+        >>> args = build_parser().parse_args(["train", "scene.npz", "--out", "runs/x", "--steps", "10"])
+        >>> args.command, args.steps, args.model
+        ('train', 10, 'vanilla')
+    """
     parser = argparse.ArgumentParser(prog="toolkit", description="Neural fields and NeRF: calibrate, capture, fit, train, render.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
@@ -26,6 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run the ``toolkit`` command; returns its exit status (2 on a user error, printed on one line).
+
+    Example:
+        >>> main(["fit-image", "missing.png", "--out", "x"])   # prints "error: no such image: missing.png"
+        2
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

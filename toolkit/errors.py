@@ -8,4 +8,10 @@ bad arguments); the command-line layer raises ``ToolkitError`` for bad files and
 
 
 class ToolkitError(Exception):
-    """A user-facing error: the CLI prints its message on one line and exits non-zero."""
+    """A user-facing error: the CLI prints its message on one line and exits non-zero.
+
+    Example:
+        >>> from toolkit.cli import main
+        >>> main(["eval", "no/such/checkpoint.pt"])   # prints "error: no such checkpoint: ..." to stderr
+        2
+    """

@@ -96,14 +96,25 @@ class NeuralField2D(nn.Module):
 
 
 class FieldOutputs(NamedTuple):
-    """What a radiance field returns per point: ``density`` ``(...)`` and ``rgb`` ``(..., 3)``."""
+    """What a radiance field returns per point: ``density`` ``(...)`` and ``rgb`` ``(..., 3)``.
+
+    Example:
+        >>> out = FieldOutputs(torch.zeros(4, 8), torch.zeros(4, 8, 3))
+        >>> out.density.shape, out.rgb.shape
+        (torch.Size([4, 8]), torch.Size([4, 8, 3]))
+    """
 
     density: torch.Tensor
     rgb: torch.Tensor
 
 
 def get_density_activation(name: str):
-    """The density nonlinearity by name: ``"relu"`` or ``"softplus"`` (both non-negative)."""
+    """The density nonlinearity by name: ``"relu"`` or ``"softplus"`` (both non-negative).
+
+    Example:
+        >>> get_density_activation("relu")(torch.tensor([-1.0, 2.0]))
+        tensor([0., 2.])
+    """
     if name == "relu":
         return F.relu
     if name == "softplus":

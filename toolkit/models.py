@@ -182,7 +182,14 @@ MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
 
 
 def register_model(name: str, defaults: dict, builder: Callable[[dict], nn.Module]) -> None:
-    """Register a model preset: ``defaults`` (plain config) and ``builder(config) -> nn.Module``."""
+    """Register a model preset: ``defaults`` (plain config) and ``builder(config) -> nn.Module``.
+
+    Example:
+        >>> defaults, builder = MODEL_PRESETS["vanilla"]
+        >>> register_model("vanilla_small", dict(defaults, width=32, depth=2, skips=[]), builder)
+        >>> build_model({"model": "vanilla_small"}).field.trunk.layers[0].out_features
+        32
+    """
     MODEL_PRESETS[name] = (dict(defaults), builder)
 
 
@@ -215,7 +222,13 @@ def model_config(name: str, **overrides) -> dict:
 
 
 def build_model(config: dict) -> nn.Module:
-    """Build a model from a plain config dict with a ``"model"`` key (missing keys take the preset's defaults)."""
+    """Build a model from a plain config dict with a ``"model"`` key (missing keys take the preset's defaults).
+
+    Example:
+        >>> model = build_model({"model": "hierarchical", "width": 16, "depth": 2, "num_samples": 8, "num_fine_samples": 8})
+        >>> type(model).__name__, model.fine_field is not None
+        ('RadianceFieldModel', True)
+    """
     if not isinstance(config, dict) or "model" not in config:
         raise ValueError("config must be a dict with a 'model' key")
     cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
