@@ -1,0 +1,35 @@
+"""From photos to a dataset: ArUco detection, camera calibration, tag poses, undistortion and
+packaging into the CS180 npz layout (see ``docs/capture.md``).
+
+Every step is a function you can call from your own code::
+
+    from toolkit.calibration import (read_image, detect_tags, calibrate_photos, save_camera,
+                                     load_camera, solve_tag_pose, capture_dataset, save_dataset)
+
+Pixel convention everywhere: pixel centres at +0.5 (OpenCV's integer-centre coordinates are
+converted right around the OpenCV/kornia calls). World frame of a capture: the tag's frame.
+Poses: camera-to-world, OpenCV camera axes.
+
+Example:
+    >>> from toolkit.calibration import tag_object_points
+    >>> tag_object_points(0.1).shape
+    (4, 3)
+"""
+
+from .calibrate import (CalibrationResult, calibrate_camera, calibrate_photos, detect_in_photos, grid_board,
+                        load_board, load_camera, save_camera, tag_object_points)
+from .capture import capture_dataset, coverage, near_far, pose_outliers, save_dataset, save_report, split_indices
+from .detection import (TagDetection, detect_tags, get_dictionary, identify_dictionary, list_images, read_image,
+                        refine_corners_edges, sharpness)
+from .poses import TagPose, reprojection_errors, rotation_error_deg, solve_tag_pose, w2c_to_c2w
+from .undistort import crop, resize, undistort, undistort_crop_resize, valid_box
+
+__all__ = [
+    "CalibrationResult", "calibrate_camera", "calibrate_photos", "detect_in_photos", "grid_board", "load_board",
+    "load_camera", "save_camera", "tag_object_points",
+    "capture_dataset", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report", "split_indices",
+    "TagDetection", "detect_tags", "get_dictionary", "identify_dictionary", "list_images", "read_image",
+    "refine_corners_edges", "sharpness",
+    "TagPose", "reprojection_errors", "rotation_error_deg", "solve_tag_pose", "w2c_to_c2w",
+    "crop", "resize", "undistort", "undistort_crop_resize", "valid_box",
+]

@@ -1,0 +1,396 @@
+"""Turn photos of an object beside an ArUco tag into a CS180-layout NeRF dataset plus a report.
+
+Per photo: detect the tag, solve its pose (IPPE_SQUARE + LM), invert to camera-to-world (OpenCV
+axes, world = the tag's frame: origin at its centre, z out of the paper), undistort with kornia,
+crop to the valid area (principal point shifted), resize to the requested width (K scaled).
+Then split train/val, add a test orbit, and estimate near/far and the angular coverage.
+
+The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
+``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
+and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
+``far`` (float32 scalars).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from .calibrate import _common_size, detect_in_photos, load_camera
+from .detection import get_dictionary, list_images, read_image
+from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_tag_pose
+from .undistort import crop, resize, undistort, valid_box
+
+__all__ = ["capture_dataset", "save_dataset", "save_report", "coverage", "near_far", "split_indices",
+           "pose_outliers"]  # pose_outliers lives in .poses, re-exported here
+
+GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def split_indices(n: int, val_fraction: float = 0.1) -> tuple:
+    """Deterministic train/val split of ``n`` ordered frames: every k-th frame (k = 1/val_fraction)
+    goes to val, spread over the sequence; at least one val frame when ``n >= 2``.
+
+    Returns:
+        ``(train_indices, val_indices)`` as sorted lists.
+
+    Example:
+        >>> split_indices(10, 0.2)
+        ([0, 1, 3, 4, 5, 6, 8, 9], [2, 7])
+    """
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+    if n < 2 or val_fraction == 0:
+        return list(range(n)), []
+    n_val = max(1, int(round(n * val_fraction)))
+    k = n / n_val
+    val = sorted({min(n - 1, int(k * i + k / 2)) for i in range(n_val)})
+    return [i for i in range(n) if i not in val], val
+
+
+def coverage(positions, center=(0.0, 0.0, 0.0)) -> dict:
+    """Angular coverage of camera ``positions`` ``(N, 3)`` around ``center`` (world z up).
+
+    Returns:
+        dict: ``azimuth_deg`` (per camera), ``elevation_deg`` (per camera), ``azimuth_spread_deg``
+        (360 minus the largest gap between neighbouring azimuths), ``largest_azimuth_gap_deg``,
+        ``elevation_min_deg``, ``elevation_max_deg``, ``distance_min``, ``distance_max``.
+
+    Example:
+        >>> c = coverage(np.array([[1.0, 0, 1], [0, 1, 1], [-1, 0, 1], [0, -1, 1]]))
+        >>> c["azimuth_spread_deg"], c["largest_azimuth_gap_deg"], c["elevation_min_deg"]
+        (270.0, 90.0, 45.0)
+    """
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3) - np.asarray(center, dtype=np.float64)
+    if p.shape[0] == 0:
+        raise ValueError("positions must hold at least one camera")
+    d = np.linalg.norm(p, axis=1)
+    az = np.degrees(np.arctan2(p[:, 1], p[:, 0])) % 360.0
+    el = np.degrees(np.arcsin(np.clip(p[:, 2] / np.maximum(d, 1e-12), -1, 1)))
+    s = np.sort(az)
+    gaps = np.diff(np.concatenate([s, [s[0] + 360.0]]))
+    gap = float(gaps.max())
+    return {
+        "azimuth_deg": [round(float(a), 2) for a in az],
+        "elevation_deg": [round(float(e), 2) for e in el],
+        "azimuth_spread_deg": round(360.0 - gap, 2),
+        "largest_azimuth_gap_deg": round(gap, 2),
+        "elevation_min_deg": round(float(el.min()), 2),
+        "elevation_max_deg": round(float(el.max()), 2),
+        "distance_min": round(float(d.min()), 5),
+        "distance_max": round(float(d.max()), 5),
+    }
+
+
+def near_far(positions, center=(0.0, 0.0, 0.0), object_radius: float | None = None) -> tuple:
+    """Near/far bounds for the rays: the scene is taken as a ball of ``object_radius`` around
+    ``center`` (default: 0.75 x the median camera distance, generous so the ground near the object
+    fits): ``near = max(d_min - r, 0.05 d_min)``, ``far = d_max + r``.
+
+    Example:
+        >>> near_far(np.array([[0.0, 0, 1.0], [0, 0, 2.0]]), object_radius=0.5)
+        (0.5, 2.5)
+    """
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3) - np.asarray(center, dtype=np.float64)
+    if p.shape[0] == 0:
+        raise ValueError("positions must hold at least one camera")
+    d = np.linalg.norm(p, axis=1)
+    r = 0.75 * float(np.median(d)) if object_radius is None else float(object_radius)
+    if not r > 0:
+        raise ValueError(f"object_radius must be positive, got {object_radius!r}")
+    near = max(float(d.min()) - r, 0.05 * float(d.min()))
+    return round(near, 6), round(float(d.max()) + r, 6)
+
+
+def _orbit(n, radius, elevation_deg, target):
+    from toolkit.cameras import orbit_poses
+
+    return orbit_poses(n, radius=radius, elevation_deg=float(np.clip(elevation_deg, -89.0, 89.0)),
+                       target=tuple(float(v) for v in target)).double().numpy()
+
+
+def capture_dataset(
+    photos,
+    camera,
+    tag_size: float,
+    tag_id: int = 0,
+    width: int | None = 200,
+    dictionary: str = "DICT_4X4_50",
+    val_fraction: float = 0.1,
+    n_test: int = 60,
+    crop_valid: bool = True,
+    center=(0.0, 0.0, 0.0),
+    object_radius: float | None = None,
+    max_error_px: float = 2.0,
+    max_side: int | None = 2000,
+    min_sharpness: float = 0.1,
+    min_frames: int = 20,
+    fix_flips: bool = True,
+    progress: bool = False,
+) -> tuple:
+    """Build a CS180-layout dataset from object photos (see the module docstring for the keys).
+
+    Args:
+        photos: files and/or folders of photos, in capture order (sorted by name within a folder).
+        camera: a camera dict (from :func:`toolkit.calibration.load_camera` or ``calibrate_photos``)
+            or the path of a camera.json. Photos of another resolution with the same aspect ratio
+            use K scaled to theirs.
+        tag_size: the tag's side in metres; tag_id: which tag defines the world frame.
+        width: packaged image width (height keeps the aspect ratio); ``None`` keeps the crop's size.
+        val_fraction: share of frames for validation; n_test: number of test-orbit poses.
+        crop_valid: crop the undistorted images to the area without black borders.
+        center: the point (tag frame, metres) the test orbit circles and coverage is measured around.
+        object_radius: scene radius for near/far (default: see :func:`near_far`).
+        max_error_px: skip frames whose tag reprojection RMS exceeds this (misdetections).
+        min_frames: fewer usable frames than this triggers a warning.
+        fix_flips: replace a frame's pose by IPPE's mirrored solution when that one agrees with the
+            neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`).
+
+    Returns:
+        ``(data, report)``: ``data`` the npz arrays (dict), ``report`` a JSON-ready dict.
+
+    Raises:
+        ValueError: bad arguments, no photos, or no usable photo (with every photo's reason).
+
+    Example:
+        >>> cam = {"K": np.eye(3), "dist": np.zeros(5), "image_size": (64, 48)}
+        >>> capture_dataset([], cam, tag_size=0.05)
+        Traceback (most recent call last):
+        ...
+        ValueError: photos: no image files given
+    """
+    t_start = time.perf_counter()
+    if isinstance(camera, (str, os.PathLike)):
+        camera = load_camera(camera)
+    if not isinstance(camera, dict) or not all(k in camera for k in ("K", "dist", "image_size")):
+        raise ValueError("camera must be a camera.json path or a dict with K, dist and image_size")
+    if not (isinstance(tag_size, (int, float)) and tag_size > 0):
+        raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
+    if not isinstance(tag_id, int) or tag_id < 0:
+        raise ValueError(f"tag_id must be a non-negative integer, got {tag_id!r}")
+    if width is not None and (not isinstance(width, int) or width < 8):
+        raise ValueError(f"width must be an integer >= 8 or None, got {width!r}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+    if not isinstance(n_test, int) or n_test < 0:
+        raise ValueError(f"n_test must be a non-negative integer, got {n_test!r}")
+    get_dictionary(dictionary)
+    K_cam = np.asarray(camera["K"], dtype=np.float64)
+    dist = np.asarray(camera["dist"], dtype=np.float64).reshape(-1)
+    cam_w, cam_h = (int(v) for v in camera["image_size"])
+    paths = list_images(photos)
+    if not paths:
+        raise ValueError("photos: no image files given")
+    center = np.asarray(center, dtype=np.float64).reshape(3)
+
+    t0 = time.perf_counter()
+    records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, tag_ids={tag_id},
+                                        progress=progress)
+    t_detect = time.perf_counter() - t0
+    size, records = _common_size(records, skipped)
+    if size is not None and size != (cam_w, cam_h):
+        if abs(size[0] / size[1] - cam_w / cam_h) < 1e-3:
+            s = size[0] / cam_w
+            K_cam = K_cam.copy()
+            K_cam[:2] *= s  # exact in the +0.5 convention
+        else:
+            for r in records:
+                skipped.append({"file": r["file"], "reason": f"image size {size[0]}x{size[1]} does not match the "
+                                                             f"camera's {cam_w}x{cam_h} (other aspect ratio / rotated)"})
+            records = []
+
+    # poses
+    t0 = time.perf_counter()
+    frames = []
+    for r in records:
+        det = r["detections"][0]
+        try:
+            pose = solve_tag_pose(det.corners, K_cam, dist, float(tag_size))
+        except ValueError as exc:
+            skipped.append({"file": r["file"], "reason": f"pose failed: {exc}"})
+            continue
+        if pose.error_px > max_error_px:
+            skipped.append({"file": r["file"], "reason": f"tag reprojection error {pose.error_px:.2f} px > "
+                                                         f"{max_error_px} px (misdetected or blurred corners)"})
+            continue
+        if pose.c2w[2, 3] <= 0:
+            skipped.append({"file": r["file"], "reason": "camera below the tag's plane (flipped pose)"})
+            continue
+        frames.append({"record": r, "pose": pose, "tag_side_px": det.side_px()})
+    t_pose = time.perf_counter() - t0
+    order = {os.path.basename(p): i for i, p in enumerate(paths)}
+    skipped.sort(key=lambda s: order.get(s["file"], 0))
+    if not frames:
+        why = "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:8])
+        more = f" (and {len(skipped) - 8} more)" if len(skipped) > 8 else ""
+        raise ValueError(f"photos: no usable photo among {len(paths)} (tag {tag_id} of {dictionary}): {why}{more}")
+    frames.sort(key=lambda f: order[f["record"]["file"]])
+    flipped = []
+    if fix_flips:
+        new_poses, idx = correct_flips([f["pose"] for f in frames], [f["record"]["detections"][0].corners for f in frames],
+                                       K_cam, dist, float(tag_size), max_error_px)
+        for i in idx:
+            frames[i]["pose"] = new_poses[i]
+            frames[i]["flip_corrected"] = True
+            flipped.append(frames[i]["record"]["file"])
+
+    # images: undistort (kornia), crop, resize
+    t0 = time.perf_counter()
+    W0, H0 = frames[0]["record"]["size"]
+    box = valid_box(K_cam, dist, W0, H0) if crop_valid else (0, 0, W0, H0)
+    images, K_out = [], None
+    for f in frames:
+        img = undistort(read_image(f["record"]["path"]), K_cam, dist)
+        img, K1 = crop(img, K_cam, box)
+        if width is not None:
+            height = max(1, int(round(img.shape[0] * width / img.shape[1])))
+            img, K1 = resize(img, K1, width, height)
+        images.append(img)
+        K_out = K1
+    t_images = time.perf_counter() - t0
+
+    c2ws = np.stack([f["pose"].c2w for f in frames])
+    positions = c2ws[:, :3, 3]
+    n = len(frames)
+    train_idx, val_idx = split_indices(n, val_fraction)
+    cov = coverage(positions, center)
+    near, far = near_far(positions, center, object_radius)
+    d = np.linalg.norm(positions - center, axis=1)
+    el_med = float(np.median(cov["elevation_deg"]))
+    c2ws_test = _orbit(n_test, float(np.median(d)), el_med, center) if n_test > 0 else np.zeros((0, 4, 4))
+
+    warnings = []
+    if n < min_frames:
+        warnings.append(f"too few frames: {n} usable (aim for {min_frames}-60+, evenly around the object)")
+    if cov["azimuth_spread_deg"] < 180:
+        warnings.append(f"narrow coverage: the cameras span {cov['azimuth_spread_deg']:.0f} deg of azimuth; "
+                        "walk all the way around the object")
+    elif cov["largest_azimuth_gap_deg"] > 60:
+        warnings.append(f"coverage gap: no photo over {cov['largest_azimuth_gap_deg']:.0f} deg of azimuth")
+    if cov["elevation_max_deg"] - cov["elevation_min_deg"] < 10 and n >= 3:
+        warnings.append("all photos from about the same height: vary the elevation for a better field")
+    outliers = pose_outliers(c2ws)
+    for i, ang in outliers:
+        f = frames[i]
+        alt = f["pose"].alt_c2w
+        msg = f"frame {f['record']['file']}: its pose differs by {ang:.0f} deg from both neighbours"
+        if alt is not None:
+            nb = [j for j in (i - 1, i + 1) if 0 <= j < n]
+            if min(float(rotation_error_deg(alt, c2ws[j])) for j in nb) < ang / 2:
+                msg += " and IPPE's mirrored solution agrees with them (flipped pose: the tag is too small " \
+                       "or seen too frontally)"
+        warnings.append(msg + "; check it or remove the photo")
+    if flipped:
+        warnings.append(f"{len(flipped)} flipped pose(s) replaced by IPPE's mirrored solution, which agrees with "
+                        f"the neighbouring frames: {', '.join(flipped[:5])} (photograph the tag larger / more obliquely)")
+    ambiguous = [f["record"]["file"] for f in frames if f["pose"].ambiguity > 0.5]
+    if ambiguous:
+        warnings.append(f"{len(ambiguous)} frame(s) with an ambiguous (possibly flipped) tag pose: "
+                        f"{', '.join(ambiguous[:5])}")
+    if skipped and len(skipped) > len(paths) / 3:
+        warnings.append(f"{len(skipped)} of {len(paths)} photos skipped")
+
+    frame_reports = []
+    split_of = {i: "train" for i in train_idx}
+    split_of.update({i: "val" for i in val_idx})
+    for i, f in enumerate(frames):
+        c2w = f["pose"].c2w
+        frame_reports.append({
+            "file": f["record"]["file"],
+            "split": split_of[i],
+            "reprojection_error_px": round(f["pose"].error_px, 4),
+            "pose_ambiguity": round(f["pose"].ambiguity, 4),
+            "flip_corrected": bool(f.get("flip_corrected", False)),
+            "tag_side_px": round(f["tag_side_px"], 1),
+            "sharpness": round(f["record"]["sharpness"], 3),
+            "azimuth_deg": cov["azimuth_deg"][i],
+            "elevation_deg": cov["elevation_deg"][i],
+            "distance": round(float(d[i]), 5),
+            "c2w_opencv": np.round(c2w, 6).tolist(),
+            "c2w_opengl": np.round(c2w @ GL_FLIP, 6).tolist(),
+        })
+    H, W = images[0].shape[:2]
+    data = {
+        "images_train": np.stack([images[i] for i in train_idx]).astype(np.uint8),
+        "c2ws_train": c2ws[train_idx].astype(np.float32),
+        "images_val": (np.stack([images[i] for i in val_idx]).astype(np.uint8) if val_idx
+                       else np.zeros((0, H, W, 3), np.uint8)),
+        "c2ws_val": (c2ws[val_idx] if val_idx else np.zeros((0, 4, 4))).astype(np.float32),
+        "c2ws_test": np.asarray(c2ws_test, dtype=np.float32),
+        "focal": np.float32(K_out[0, 0]),
+        "K": K_out.astype(np.float32),
+        "near": np.float32(near),
+        "far": np.float32(far),
+    }
+    n_photos = len(paths)
+    report = {
+        "format": "toolkit-capture-report-v1",
+        "conventions": {
+            "world": "tag frame: origin at the tag centre, x right / y up along the printed tag, z out of the paper",
+            "c2w": "npz c2ws use OpenCV camera axes (x right, y down, z forward); c2w_opengl = c2w_opencv @ "
+                   "diag(1, -1, -1, 1)",
+            "pixels": "K uses pixel centres at +0.5",
+        },
+        "tag": {"id": tag_id, "size_m": tag_size, "dictionary": dictionary},
+        "camera": {"K_photo": K_cam.tolist(), "dist": dist.tolist(), "photo_size": [W0, H0]},
+        "crop_box": [int(v) for v in box],
+        "image_size": [W, H],
+        "K": K_out.tolist(),
+        "focal": float(K_out[0, 0]),
+        "n_photos": n_photos,
+        "n_frames": n,
+        "n_train": len(train_idx),
+        "n_val": len(val_idx),
+        "n_test": int(n_test),
+        "frames": frame_reports,
+        "skipped": skipped,
+        "reprojection_error_px": {"mean": round(float(np.mean([f["pose"].error_px for f in frames])), 4),
+                                  "max": round(float(np.max([f["pose"].error_px for f in frames])), 4)},
+        "coverage": {k: v for k, v in cov.items() if k not in ("azimuth_deg", "elevation_deg")},
+        "center": center.tolist(),
+        "near": float(near),
+        "far": float(far),
+        "warnings": warnings,
+        "timing_s_per_photo": {
+            "detect": round(t_detect / n_photos, 4),
+            "pose": round(t_pose / max(1, len(records)), 5),
+            "undistort_resize": round(t_images / n, 4),
+            "total": round((time.perf_counter() - t_start) / n_photos, 4),
+        },
+    }
+    return data, report
+
+
+def save_dataset(path: str | os.PathLike, data: dict) -> None:
+    """Write the dataset arrays as an npz (compressed).
+
+    Example:
+        >>> import tempfile
+        >>> p = os.path.join(tempfile.mkdtemp(), "d.npz")
+        >>> save_dataset(p, {"focal": np.float32(100.0)})
+        >>> float(np.load(p)["focal"])
+        100.0
+    """
+    if not isinstance(data, dict) or "focal" not in data:
+        raise ValueError("data must be a dict of arrays with at least 'focal'")
+    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
+    np.savez_compressed(path, **data)
+
+
+def save_report(path: str | os.PathLike, report: dict) -> None:
+    """Write the capture report as indented JSON.
+
+    Example:
+        >>> import tempfile
+        >>> p = os.path.join(tempfile.mkdtemp(), "r.json")
+        >>> save_report(p, {"warnings": []}); json.load(open(p))
+        {'warnings': []}
+    """
+    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)

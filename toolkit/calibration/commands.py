@@ -1,0 +1,251 @@
+"""The ``toolkit calibrate``, ``toolkit capture`` and ``toolkit show`` commands.
+
+Each handler takes the parsed ``args`` and returns an exit status; bad input raises
+:class:`toolkit.errors.ToolkitError` (the CLI prints ``error: <message>`` and exits 2).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from ..errors import ToolkitError
+
+__all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for"]
+
+
+def _floats(text, n, name):
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n:
+        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def report_path_for(out: str) -> str:
+    """The capture report written beside a dataset: ``dataset.npz`` -> ``dataset.report.json``.
+
+    Example:
+        >>> report_path_for("out/dataset.npz")
+        'out/dataset.report.json'
+    """
+    root, ext = os.path.splitext(out)
+    return (root if ext.lower() == ".npz" else out) + ".report.json"
+
+
+def _parser():
+    import argparse
+
+    p = argparse.ArgumentParser(prog="toolkit")
+    register(p.add_subparsers(dest="command"))
+    return p
+
+
+def calibrate_command(args) -> int:
+    """``toolkit calibrate PHOTOS --tag-size M --out camera.json``: detect, calibrate, write camera.json.
+
+    Returns 0; raises :class:`~toolkit.errors.ToolkitError` on bad input (no usable photo, ...).
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> args = _parser().parse_args(["calibrate", d, "--tag-size", "0.04", "--out", d + "/c.json"])
+        >>> calibrate_command(args)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: photos: no image files given
+    """
+    from .calibrate import calibrate_photos, load_board, save_camera
+
+    if args.tag_size is not None and not args.tag_size > 0:
+        raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
+    board = None
+    if args.board:
+        try:
+            board = load_board(args.board)
+        except ValueError as exc:
+            raise ToolkitError(str(exc)) from None
+    if board is None and args.tag_size is None:
+        raise ToolkitError("--tag-size is required (or give --board with the layout)")
+    t0 = time.perf_counter()
+    try:
+        cam = calibrate_photos(args.photos, tag_size=args.tag_size, dictionary=args.dictionary, board=board,
+                               max_side=args.max_side, min_sharpness=args.min_sharpness, fix_k3=not args.free_k3,
+                               progress=not args.quiet, infer_layout=not args.separate_tags)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+    save_camera(args.out, cam)
+    K = cam["K"]
+    print(f"calibrated ({cam['target']}) from {len(cam['photos'])} photo(s) ({len(cam['skipped'])} skipped) in "
+          f"{time.perf_counter() - t0:.1f} s: fx={K[0][0]:.2f} fy={K[1][1]:.2f} cx={K[0][2]:.2f} cy={K[1][2]:.2f} "
+          f"RMS={cam['rms_px']:.3f} px -> {args.out}")
+    for s in cam["skipped"]:
+        print(f"  skipped {s['file']}: {s['reason']}")
+    if cam["rms_px"] > 1.0:
+        print("  warning: RMS above 1 px: check for blurry photos or a wrong --tag-size/--board")
+    return 0
+
+
+def capture_command(args) -> int:
+    """``toolkit capture PHOTOS --camera camera.json --tag-id 0 --tag-size M --width 200 --out dataset.npz``:
+    poses, undistortion, packaging; writes the npz and ``<out>.report.json``.
+
+    Example:
+        >>> args = _parser().parse_args(["capture", ".", "--camera", "/nonexistent.json", "--tag-size", "0.06",
+        ...                               "--out", "d.npz"])
+        >>> capture_command(args)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: camera '/nonexistent.json' could not be read: No such file or directory
+    """
+    from .calibrate import load_camera
+    from .capture import capture_dataset, save_dataset, save_report
+
+    try:
+        camera = load_camera(args.camera)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+    if not args.tag_size > 0:
+        raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
+    center = _floats(args.center, 3, "--center")
+    t0 = time.perf_counter()
+    try:
+        data, report = capture_dataset(
+            args.photos, camera, tag_size=args.tag_size, tag_id=args.tag_id, width=args.width,
+            dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
+            crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
+            max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
+            progress=not args.quiet)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+    save_dataset(args.out, data)
+    rpath = args.report or report_path_for(args.out)
+    save_report(rpath, report)
+    cov = report["coverage"]
+    print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
+          f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
+          f"{report['image_size'][1]}, focal {report['focal']:.2f}, near {report['near']:.3f} far {report['far']:.3f}, "
+          f"azimuth spread {cov['azimuth_spread_deg']:.0f} deg, elevation {cov['elevation_min_deg']:.0f}.."
+          f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
+    for s in report["skipped"]:
+        print(f"  skipped {s['file']}: {s['reason']}")
+    for w in report["warnings"]:
+        print(f"  warning: {w}")
+    return 0
+
+
+def show_command(args) -> int:
+    """``toolkit show DATA --out view.png``: cameras, images, rays and samples (and the tag) in 3D.
+
+    Example:
+        >>> args = _parser().parse_args(["show", "/nonexistent.npz", "--out", "v.png"])
+        >>> show_command(args)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: ...
+    """
+    import numpy as np
+
+    from ..viz import dataset_scene, has_display, save_scene_png
+
+    try:
+        from ..data import load_dataset
+    except ImportError as exc:  # pragma: no cover - the loader is part of the toolkit
+        raise ToolkitError(f"the dataset loader is unavailable: {exc}") from None
+    if args.split not in ("train", "val", "test"):
+        raise ToolkitError(f"--split must be train, val or test, got {args.split!r}")
+    if args.rays < 0 or args.points < 1:
+        raise ToolkitError("--rays must be >= 0 and --points >= 1")
+    w, h = (int(v) for v in _floats(args.window, 2, "--window"))
+    interactive = args.interactive and has_display()
+    if not interactive and not args.out:
+        raise ToolkitError("no display (or no --interactive): give --out view.png")
+    ds = load_dataset(args.data)
+    tag = None
+    tag_size = args.tag_size
+    rpath = report_path_for(args.data) if os.path.isfile(args.data) else None
+    if tag_size is None and rpath and os.path.isfile(rpath):
+        try:
+            with open(rpath) as f:
+                tag_size = float(json.load(f)["tag"]["size_m"])
+        except (OSError, KeyError, ValueError, TypeError):
+            tag_size = None
+    if tag_size:
+        from .calibrate import tag_object_points
+
+        tag = tag_object_points(float(tag_size))
+    pl = dataset_scene(ds, split=args.split, n_rays=args.rays, n_points=args.points, tag_corners=tag,
+                       with_images=not args.no_images, off_screen=not interactive, window_size=(w, h))
+    if interactive:
+        pl.show(screenshot=args.out) if args.out else pl.show()
+    else:
+        save_scene_png(args.out, pl)
+    if args.out:
+        print(f"{len(ds.split(args.split))} {args.split} camera(s) -> {args.out}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``calibrate``, ``capture`` and ``show`` subcommands to an argparse ``subparsers``.
+
+    Example:
+        >>> import argparse
+        >>> p = argparse.ArgumentParser(); register(p.add_subparsers(dest="command"))
+        >>> p.parse_args(["calibrate", "photos/", "--tag-size", "0.04", "--out", "c.json"]).tag_size
+        0.04
+    """
+    p = subparsers.add_parser("calibrate", help="camera intrinsics and distortion from photos of ArUco tags",
+                              description="Detect ArUco tags in every photo, calibrate (cv2.calibrateCamera) and "
+                                          "write K, distortion, RMS and per-photo errors to a camera.json.")
+    p.add_argument("photos", nargs="+", help="photo files and/or folders")
+    p.add_argument("--tag-size", type=float, help="printed tag side in metres (black square, border included)")
+    p.add_argument("--out", required=True, help="camera.json to write")
+    p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
+    p.add_argument("--board", help="JSON layout of a sheet of tags: {markers_x, markers_y, marker_size, "
+                                   "separation, first_id} or {tags: {id: [[x,y,z] x4]}} (much more accurate)")
+    p.add_argument("--max-side", type=int, default=2000, help="detect on a copy downscaled to this longer side")
+    p.add_argument("--min-sharpness", type=float, default=0.1, help="skip photos whose tags are blurrier")
+    p.add_argument("--separate-tags", action="store_true",
+                   help="without --board, the tags are not on one rigid sheet: do not infer their layout")
+    p.add_argument("--free-k3", action="store_true", help="also estimate k3 (wide lenses)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=calibrate_command)
+
+    p = subparsers.add_parser("capture", help="object photos beside a tag -> CS180-layout dataset + report",
+                              description="Solve each photo's pose from the tag, undistort, resize, split and "
+                                          "write the npz dataset and a JSON report.")
+    p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order")
+    p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
+    p.add_argument("--tag-id", type=int, default=0)
+    p.add_argument("--tag-size", type=float, required=True, help="tag side in metres")
+    p.add_argument("--width", type=int, default=200, help="packaged image width (height keeps the aspect)")
+    p.add_argument("--out", required=True, help="dataset .npz to write")
+    p.add_argument("--report", help="report JSON (default: beside --out, .report.json)")
+    p.add_argument("--dictionary", default="DICT_4X4_50")
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--n-test", type=int, default=60, help="poses of the test orbit")
+    p.add_argument("--no-crop", action="store_true", help="keep undistortion's black borders")
+    p.add_argument("--center", default="0,0,0", help="x,y,z (tag frame, metres) the test orbit circles")
+    p.add_argument("--object-radius", type=float, help="scene radius for near/far (default 0.75 x camera distance)")
+    p.add_argument("--max-error", type=float, default=2.0, help="skip frames with a larger tag reprojection RMS (px)")
+    p.add_argument("--max-side", type=int, default=2000)
+    p.add_argument("--min-sharpness", type=float, default=0.1)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=capture_command)
+
+    p = subparsers.add_parser("show", help="3D view of a dataset's cameras, images, rays and samples",
+                              description="Render the camera frustums (with their images), sample rays and points, "
+                                          "and the tag, to a PNG (interactive where a display exists).")
+    p.add_argument("data", help="a dataset `toolkit train` accepts (.npz or Blender folder)")
+    p.add_argument("--out", help="PNG to write (required without a display)")
+    p.add_argument("--split", default="train")
+    p.add_argument("--rays", type=int, default=48, help="random rays drawn")
+    p.add_argument("--points", type=int, default=12, help="samples drawn along each ray")
+    p.add_argument("--tag-size", type=float, help="draw the tag at the origin (read from the capture report if any)")
+    p.add_argument("--no-images", action="store_true")
+    p.add_argument("--window", default="1200,900", help="width,height of the PNG")
+    p.add_argument("--interactive", action="store_true", help="open a window when a display exists")
+    p.set_defaults(func=show_command)

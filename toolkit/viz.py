@@ -1,0 +1,268 @@
+"""3D scenes of cameras, rays and points with pyvista (offscreen PNGs or an interactive window).
+
+Generic inputs, so the docs gallery can reuse it: camera-to-world poses (OpenCV axes: x right,
+y down, z forward), intrinsics K (pixel centres at +0.5), image size, and optionally the images
+(drawn on the frustums' far faces), ray origins/directions, sample points and a tag's corners.
+When no display is available (no ``$DISPLAY`` on Linux), ``pyvista.OFF_SCREEN`` is set.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+__all__ = ["frustum_corners", "build_scene", "save_scene_png", "has_display", "dataset_scene"]
+
+
+def has_display() -> bool:
+    """Whether an interactive window can be opened (a ``$DISPLAY`` / Wayland session, or not Linux).
+
+    Example:
+        >>> isinstance(has_display(), bool)
+        True
+    """
+    if sys.platform.startswith("linux"):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def _pv():
+    import pyvista as pv
+
+    if not has_display():
+        pv.OFF_SCREEN = True
+    return pv
+
+
+def _np(x, name, shape_tail):
+    if x is None:
+        return None
+    a = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape[a.ndim - len(shape_tail):] != tuple(shape_tail):
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape_tail))}), got {a.shape}")
+    return a
+
+
+def frustum_corners(c2w, K, height: int, width: int, depth: float = 1.0) -> np.ndarray:
+    """World positions of the image corners at ``depth`` along the optical axis.
+
+    Args:
+        c2w: ``(N, 4, 4)`` or ``(4, 4)`` OpenCV camera-to-world.
+        K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics (pixel centres at +0.5, so the image spans
+            ``[0, W] x [0, H]``).
+
+    Returns:
+        ``(N, 4, 3)`` corners in the order top-left, top-right, bottom-right, bottom-left of the image.
+
+    Example:
+        >>> K = np.array([[1.0, 0, 1], [0, 1, 1], [0, 0, 1]])
+        >>> frustum_corners(np.eye(4), K, 2, 2)[0].tolist()
+        [[-1.0, -1.0, 1.0], [1.0, -1.0, 1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0]]
+    """
+    c2w = _np(c2w, "c2w", (4, 4)).reshape(-1, 4, 4)
+    K = _np(K, "K", (3, 3))
+    K = np.broadcast_to(K.reshape(-1, 3, 3), (c2w.shape[0], 3, 3))
+    uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
+    out = np.empty((c2w.shape[0], 4, 3))
+    for i in range(c2w.shape[0]):
+        x = (uv[:, 0] - K[i, 0, 2]) / K[i, 0, 0]
+        y = (uv[:, 1] - K[i, 1, 2]) / K[i, 1, 1]
+        pc = np.stack([x, y, np.ones(4)], -1) * depth
+        out[i] = pc @ c2w[i, :3, :3].T + c2w[i, :3, 3]
+    return out
+
+
+def build_scene(
+    c2ws,
+    K,
+    height: int,
+    width: int,
+    images=None,
+    ray_origins=None,
+    ray_dirs=None,
+    ray_length: float | None = None,
+    points=None,
+    point_colors=None,
+    tag_corners=None,
+    frustum_depth: float | None = None,
+    colors=None,
+    window_size=(1024, 768),
+    off_screen: bool | None = None,
+    show_axes: bool = True,
+    ground_plane: bool = False,
+):
+    """A ``pyvista.Plotter`` with camera frustums, optional images, rays, points and a tag.
+
+    Args:
+        c2ws: ``(N, 4, 4)`` camera-to-world poses (OpenCV axes).
+        K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics; height, width: the image size.
+        images: optional ``(N, H, W, 3)`` uint8 or float [0, 1] textures for the frustums' far faces.
+        ray_origins, ray_dirs: optional ``(R, 3)`` rays, drawn as segments of ``ray_length``.
+        points: optional ``(P, 3)`` points (e.g. samples along the rays), ``point_colors`` ``(P, 3)``.
+        tag_corners: optional ``(4, 3)`` (or ``(T, 4, 3)``) corners of tags, drawn as filled squares.
+        frustum_depth: frustum length (default: 15 % of the cameras' spread, or 1 for one camera).
+        colors: frustum colour name or ``(N, 3)`` floats (default: by index along a colormap).
+        ground_plane: draw the plane ``z = 0`` (a capture's table) under the cameras, translucent.
+
+    Returns:
+        the plotter (``off_screen`` when no display); call ``.show()`` or :func:`save_scene_png`.
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> K = np.array([[20.0, 0, 8], [0, 20, 6], [0, 0, 1]])
+        >>> p = build_scene(orbit_poses(4, 3.0).numpy(), K, 12, 16, off_screen=True, window_size=(64, 48))
+        >>> p.window_size
+        [64, 48]
+        >>> p.close()
+    """
+    pv = _pv()
+    c2ws = _np(c2ws, "c2ws", (4, 4)).reshape(-1, 4, 4)
+    n = c2ws.shape[0]
+    if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
+        raise ValueError(f"height and width must be positive integers, got {height!r}, {width!r}")
+    K = _np(K, "K", (3, 3))
+    if images is not None:
+        images = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
+        if images.ndim != 4 or images.shape[0] != n or images.shape[-1] not in (3, 4):
+            raise ValueError(f"images must have shape ({n}, H, W, 3), got {images.shape}")
+        if images.dtype != np.uint8:
+            images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
+    ray_origins = _np(ray_origins, "ray_origins", (3,))
+    ray_dirs = _np(ray_dirs, "ray_dirs", (3,))
+    if (ray_origins is None) != (ray_dirs is None):
+        raise ValueError("ray_origins and ray_dirs must be given together")
+    points = _np(points, "points", (3,))
+    tag_corners = _np(tag_corners, "tag_corners", (4, 3))
+    centres = c2ws[:, :3, 3]
+    spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).max()) if n > 1 else 0.0
+    depth = frustum_depth if frustum_depth is not None else (0.15 * spread if spread > 0 else 1.0)
+    if off_screen is None:
+        off_screen = not has_display()
+    pl = pv.Plotter(off_screen=off_screen, window_size=list(window_size))
+    pl.set_background("white")
+    corners = frustum_corners(c2ws, K, height, width, depth)
+    if colors is None:
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"]
+        cols = [cmap(i / max(1, n - 1))[:3] for i in range(n)]
+    elif isinstance(colors, str):
+        cols = [colors] * n
+    else:
+        cols = [tuple(c) for c in np.asarray(colors, dtype=np.float64).reshape(n, 3)]
+    # wireframe frustums, all in one PolyData per colour for speed
+    for i in range(n):
+        pts = np.vstack([centres[i][None], corners[i]])
+        lines = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
+        pl.add_mesh(pv.PolyData(pts, lines=lines), color=cols[i], line_width=2)
+        if images is not None:
+            quad = pv.PolyData(corners[i], faces=np.array([4, 0, 1, 2, 3]))
+            quad.active_texture_coordinates = np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
+            pl.add_mesh(quad, texture=pv.Texture(np.ascontiguousarray(images[i][..., :3])))
+    if ray_origins is not None:
+        o = ray_origins.reshape(-1, 3)
+        d = ray_dirs.reshape(-1, 3)
+        length = ray_length if ray_length is not None else 3.0 * depth
+        seg = np.empty((2 * len(o), 3))
+        seg[0::2] = o
+        seg[1::2] = o + length * d / np.linalg.norm(d, axis=1, keepdims=True)
+        lines = np.hstack([np.full((len(o), 1), 2), np.arange(2 * len(o)).reshape(-1, 2)]).ravel()
+        pl.add_mesh(pv.PolyData(seg, lines=lines), color="tomato", line_width=1, opacity=0.6)
+    if points is not None:
+        cloud = pv.PolyData(points.reshape(-1, 3))
+        if point_colors is not None:
+            pc = np.asarray(point_colors, dtype=np.float64).reshape(-1, 3)
+            cloud["rgb"] = np.clip(pc if pc.max() > 1.0 else pc * 255.0, 0, 255).astype(np.uint8)
+            pl.add_mesh(cloud, scalars="rgb", rgb=True, point_size=4, render_points_as_spheres=True)
+        else:
+            pl.add_mesh(cloud, color="black", point_size=3, render_points_as_spheres=True)
+    if tag_corners is not None:
+        for tc in tag_corners.reshape(-1, 4, 3):
+            pl.add_mesh(pv.PolyData(tc, faces=np.array([4, 0, 1, 2, 3])), color="black", opacity=0.9)
+            pl.add_mesh(pv.PolyData(tc[:2], lines=np.array([2, 0, 1])), color="gold", line_width=4)  # top edge
+    if ground_plane:
+        half = max(1.2 * float(np.abs(centres[:, :2]).max()), depth)
+        pl.add_mesh(pv.Plane(center=(0, 0, 0), direction=(0, 0, 1), i_size=2 * half, j_size=2 * half),
+                    color="lightgrey", opacity=0.35)
+    if show_axes:
+        pl.add_axes()
+    pl.view_isometric()  # an oblique view from above (z up), the usual way to look at a capture
+    pl.reset_camera()
+    return pl
+
+
+def save_scene_png(path: str | os.PathLike, plotter=None, view_from=None, **scene_kwargs) -> str:
+    """Render a scene offscreen to a PNG and close it; returns the path.
+
+    Either pass a ``plotter`` (from :func:`build_scene`) or the :func:`build_scene` arguments.
+    ``view_from`` ``(3,)`` places the viewpoint (looking at the scene's centre, z up).
+
+    Example:
+        >>> import tempfile
+        >>> from toolkit.cameras import orbit_poses
+        >>> K = np.array([[20.0, 0, 8], [0, 20, 6], [0, 0, 1]])
+        >>> p = save_scene_png(os.path.join(tempfile.mkdtemp(), "s.png"), c2ws=orbit_poses(3, 3.0).numpy(), K=K,
+        ...                    height=12, width=16, window_size=(64, 48))
+        >>> os.path.getsize(p) > 0
+        True
+    """
+    if plotter is None:
+        scene_kwargs.setdefault("off_screen", True)
+        plotter = build_scene(**scene_kwargs)
+    elif scene_kwargs:
+        raise ValueError("pass either plotter or the build_scene arguments, not both")
+    if view_from is not None:
+        c = np.asarray(plotter.center, dtype=np.float64)
+        plotter.camera_position = [tuple(np.asarray(view_from, dtype=np.float64)), tuple(c), (0.0, 0.0, 1.0)]
+        plotter.reset_camera_clipping_range()
+    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
+    plotter.screenshot(os.fspath(path))
+    plotter.close()
+    return os.fspath(path)
+
+
+def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int = 16, max_cameras: int = 100,
+                  with_images: bool = True, tag_corners=None, seed: int = 0, **kwargs):
+    """A :func:`build_scene` of a loaded dataset (``toolkit.data.load_dataset``): its cameras, their
+    images, ``n_rays`` random rays through the split's pixels with ``n_points`` samples each
+    between near and far (coloured by the pixel they come from), and optionally a tag.
+
+    Example:
+        >>> import torch
+        >>> from toolkit.cameras import Cameras, orbit_poses
+        >>> from toolkit.data.dataset import SceneDataset, Split
+        >>> ds = SceneDataset(Split(Cameras.from_focal(10.0, orbit_poses(2, 4.0), 8, 8), torch.rand(2, 8, 8, 3)))
+        >>> pl = dataset_scene(ds, n_rays=4, off_screen=True, window_size=(64, 48)); pl.close()
+    """
+    import torch
+
+    sp = dataset.split(split)
+    cams = sp.cameras
+    n = len(cams)
+    idx = np.linspace(0, n - 1, min(n, max_cameras)).round().astype(int)
+    c2w = cams.c2w[idx].detach().cpu().double()
+    K = cams.K[idx].detach().cpu().double()
+    H, W = int(cams.height), int(cams.width)
+    images = sp.images[idx] if (with_images and sp.images is not None) else None
+    g = torch.Generator().manual_seed(seed)
+    ci = torch.randint(0, len(idx), (n_rays,), generator=g)
+    uv = torch.stack([torch.randint(0, W, (n_rays,), generator=g), torch.randint(0, H, (n_rays,), generator=g)],
+                     -1).double() + 0.5
+    x = (uv[:, 0] - K[ci, 0, 2]) / K[ci, 0, 0]
+    y = (uv[:, 1] - K[ci, 1, 2]) / K[ci, 1, 1]
+    dc = torch.stack([x, y, torch.ones_like(x)], -1)
+    d = (c2w[ci, :3, :3] @ dc[..., None])[..., 0]
+    d = d / d.norm(dim=-1, keepdim=True)
+    o = c2w[ci, :3, 3]
+    t = torch.linspace(float(dataset.near), float(dataset.far), n_points, dtype=torch.float64)
+    pts = o[:, None] + t[None, :, None] * d[:, None]
+    pcol = None
+    if images is not None:
+        col = sp.images[idx][ci, uv[:, 1].long(), uv[:, 0].long()].detach().cpu().double()
+        pcol = col[:, None].expand(-1, n_points, 3).reshape(-1, 3).numpy()
+    return build_scene(c2w.numpy(), K.numpy(), H, W, images=images, ray_origins=o.numpy(), ray_dirs=d.numpy(),
+                       ray_length=float(dataset.far), points=pts.reshape(-1, 3).numpy(), point_colors=pcol,
+                       tag_corners=tag_corners, ground_plane=tag_corners is not None, **kwargs)
