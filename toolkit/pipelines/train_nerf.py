@@ -278,7 +278,10 @@ def train_nerf(
                     model.train()
                 history.append(row)
                 _append_metrics(metrics_path, row)
-                bar.set_postfix(psnr=row["train_psnr"], val=last_val if last_val is None else round(last_val, 2))
+                info = {"psnr": row["train_psnr"], "val": None if last_val is None else round(last_val, 2)}
+                if minutes is not None:  # the time budget's ETA (tqdm's own ETA covers the step budget)
+                    info["time_left"] = f"{max(0.0, minutes * 60 - seconds) / 60:.1f}min"
+                bar.set_postfix(info)
             if step % checkpoint_every == 0:
                 checkpoint(step)
             bar.update(1)
