@@ -1,0 +1,133 @@
+"""Val PSNR against wall-clock training time for each NeRF model, on one machine, in one run.
+
+Each model is trained by the toolkit's own trainer (:func:`toolkit.pipelines.train_nerf.train_nerf`,
+what ``toolkit train`` runs) in a child process of its own (so its peak memory is its own), for the
+same wall-clock budget. Training is paused at fixed training-time marks (validation time is not
+counted: the trainer's ``seconds`` column), the val views are rendered, and training resumes from
+the checkpoint. Writes ``<out>/nerf_psnr_vs_time.csv`` (``model,seconds,step,val_psnr``, plus
+``peak_rss_mib`` and the load average) and ``<out>/nerf_psnr_vs_time.png`` (log-scale seconds).
+
+Usage (from the repository root)::
+
+    python benchmarks/nerf_psnr_vs_time.py --seconds 300                       # all three models
+    python benchmarks/nerf_psnr_vs_time.py --models fast --seconds 900 --tag fast900
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MARKS = [15, 30, 60, 120, 180, 300, 600, 900, 1800, 3600]
+
+
+def child(args) -> None:
+    sys.path.insert(0, str(ROOT))
+    import torch
+
+    from toolkit.data import load_dataset
+    from toolkit.pipelines.train_nerf import train_nerf, validate
+
+    torch.set_num_threads(args.threads)
+    ds = load_dataset(args.data)
+    views = list(range(min(args.val_views, len(ds.val))))
+    marks = [m for m in (args.marks or MARKS) if m < args.seconds] + [args.seconds]
+    run_dir = Path(args.work_dir) / args.model
+    rows = []
+    for i, mark in enumerate(marks):
+        res = train_nerf(ds, {"model": args.model}, run_dir, steps=None, minutes=mark / 60.0, val_every=10 ** 9,
+                         checkpoint_every=10 ** 9, resume=i > 0, seed=0, progress=False, log_every=50)
+        val, _, _ = validate(res.model, ds, views)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        row = {"model": args.model, "seconds": round(res.seconds, 2), "step": res.step, "val_psnr": round(val, 3),
+               "peak_rss_mib": round(peak, 1), "loadavg_1m": os.getloadavg()[0]}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    Path(args.child_out).write_text(json.dumps(rows))
+
+
+def plot(rows, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for model in sorted({r["model"] for r in rows}):
+        rs = [r for r in rows if r["model"] == model]
+        ax.plot([r["seconds"] for r in rs], [r["val_psnr"] for r in rs], "o-", label=model)
+    for y in (23, 28, 30):
+        ax.axhline(y, color="grey", lw=0.6, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("training wall-clock seconds (validation excluded)")
+    ax.set_ylabel("val PSNR (dB)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "lego_200x200.npz"))
+    p.add_argument("--models", nargs="+", default=["vanilla", "hierarchical", "fast"])
+    p.add_argument("--seconds", type=float, default=300.0, help="training wall-clock budget per model")
+    p.add_argument("--val-views", type=int, default=3, help="val images rendered at each mark")
+    p.add_argument("--marks", type=float, nargs="+", help=f"training-time marks in seconds (default {MARKS})")
+    p.add_argument("--threads", type=int, default=torch_threads_default())
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    p.add_argument("--work-dir", default="/tmp/toolkit_bench_nerf", help="checkpoints (large; not kept in the repo)")
+    p.add_argument("--tag", default="nerf_psnr_vs_time", help="output file stem")
+    p.add_argument("--merge", nargs="+", metavar="CSV", help="combine earlier result CSVs into <out>/<tag>.csv/.png (no training)")
+    p.add_argument("--model", help=argparse.SUPPRESS)
+    p.add_argument("--child-out", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.model:
+        return child(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.merge:
+        rows = []
+        for path in args.merge:
+            with open(path, newline="") as fh:
+                for r in csv.DictReader(fh):
+                    rows.append({**r, "seconds": float(r["seconds"]), "val_psnr": float(r["val_psnr"])})
+        with open(out / f"{args.tag}.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["model", "seconds", "step", "val_psnr", "peak_rss_mib", "loadavg_1m"])
+            w.writeheader()
+            w.writerows(rows)
+        plot(rows, out / f"{args.tag}.png", "Lego 200x200, val PSNR vs training time, 2-core CPU (merged runs)")
+        print(f"wrote {out / (args.tag + '.csv')} and .png")
+        return
+    rows = []
+    for model in args.models:
+        tmp = Path(args.work_dir) / f"{model}.json"
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, __file__, "--model", model, "--child-out", str(tmp), "--data", args.data,
+               "--seconds", str(args.seconds), "--val-views", str(args.val_views), "--threads", str(args.threads),
+               "--work-dir", args.work_dir] + (["--marks", *map(str, args.marks)] if args.marks else [])
+        subprocess.run(cmd, check=True)
+        rows += json.loads(tmp.read_text())
+        with open(out / f"{args.tag}.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["model", "seconds", "step", "val_psnr", "peak_rss_mib", "loadavg_1m"])
+            w.writeheader()
+            w.writerows(rows)
+        plot(rows, out / f"{args.tag}.png", f"Lego 200x200, val PSNR ({args.val_views} views) vs training time, "
+             f"{args.threads} CPU threads")
+    print(f"wrote {out / (args.tag + '.csv')} and .png")
+
+
+def torch_threads_default() -> int:
+    return min(os.cpu_count() or 1, 2)
+
+
+if __name__ == "__main__":
+    main()

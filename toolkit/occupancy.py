@@ -1,0 +1,212 @@
+"""Empty-space skipping: an occupancy grid refreshed from the field, as nerfacc's ``OccGridEstimator``.
+
+:class:`OccupancyGrid` is a *sample filter* for :class:`~toolkit.models.RadianceFieldModel`:
+
+1. it clips every ray's ``[near, far]`` to the scene box (:func:`toolkit.rays.intersect_aabb`) and
+   moves the samples into the clipped interval (same count, same relative placement, so the
+   sampler's jitter survives); rays that miss the box get zero-length intervals;
+2. it masks the samples whose cell of a coarse ``R^3`` bit grid is empty;
+3. given a ``density_fn``, it runs a cheap density-only pass (no gradient) on the surviving samples
+   and drops those behind which the transmittance has fallen below ``early_stop_eps`` (early ray
+   termination). A dropped sample's weight is at most the transmittance in front of it, so the
+   colour of a ray changes by at most ``early_stop_eps``.
+
+The grid is refreshed by :meth:`OccupancyGrid.update` every ``update_every`` steps: the field's
+density at a random point of every cell, an exponential moving maximum
+(``d <- max(decay * d, sigma)``), and ``occupied = d > min(threshold, mean(d))`` (nerfacc's rule),
+where ``threshold`` is the density whose opacity over one ``step_size`` is ``alpha_threshold``.
+Both the densities and the bits are buffers, so they land in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional, Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ._checks import check_nonnegative_int, check_positive_int
+from .rays import RayBundle, intersect_aabb
+from .samplers import RaySamples
+
+__all__ = ["OccupancyGrid", "normalize_aabb"]
+
+
+def normalize_aabb(aabb) -> torch.Tensor:
+    """A ``(6,)`` float32 tensor ``[xmin, ymin, zmin, xmax, ymax, zmax]`` from a list/tensor, checked.
+
+    Example:
+        >>> normalize_aabb([-1, -1, -1, 1, 1, 1])
+        tensor([-1., -1., -1.,  1.,  1.,  1.])
+    """
+    box = torch.as_tensor(aabb, dtype=torch.float32).flatten()
+    if box.shape != (6,) or not bool(torch.isfinite(box).all()) or bool((box[3:] <= box[:3]).any()):
+        raise ValueError(f"aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {aabb!r}")
+    return box
+
+
+class OccupancyGrid(nn.Module):
+    """A bit grid over the scene box that masks samples in empty space (and behind opaque surfaces).
+
+    Args:
+        aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+        resolution: cells per axis ``R`` (the grid has ``R^3`` cells).
+        step_size: the renderer's typical sample spacing, to turn ``alpha_threshold`` into a density.
+        alpha_threshold: a cell is occupied if one step through it is more opaque than this
+            (or its density exceeds the grid's mean density, whichever is lower).
+        decay: factor on the stored densities at every update (the moving maximum forgets slowly).
+        update_every: :meth:`update` refreshes the grid on steps that are multiples of it.
+        warmup_steps: for the first so many steps the grid is refreshed 4x as often and without
+            the moving maximum (the field changes fast then and empty space should be found fast).
+        early_stop_eps: transmittance below which samples are dropped (0: no early termination).
+        dilate: also mark the neighbours of occupied cells (more conservative, more samples).
+        chunk: points per density query during an update.
+
+    Call: ``grid(rays, samples, density_fn=None) -> (clipped_rays, masked_samples)`` for a flat
+    ``(N,)`` bundle and ``(N, S)`` samples. ``density_fn(positions (M, 3)) -> (M,)`` enables early
+    termination.
+
+    Example:
+        >>> from toolkit.samplers import StratifiedSampler
+        >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+        >>> grid.update(16, lambda x: 100.0 * (x.abs().amax(dim=-1) < 0.5).float())   # a cube of side 1
+        True
+        >>> round(grid.occupied_fraction, 3)
+        0.125
+        >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -4], [0.9, 0.9, -4]]),
+        ...                               torch.tensor([[0.0, 0, 1], [0.0, 0, 1]]), 2.0, 6.0)
+        >>> rays2, s = grid(rays, StratifiedSampler(16, jitter=False)(rays))
+        >>> rays2.near.flatten().tolist(), s.mask.sum(dim=1).tolist()   # through the cube / beside it
+        ([3.0, 3.0], [8, 0])
+    """
+
+    def __init__(
+        self,
+        aabb: Sequence[float],
+        resolution: int = 64,
+        step_size: Optional[float] = None,
+        alpha_threshold: float = 0.01,
+        decay: float = 0.95,
+        update_every: int = 16,
+        warmup_steps: int = 0,
+        early_stop_eps: float = 1e-4,
+        dilate: bool = False,
+        chunk: int = 2 ** 18,
+    ):
+        super().__init__()
+        box = normalize_aabb(aabb)
+        self.resolution = check_positive_int("resolution", resolution)
+        self.update_every = check_positive_int("update_every", update_every)
+        self.warmup_steps = check_nonnegative_int("warmup_steps", warmup_steps)
+        self.chunk = check_positive_int("chunk", chunk)
+        if not 0.0 <= alpha_threshold < 1.0:
+            raise ValueError(f"alpha_threshold must lie in [0, 1), got {alpha_threshold}")
+        if not 0.0 <= decay <= 1.0:
+            raise ValueError(f"decay must lie in [0, 1], got {decay}")
+        if not 0.0 <= early_stop_eps < 1.0:
+            raise ValueError(f"early_stop_eps must lie in [0, 1), got {early_stop_eps}")
+        cell = float((box[3:] - box[:3]).max()) / resolution
+        self.step_size = float(step_size) if step_size is not None else cell / 4
+        if self.step_size <= 0:
+            raise ValueError(f"step_size must be positive, got {step_size}")
+        self.alpha_threshold = float(alpha_threshold)
+        self.density_threshold = -math.log1p(-self.alpha_threshold) / self.step_size
+        self.decay = float(decay)
+        self.early_stop_eps = float(early_stop_eps)
+        self.dilate = bool(dilate)
+        self.skip_empty = True  # set False to keep only the box clipping (a reference render)
+        self.register_buffer("aabb", box)
+        R = resolution
+        self.register_buffer("density", torch.full((R, R, R), -1.0))  # -1: never evaluated
+        self.register_buffer("occupied", torch.ones(R, R, R, dtype=torch.bool))
+
+    @property
+    def occupied_fraction(self) -> float:
+        """The fraction of cells currently marked occupied."""
+        return float(self.occupied.float().mean())
+
+    def cell_indices(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(..., 3)`` world positions -> ``(...)`` flat cell indices and an inside-the-box mask."""
+        lo, hi = self.aabb[:3].to(positions), self.aabb[3:].to(positions)
+        x = (positions - lo) / (hi - lo)
+        inside = ((x >= 0) & (x <= 1)).all(dim=-1)
+        R = self.resolution
+        ijk = (x * R).long().clamp(0, R - 1)
+        return (ijk[..., 0] * R + ijk[..., 1]) * R + ijk[..., 2], inside
+
+    def lookup(self, positions: torch.Tensor) -> torch.Tensor:
+        """Whether each ``(..., 3)`` position lies in an occupied cell inside the box: ``(...)`` bool.
+
+        Example:
+            >>> OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=4).lookup(torch.tensor([[0.0, 0, 0], [2.0, 0, 0]])).tolist()
+            [True, False]
+        """
+        idx, inside = self.cell_indices(positions)
+        return self.occupied.reshape(-1)[idx] & inside
+
+    @torch.no_grad()
+    def update(self, step: int, density_fn: Callable[[torch.Tensor], torch.Tensor], force: bool = False) -> bool:
+        """Refresh the grid from ``density_fn`` if ``step`` is a multiple of ``update_every`` (or ``force``).
+
+        Args:
+            step: the training step (1-based, as the trainer counts).
+            density_fn: ``(M, 3)`` world positions -> ``(M,)`` densities.
+
+        Returns:
+            whether the grid was refreshed.
+        """
+        warm = step <= self.warmup_steps
+        every = max(1, self.update_every // 4) if warm else self.update_every
+        if not force and step % every != 0:
+            return False
+        decay = 0.0 if warm else self.decay
+        R, dev = self.resolution, self.occupied.device
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        flat_density = self.density.reshape(-1)
+        new = torch.empty_like(flat_density)
+        total = R ** 3
+        for start in range(0, total, self.chunk):
+            idx = torch.arange(start, min(start + self.chunk, total), device=dev)
+            ijk = torch.stack([idx // (R * R), (idx // R) % R, idx % R], dim=-1).float()
+            x = lo + (ijk + torch.rand_like(ijk)) / R * (hi - lo)
+            sigma = density_fn(x).float().reshape(-1)
+            new[start:start + len(idx)] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
+        merged = torch.maximum(flat_density * decay, new)
+        flat_density.copy_(merged)
+        threshold = min(self.density_threshold, float(merged.mean()))
+        occ = (merged > threshold).reshape(R, R, R)
+        if self.dilate:
+            occ = F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+        self.occupied.copy_(occ)
+        return True
+
+    def forward(self, rays: RayBundle, samples: RaySamples, density_fn: Optional[Callable] = None):
+        clipped, hit = intersect_aabb(rays, self.aabb)
+        # move the samples into the clipped interval, keeping their relative placement
+        edges = samples.edges
+        span = rays.far - rays.near
+        u = torch.where(span > 0, (edges - rays.near) / torch.where(span > 0, span, torch.ones_like(span)),
+                        torch.linspace(0, 1, edges.shape[-1], dtype=edges.dtype, device=edges.device).expand_as(edges))
+        new_edges = clipped.near + (clipped.far - clipped.near) * u.clamp(0.0, 1.0)
+        moved = RaySamples.from_edges(clipped, new_edges)
+        mask = hit & (moved.deltas > 0)
+        if samples.mask is not None:
+            mask = mask & samples.mask
+        positions = None
+        if self.skip_empty:
+            positions = moved.positions
+            mask = mask & self.lookup(positions)
+        if density_fn is not None and self.early_stop_eps > 0 and bool(mask.any()):
+            with torch.no_grad():
+                ray_idx, samp_idx = mask.nonzero(as_tuple=True)
+                t = moved.t_mids[ray_idx, samp_idx]
+                pts = clipped.origins[ray_idx] + clipped.directions[ray_idx] * t[:, None]
+                sigma = torch.zeros(mask.shape, dtype=torch.float32, device=mask.device)
+                sigma[ray_idx, samp_idx] = density_fn(pts).float()
+                tau = torch.nan_to_num(sigma, nan=0.0, posinf=1e10).clamp_min(0.0) * moved.deltas.float()
+                # optical depth in front of each sample (exclusive cumsum: no inf - inf)
+                excl = torch.cat([torch.zeros_like(tau[:, :1]), torch.cumsum(tau[:, :-1], dim=-1)], dim=-1)
+                mask = mask & (excl <= -math.log(self.early_stop_eps))
+        return clipped, moved.with_mask(mask)
