@@ -125,3 +125,29 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "val PSNR" in proc.stdout
     for rel in ("train/metrics.csv", "train/checkpoint.pt", "train/psnr.png", "orbit/rgb.gif", "orbit/depth.gif"):
         assert (out / rel).is_file(), rel
+
+
+def test_fit_image_grid_encoding(tmp_path):
+    from skimage import data as skdata
+    from skimage.transform import resize
+
+    img = (resize(skdata.astronaut(), (48, 48), anti_aliasing=True) * 255).astype(np.uint8)
+    iio.imwrite(tmp_path / "img.png", img)
+    out = tmp_path / "grid"
+    run_toolkit("fit-image", tmp_path / "img.png", "--out", out, "--encoding", "grid", "--steps", 60, "--log-every", 20,
+                "--snapshots", "1", "--quiet")
+    psnrs = [float(r["psnr"]) for r in read_csv(out / "metrics.csv")]
+    # measured (seed 0): 11.0 dB at step 1, 30.4 at step 40, 35.4 at step 60 (the finest level has a cell per pixel)
+    assert psnrs[-1] > 28, psnrs
+
+
+def test_train_fast_model_with_settings(tmp_path, data):
+    out = tmp_path / "fast"
+    run_toolkit("train", data, "--out", out, "--model", "fast", "--steps", 20, "--val-every", 10, "--batch-rays", 128,
+                "--set", "resolution=16", "occupancy_resolution=8", "num_samples=32", "aabb=[-1.2,-1.2,-1.2,1.2,1.2,1.2]",
+                "--quiet")
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["config"]["model"] == "fast" and ckpt["config"]["resolution"] == 16
+    assert ckpt["config"]["aabb"] == [-1.2, -1.2, -1.2, 1.2, 1.2, 1.2]
+    rows = read_csv(out / "metrics.csv")
+    assert [int(r["step"]) for r in rows if r["val_psnr"]] == [10, 20]

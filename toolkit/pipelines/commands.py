@@ -30,9 +30,20 @@ def _ints(text: str) -> list:
 
 
 # ---------------------------------------------------------------- fit-image
+# defaults per encoding: CS180's for the sinusoidal MLP; for the grid a small decoder, a larger lr
+# and large batches (measured in benchmarks/image_psnr_vs_time.py: 30 dB on 512x512 in ~7 s)
+FIT_DEFAULTS = {
+    "sinusoidal": {"steps": 2000, "width": 256, "layers": 4, "lr": 1e-2, "batch": 10000},
+    "grid": {"steps": 300, "width": 32, "layers": 2, "lr": 3e-2, "batch": 65536},
+}
+
+
 def _fit_image(args) -> int:
     from .fit_image import default_image, fit_image, load_image
 
+    for k, v in FIT_DEFAULTS[args.encoding].items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     image = load_image(args.image) if args.image else default_image()
     if args.sweep:
         return _sweep(args, image)
@@ -93,6 +104,20 @@ def _sweep(args, image) -> int:
 TRAIN_FLAGS = ("width", "depth", "num_samples", "num_fine_samples", "batch_rays", "lr", "lr_final")
 
 
+def _settings(items) -> dict:
+    """``KEY=VALUE`` model settings; values are JSON (``aabb=[-1,-1,-1,1,1,1]``, ``resolution=160``) or plain strings."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ToolkitError(f"--set takes KEY=VALUE items, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
 def _train(args) -> int:
     from ..data import load_dataset
     from ..models import model_config
@@ -108,6 +133,7 @@ def _train(args) -> int:
         if not 0 <= dataset.near < dataset.far:
             raise ToolkitError(f"need 0 <= near < far, got {dataset.near}, {dataset.far}")
     overrides = {k: getattr(args, k) for k in TRAIN_FLAGS if getattr(args, k) is not None}
+    overrides.update(_settings(args.set or []))
     if args.no_view_dependence:
         overrides["view_dependent"] = False
     try:
@@ -116,7 +142,7 @@ def _train(args) -> int:
         raise ToolkitError(str(e)) from None
     res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
                      val_views=args.val_views, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                     seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()))
+                     seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
           f"val PSNR {val}; wrote {args.out}/metrics.csv, psnr.png, val/, checkpoint.pt")
@@ -204,12 +230,12 @@ def register(subparsers) -> None:
                               "a photograph shipped with scikit-image. Defaults follow CS180.")
     p.add_argument("image", nargs="?", help="image file (default: scikit-image's astronaut)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--width", type=int, default=256)
-    p.add_argument("--layers", type=int, default=4, help="linear layers including the output layer")
+    p.add_argument("--steps", type=int, help="default 2000 (grid: 300)")
+    p.add_argument("--width", type=int, help="default 256 (grid: 32)")
+    p.add_argument("--layers", type=int, help="linear layers including the output layer; default 4 (grid: 2)")
     p.add_argument("--L", type=int, default=10, help="positional-encoding frequencies")
-    p.add_argument("--lr", type=float, default=1e-2)
-    p.add_argument("--batch", type=int, default=10000, help="random pixels a step")
+    p.add_argument("--lr", type=float, help="default 1e-2 (grid: 3e-2)")
+    p.add_argument("--batch", type=int, help="random pixels a step; default 10000 (grid: 65536)")
     p.add_argument("--encoding", choices=["sinusoidal", "grid"], default="sinusoidal")
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--snapshots", default="1,100,500,2000", help="steps whose reconstruction is saved")
@@ -235,6 +261,8 @@ def register(subparsers) -> None:
     p.add_argument("--far", type=float)
     for k in TRAIN_FLAGS:
         p.add_argument("--" + k.replace("_", "-"), type=float if k.startswith("lr") else int, dest=k)
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any model setting, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
+    p.add_argument("--log-every", type=int, default=10, help="steps between metrics.csv rows")
     p.add_argument("--no-view-dependence", action="store_true")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
