@@ -10,19 +10,12 @@ import json
 import os
 import time
 
+from ..cli import parse_floats
 from ..errors import ToolkitError
 
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for"]
 
 
-def _floats(text, n, name):
-    try:
-        vals = [float(v) for v in str(text).split(",")]
-    except ValueError:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}")
-    return vals
 
 
 def report_path_for(out: str) -> str:
@@ -110,7 +103,7 @@ def capture_command(args) -> int:
         raise ToolkitError(str(exc)) from None
     if not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
-    center = _floats(args.center, 3, "--center")
+    center = parse_floats(args.center, 3, "--center")
     t0 = time.perf_counter()
     try:
         data, report = capture_dataset(
@@ -159,7 +152,7 @@ def show_command(args) -> int:
         raise ToolkitError(f"--split must be train, val or test, got {args.split!r}")
     if args.rays < 0 or args.points < 1:
         raise ToolkitError("--rays must be >= 0 and --points >= 1")
-    w, h = (int(v) for v in _floats(args.window, 2, "--window"))
+    w, h = (int(v) for v in parse_floats(args.window, 2, "--window"))
     interactive = args.interactive and has_display()
     if not interactive and not args.out:
         raise ToolkitError("no display (or no --interactive): give --out view.png")

@@ -7,19 +7,10 @@ import json
 import sys
 from pathlib import Path
 
+from ..cli import parse_floats
 from ..errors import ToolkitError
 
 __all__ = ["register"]
-
-
-def _floats(text: str, n: int, name: str) -> list:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}")
-    return vals
 
 
 def _ints(text: str) -> list:
@@ -125,7 +116,7 @@ def _train(args) -> int:
 
     if args.steps is None and args.minutes is None:
         args.steps = 5000
-    background = _floats(args.background, 3, "--background") if args.background else None
+    background = parse_floats(args.background, 3, "--background") if args.background else None
     dataset = load_dataset(args.data, background=background) if Path(args.data).is_dir() else load_dataset(args.data)
     if args.near is not None or args.far is not None:
         dataset.near = args.near if args.near is not None else dataset.near
@@ -177,7 +168,7 @@ def _render(args) -> int:
     cams = Cameras.from_K(scene["K"], c2w, H, W)
     if args.scale != 1.0:
         cams = cams.resize(max(1, round(H * args.scale)), max(1, round(W * args.scale)))
-    bg = _floats(args.background, 3, "--background") if args.background else scene.get("background")
+    bg = parse_floats(args.background, 3, "--background") if args.background else scene.get("background")
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
     written = render_path(model, cams, scene["near"], scene["far"], args.out, outputs, background, args.acc_thresh,
                           chunk=args.chunk, progress=not args.quiet, fps=args.fps)
