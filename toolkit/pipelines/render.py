@@ -112,13 +112,23 @@ def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:
     return orbit_poses(n, radius, elev, target=tuple(target.tolist()), up=tuple(up.tolist()), dtype=c2ws.dtype)
 
 
+def _depth_range(depth_and_masks, near: float, far: float) -> tuple[float, float]:
+    """The 1st-99th percentile of the unmasked depths of all frames (``[near, far]`` if none)."""
+    vals = torch.cat([d[m].flatten() for d, m in depth_and_masks])
+    if vals.numel() < 2:
+        return near, far
+    lo, hi = torch.quantile(vals[torch.randperm(vals.numel())[:100000]].double(), torch.tensor([0.01, 0.99], dtype=torch.float64)).tolist()
+    return (lo, hi) if hi > lo else (near, far)
+
+
 def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outputs: Sequence[str] = ("rgb",),
                 background=None, acc_thresh: Optional[float] = None, chunk: int = 8192, progress: bool = True,
                 fps: int = 15) -> dict:
     """Render every camera to ``out_dir`` as PNG frames and one GIF (and MP4 where imageio can) per output.
 
-    Depth is shown with a colour map over ``[near, far]``; with ``acc_thresh`` rays whose opacity is
-    below it are masked (black). Returns ``{output: [paths]}``.
+    Depth (normalised by opacity) is shown with a colour map over the 1st-99th percentile of the
+    video's depths, the same range for every frame; rays whose opacity is below ``acc_thresh``
+    (default 1e-3) are masked (black). Returns ``{output: [paths]}``.
 
     Example:
         >>> import tempfile
@@ -139,14 +149,15 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
         for k in outputs:
             if k == "rgb":
                 img = to_uint8(out["rgb"])
-            elif k == "depth":
+            elif k == "depth":  # kept raw: coloured below, over one range for the whole video
                 acc = out["opacity"][..., 0]
-                depth = out["depth"][..., 0] / acc.clamp_min(1e-6)
-                mask = acc >= (acc_thresh if acc_thresh is not None else 1e-3)
-                img = colorize(depth, near, far, mask)
+                img = (out["depth"][..., 0] / acc.clamp_min(1e-6), acc >= (acc_thresh if acc_thresh is not None else 1e-3))
             else:
                 img = to_uint8(out[k][..., 0:1].expand(*out[k].shape[:-1], 3))
             frames[k].append(img)
+    if "depth" in frames:
+        lo, hi = _depth_range(frames["depth"], near, far)
+        frames["depth"] = [colorize(d, lo, hi, m) for d, m in frames["depth"]]
     written: dict[str, list] = {}
     for k, fr in frames.items():
         d = out_dir / k

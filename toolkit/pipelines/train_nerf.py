@@ -266,7 +266,8 @@ def train_nerf(
             loss.backward()
             optimizer.step()
             seconds += time.perf_counter() - t0
-            is_val = has_val and (step % val_every == 0 or step == steps)
+            last = step == steps or (minutes is not None and seconds >= minutes * 60)
+            is_val = has_val and (step % val_every == 0 or last)  # the final step is always validated
             if step % log_every == 0 or is_val or step == 1:
                 row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3), "val_psnr": None}
                 if is_val:
