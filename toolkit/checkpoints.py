@@ -8,12 +8,11 @@ interrupted write never leaves a broken checkpoint, and it loads with ``weights_
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from ._atomic import atomic_path
 from .errors import ToolkitError
 
 __all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint"]
@@ -32,16 +31,8 @@ def save_checkpoint(path, payload: dict) -> Path:
         3
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = dict(payload, format=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(data, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_path(path) as tmp:
+        torch.save(dict(payload, format=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION), tmp)
     return path
 
 

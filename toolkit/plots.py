@@ -20,6 +20,17 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path, title: str = "") -> Path:
+    """Title, lay out, write and close a figure."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = "", ylabel: str = "PSNR (dB)") -> Path:
     """Plot ``series`` (keys of ``rows``) against ``step`` and against ``seconds``, side by side.
 
@@ -46,13 +57,7 @@ def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = 
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend()
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title)
 
 
 def to_uint8(img) -> np.ndarray:
@@ -105,10 +110,4 @@ def image_grid(path, images: Sequence, labels: Sequence[str], ncols: int | None 
     for ax, img, lab in zip(axes.flat, images, labels):
         ax.imshow(img if np.asarray(img).dtype == np.uint8 else to_uint8(img))
         ax.set_title(lab, fontsize=9)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title)

@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from .._atomic import atomic_path
 from .calibrate import _common_size, detect_in_photos, load_camera
 from .detection import get_dictionary, list_images, read_image
 from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_tag_pose
@@ -378,8 +379,8 @@ def save_dataset(path: str | os.PathLike, data: dict) -> None:
     """
     if not isinstance(data, dict) or "focal" not in data:
         raise ValueError("data must be a dict of arrays with at least 'focal'")
-    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    np.savez_compressed(path, **data)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # never half a dataset
+        np.savez_compressed(fh, **data)
 
 
 def save_report(path: str | os.PathLike, report: dict) -> None:

@@ -28,6 +28,7 @@ from typing import Optional
 import torch
 from torch.nn import functional as F
 
+from .._atomic import atomic_path
 from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import SceneDataset
 from ..errors import ToolkitError
@@ -109,19 +110,20 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def _csv_row(row: dict) -> dict:
+    return {k: ("" if row.get(k) is None else row[k]) for k in METRICS_COLUMNS}
+
+
 def _write_metrics(path: Path, rows: list) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=METRICS_COLUMNS)
         w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in METRICS_COLUMNS})
-    tmp.replace(path)
+        w.writerows(_csv_row(r) for r in rows)
 
 
 def _append_metrics(path: Path, row: dict) -> None:
     with open(path, "a", newline="") as fh:
-        csv.DictWriter(fh, fieldnames=METRICS_COLUMNS).writerow({k: ("" if row.get(k) is None else row[k]) for k in METRICS_COLUMNS})
+        csv.DictWriter(fh, fieldnames=METRICS_COLUMNS).writerow(_csv_row(row))
 
 
 def train_nerf(
