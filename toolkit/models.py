@@ -105,6 +105,11 @@ class RadianceFieldModel(nn.Module):
         self.sample_filter = sample_filter
         self.renderer = VolumeRenderer(background)
 
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        """The density ``(...)`` of the final pass's field at world ``positions`` ``(..., 3)``."""
+        field = self.fine_field if self.fine_field is not None else self.field
+        return field.density(positions)
+
     def render_pass(self, field, rays: RayBundle, samples: RaySamples, outputs, background) -> dict:
         """Query ``field`` on ``samples`` and render ``outputs`` (weights always included)."""
         need_rgb = "rgb" in outputs

@@ -44,6 +44,8 @@ class SceneDataset:
         train, val, test: the splits (``val``/``test`` may be ``None``).
         near, far: the ray interval to render.
         background: the colour the images were composited on, ``(3,)`` floats, or ``None``.
+        aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units, or ``None``
+            (unknown: models fall back to their preset's box). Travels into the model's config.
         source: where it was loaded from.
 
     Example:
@@ -60,6 +62,7 @@ class SceneDataset:
     near: float = 2.0
     far: float = 6.0
     background: Optional[tuple] = None
+    aabb: Optional[tuple] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
 

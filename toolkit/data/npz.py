@@ -109,14 +109,21 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
     f = f if far is None else far
     if not 0 <= n < f:
         raise ToolkitError(f"need 0 <= near < far, got near={n}, far={f}")
-    return SceneDataset(train=train, val=split("val"), test=split("test"), near=n, far=f, source=str(path))
+    aabb = None
+    if "aabb" in keys:
+        box = np.asarray(data["aabb"], dtype=np.float64).reshape(-1)
+        if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
+            raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
+        aabb = tuple(float(v) for v in box)
+    return SceneDataset(train=train, val=split("val"), test=split("test"), near=n, far=f, aabb=aabb, source=str(path))
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
-             K=None, near=None, far=None) -> Path:
+             K=None, near=None, far=None, aabb=None) -> Path:
     """Write a CS180-layout dataset (images as uint8, poses as float32, OpenCV axes).
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
+    ``aabb`` (optional): the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units.
 
     Example:
         >>> import tempfile, os
@@ -143,6 +150,8 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         arrays["near"] = np.float32(near)
     if far is not None:
         arrays["far"] = np.float32(far)
+    if aabb is not None:
+        arrays["aabb"] = np.asarray(aabb, np.float32).reshape(6)
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)

@@ -227,6 +227,7 @@ def train_nerf(
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
         "K": train.cameras.K[0].cpu(), "train_c2ws": train.cameras.c2w.cpu(), "data": data_path or dataset.source,
         "background": cfg.get("background"),
+        "aabb": list(cfg["aabb"]) if cfg.get("aabb") is not None else (list(dataset.aabb) if dataset.aabb is not None else None),
     }
 
     def checkpoint(step: int) -> None:
