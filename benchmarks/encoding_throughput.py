@@ -1,7 +1,7 @@
 """Samples per second, forward+backward, of the candidate 3D encodings for the fast field (CPU).
 
 Candidates: a dense 128^3 grid through ``grid_sample`` (the slow baseline of the issue), the dense
-grid of :mod:`toolkit.grid_encodings` (gather + ``index_add_``) with the fast field's channel counts
+grid of :mod:`toolkit.encodings` (gather + ``index_add_``) with the fast field's channel counts
 (1 density + 3 colour, or + 12 for SH degree 1), a TensoRF VM factorisation (``grid_sample`` on
 three planes and lines), an instant-ngp hash grid (16 levels x 2 features, 2^19 rows) and, for
 scale, a small MLP head (32-64-64-4). Writes ``<out>/encoding_throughput.csv``.
@@ -31,7 +31,7 @@ def main() -> None:
     import torch
     from torch.nn import functional as F
 
-    from toolkit.grid_encodings import DenseGrid, MultiResGridEncoding
+    from toolkit.encodings import DenseGrid, MultiResGridEncoding
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

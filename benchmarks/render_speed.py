@@ -1,7 +1,7 @@
 """Seconds per 200x200 frame and peak memory for each NeRF model; for ``fast``, how cost grows with
 the occupied fraction of the scene; and field throughput (samples per second, forward+backward).
 
-Each model renders val view 0 of Lego with :func:`toolkit.pipelines.render.render_image` (what
+Each model renders val view 0 of Lego with :meth:`toolkit.models.Model.render_image` (what
 ``toolkit render`` runs) in a child process of its own, so ``peak_rss_mib`` (``ru_maxrss``) is that
 model's. Trained weights come from the checkpoints that ``nerf_psnr_vs_time.py`` leaves in its
 ``--work-dir`` (an untrained model is timed otherwise, and flagged: for ``fast`` that means an
@@ -50,7 +50,6 @@ def child(args) -> None:
 
     from toolkit.data import load_dataset
     from toolkit.metrics import psnr
-    from toolkit.pipelines.render import render_image
 
     torch.set_num_threads(args.threads)
     ds = load_dataset(args.data)
@@ -60,7 +59,7 @@ def child(args) -> None:
     with torch.no_grad():
         for _ in range(args.repeats):
             t = time.perf_counter()
-            out = render_image(model, val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
+            out = model.render_image(val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
             times.append(time.perf_counter() - t)
     row = {"model": args.model, "trained": trained, "seconds_per_frame": round(statistics.median(times), 3),
            "val0_psnr": round(psnr(out["rgb"], val.images[0]), 2),
@@ -77,7 +76,7 @@ def child(args) -> None:
             occ.occupied.copy_(grid)
             with torch.no_grad():
                 t = time.perf_counter()
-                out = render_image(model, val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
+                out = model.render_image(val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
                 dt = time.perf_counter() - t
             extra.append({"occupied_fraction": round(occ.occupied_fraction, 4), "seconds_per_frame": round(dt, 3),
                           "val0_psnr": round(psnr(out["rgb"], val.images[0]), 2)})
@@ -85,7 +84,7 @@ def child(args) -> None:
         occ.occupied.fill_(True)
         with torch.no_grad():
             t = time.perf_counter()
-            render_image(model, val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
+            model.render_image(val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
             extra.append({"occupied_fraction": 1.0, "seconds_per_frame": round(time.perf_counter() - t, 3), "val0_psnr": None})
         occ.occupied.copy_(saved)
         # field throughput, forward+backward, on 2^17 random points in the box

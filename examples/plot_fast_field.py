@@ -2,8 +2,8 @@
 The fast field: voxel grids with empty-space skipping
 =====================================================
 
-The ``"fast"`` model preset (:mod:`toolkit.fast_nerf`) stores density and colour directly in
-dense voxel grids (:class:`toolkit.fast_nerf.FastNeRFField`, no MLP) and skips empty space with
+The ``"fast"`` model preset (:mod:`toolkit.models.voxel`) stores density and colour directly in
+dense voxel grids (:class:`toolkit.fields.VoxelField`, no MLP) and skips empty space with
 an occupancy grid (:class:`toolkit.occupancy.OccupancyGrid`): samples in cells known to be empty,
 and samples behind an opaque surface, are never evaluated. On a CPU it reaches a given PSNR many
 times sooner than the MLP NeRF.
@@ -32,7 +32,7 @@ from toolkit.data import load_dataset
 from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.models import model_config
 from toolkit.pipelines.demo import demo_config
-from toolkit.pipelines.render import render_image, render_path, scene_orbit
+from toolkit.pipelines.render import render_path, scene_orbit
 from toolkit.pipelines.train_nerf import train_nerf
 
 NAME = "fast_field"
@@ -96,7 +96,7 @@ val = dataset.val if dataset.val is not None and dataset.val.images is not None 
 bg = None if dataset.background is None else torch.tensor(dataset.background, dtype=torch.float32)
 fig, axes = plt.subplots(1, 3, figsize=(9, 3.2))
 for ax, (name, r) in zip(axes, results.items()):
-    img = render_image(r.model.eval(), val.cameras, 0, dataset.near, dataset.far, ("rgb",), background=bg)["rgb"]
+    img = r.model.eval().render_image(val.cameras, 0, dataset.near, dataset.far, ("rgb",), background=bg)["rgb"]
     ax.imshow(img.clamp(0, 1).numpy())
     ax.set_title(name, fontsize=9)
 axes[2].imshow(val.images[0].numpy())

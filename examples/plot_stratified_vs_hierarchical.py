@@ -34,7 +34,6 @@ from toolkit.cameras import Cameras, orbit_poses
 from toolkit.data.demo_scene import AnalyticScene
 from toolkit.metrics import psnr
 from toolkit.models import RadianceFieldModel, query_field
-from toolkit.pipelines.render import render_rays
 from toolkit.rays import RayBundle, camera_rays
 from toolkit.rendering import volume_weights
 from toolkit.samplers import PDFSampler, StratifiedSampler
@@ -90,7 +89,7 @@ rays = camera_rays(cams, 0, near, far)  # (H, W) rays
 
 
 def render(model):
-    return render_rays(model.eval(), rays)["rgb"]  # (H, W, 3)
+    return model.eval().render_rays(rays)["rgb"]  # (H, W, 3)
 
 
 reference = render(RadianceFieldModel(scene, num_samples=256 if smoke else 1024))

@@ -32,7 +32,7 @@ from toolkit.cameras import Cameras
 from toolkit.data import load_dataset
 from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.pipelines.demo import demo_config
-from toolkit.pipelines.render import render_image, render_path, scene_orbit
+from toolkit.pipelines.render import render_path, scene_orbit
 from toolkit.pipelines.train_nerf import train_nerf
 
 NAME = "train_small_nerf"
@@ -96,7 +96,7 @@ print("orbit:", written["rgb"][-1] if written["rgb"][-1].suffix == ".gif" else w
 # ----------------------------
 rows = result.history
 val_split = dataset.val if dataset.val is not None and dataset.val.images is not None else dataset.train
-pred = render_image(model, val_split.cameras, 0, dataset.near, dataset.far, ("rgb",), background=bg)["rgb"]
+pred = model.render_image(val_split.cameras, 0, dataset.near, dataset.far, ("rgb",), background=bg)["rgb"]
 fig, axes = plt.subplots(1, 4, figsize=(13, 3.2), gridspec_kw={"width_ratios": [1.6, 1.6, 1, 1]})
 for key, style in (("train_psnr", "-"), ("val_psnr", "o-")):
     pts = [(r["step"], r["seconds"], r[key]) for r in rows if r.get(key) is not None]

@@ -17,7 +17,9 @@ import toolkit.samplers as samplers_mod
 from toolkit.cameras import Cameras, interpolate_poses, intrinsics_from_focal, look_at, orbit_poses, scale_intrinsics
 from toolkit.encodings import SinusoidalEncoding
 from toolkit.fields import MLP, NeRFField, NeuralField2D
-from toolkit.rays import PixelRaySampler, RayBundle, intersect_aabb, pixel_to_camera, pixel_to_ray, rays_from_pixels, transform
+from toolkit.data import PixelRaySampler
+from toolkit.occupancy import intersect_aabb
+from toolkit.rays import RayBundle, pixel_to_camera, pixel_to_ray, rays_from_pixels, transform
 from toolkit.rendering import VolumeRenderer, render_depth, render_rgb, volume_weights
 from toolkit.samplers import PDFSampler, StratifiedSampler, sample_pdf
 

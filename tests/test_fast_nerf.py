@@ -8,7 +8,9 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from toolkit.fast_nerf import FAST_DEFAULTS, FastNeRFField, build_fast_model, spherical_harmonics
+from toolkit.encodings import spherical_harmonics
+from toolkit.fields import VoxelField
+from toolkit.models import VOXEL_DEFAULTS, build_voxel_model
 from toolkit.models import MODEL_PRESETS, build_model, model_config
 from toolkit.rays import RayBundle
 
@@ -28,7 +30,7 @@ def test_preset_is_registered_with_json_training_keys():
     for key in ("batch_rays", "lr", "lr_final", "num_samples", "background", "aabb", "resolution"):
         assert key in cfg
     assert cfg["background"] is None
-    json.dumps(FAST_DEFAULTS)
+    json.dumps(VOXEL_DEFAULTS)
     with pytest.raises(ValueError, match="resolution"):
         build_model(dict(TINY, resolution=1))
     with pytest.raises(ValueError, match="aabb"):
@@ -85,7 +87,7 @@ def test_bfloat16_autocast_forward_and_backward():
 
 
 def test_field_density_is_zero_outside_the_box_and_sh_basis():
-    field = FastNeRFField([-1, -1, -1, 1, 1, 1], resolution=8)
+    field = VoxelField([-1, -1, -1, 1, 1, 1], resolution=8)
     assert float(field.density(torch.tensor([[0.0, 0.0, 5.0]])).detach()) == 0.0
     basis = spherical_harmonics(F.normalize(torch.randn(100, 3), dim=-1), 2)
     assert basis.shape == (100, 9) and torch.allclose(basis[:, 0], torch.full((100,), 0.28209479))
@@ -117,7 +119,7 @@ def test_hooks_train_a_step_and_checkpoint_roundtrip():
 
 
 def test_rays_that_miss_the_box_cost_nothing_and_stay_black():
-    model = build_fast_model(dict(TINY, aabb=[-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]))
+    model = build_voxel_model(dict(TINY, aabb=[-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]))
     rays = RayBundle.from_tensors(torch.tensor([[3.0, 3.0, -4.0]]).expand(8, 3), torch.tensor([[0.0, 0, 1]]).expand(8, 3), 2.0, 6.0)
     out = model(rays, outputs=("rgb", "opacity", "weights"))
     assert float(out["opacity"].abs().max()) == 0.0 and float(out["rgb"].abs().max()) == 0.0

@@ -7,7 +7,7 @@ import torch
 from torch.nn import functional as F
 
 from toolkit.fields import NeuralField2D
-from toolkit.grid_encodings import DenseGrid, MultiResGridEncoding, grid_corners, grid_interpolate, image_grid_encoding
+from toolkit.encodings import DenseGrid, MultiResGridEncoding, grid_corners, grid_interpolate, image_grid_encoding
 
 
 def test_dense_grid_matches_grid_sample_values_and_gradients():

@@ -11,7 +11,8 @@ from toolkit.data import load_npz
 from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.models import build_model
 from toolkit.occupancy import OccupancyGrid
-from toolkit.rays import PixelRaySampler, RayBundle, camera_rays
+from toolkit.data import PixelRaySampler
+from toolkit.rays import RayBundle, camera_rays
 from toolkit.samplers import StratifiedSampler
 
 
@@ -78,7 +79,7 @@ def test_skipping_never_drops_a_ray_the_dense_field_colours(tmp_path):
     for step in range(1, 151):
         rays, rgb = sampler.sample(512)
         out = model(rays)
-        loss = F.mse_loss(out["rgb"], rgb) + model.extra_loss(out)
+        loss = sum(model.loss_dict(out, rgb).values())
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from toolkit.cameras import Cameras, orbit_poses
+from toolkit.data import PixelRaySampler
+from toolkit.occupancy import intersect_aabb
 from toolkit.rays import (
-    PixelRaySampler,
     RayBundle,
     camera_rays,
-    intersect_aabb,
     pixel_to_camera,
     pixel_to_ray,
     rays_from_pixels,

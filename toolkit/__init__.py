@@ -3,7 +3,8 @@
 Compose the modules in your own code::
 
     from toolkit.cameras import Cameras
-    from toolkit.rays import camera_rays, PixelRaySampler
+    from toolkit.rays import camera_rays
+    from toolkit.data import load_dataset, PixelRaySampler
     from toolkit.samplers import StratifiedSampler, PDFSampler
     from toolkit.fields import NeRFField, NeuralField2D
     from toolkit.rendering import VolumeRenderer, volume_weights

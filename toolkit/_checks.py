@@ -85,3 +85,18 @@ def check_positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return value
+
+
+def check_aabb(aabb, name: str = "aabb") -> torch.Tensor:
+    """A ``(6,)`` float32 box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` from a list or tensor, checked.
+
+    >>> check_aabb([-1, -1, -1, 1, 1, 1])
+    tensor([-1., -1., -1.,  1.,  1.,  1.])
+    """
+    try:
+        box = torch.as_tensor(aabb, dtype=torch.float32).flatten()
+    except (TypeError, ValueError, RuntimeError):
+        box = None
+    if box is None or box.shape != (6,) or not bool(torch.isfinite(box).all()) or bool((box[3:] <= box[:3]).any()):
+        raise ValueError(f"{name} must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {aabb!r}")
+    return box

@@ -11,22 +11,6 @@ from .errors import ToolkitError
 COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands"]
 
 
-def parse_floats(text: str, n: int, name: str) -> list:
-    """``n`` comma-separated numbers from a command-line value, or a :class:`ToolkitError` naming the flag.
-
-    Example:
-        >>> parse_floats("1,0.5,0", 3, "--background")
-        [1.0, 0.5, 0.0]
-    """
-    try:
-        vals = [float(v) for v in str(text).split(",")]
-    except ValueError:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise ToolkitError(f"{name} must be {n} comma-separated numbers, got {text!r}")
-    return vals
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``toolkit`` argument parser with every registered subcommand.
 

@@ -1,21 +1,44 @@
-"""Input encodings for coordinate networks.
+"""Input encodings for coordinate networks: sinusoidal, dense and multiresolution grids, spherical harmonics.
 
-:class:`SinusoidalEncoding` is NeRF's positional encoding
-``PE(x) = [x, sin(2^0 pi x), cos(2^0 pi x), ..., sin(2^(L-1) pi x), cos(2^(L-1) pi x)]``, applied to
-every coordinate; its output has ``d + 2 d L`` channels (L=10 on 2D: 42; on 3D: 63; L=4 on 3D
-directions: 27). Grid encodings for the fast field live in :mod:`toolkit.grid_encodings`.
+* :class:`SinusoidalEncoding` is NeRF's positional encoding
+  ``PE(x) = [x, sin(2^0 pi x), cos(2^0 pi x), ..., sin(2^(L-1) pi x), cos(2^(L-1) pi x)]``, applied to
+  every coordinate; its output has ``d + 2 d L`` channels (L=10 on 2D: 42; on 3D: 63; L=4 on 3D
+  directions: 27).
+* Grid encodings: trainable feature tables interpolated at coordinates **normalised to**
+  ``[0, 1]^d`` (points outside are clamped to the boundary cell). :class:`DenseGrid` is one dense
+  ``d``-linear grid (DVGO / Plenoxels style); :class:`MultiResGridEncoding` has ``L`` levels of
+  geometrically growing resolution (instant-ngp), levels that fit in ``2**log2_hashmap_size``
+  entries stored densely, finer ones hashed; :func:`image_grid_encoding` is the 2D grid of
+  ``toolkit fit-image --encoding grid``.
+* :func:`spherical_harmonics`: the real SH basis of view directions (the voxel field's colour).
+
+Why not ``torch.nn.functional.grid_sample``: on a CPU its backward (a dense scatter through a
+generic kernel) is the bottleneck. Here interpolation is one gather of the ``2^d`` corner rows of a
+channels-last table and the backward one ``index_add_`` into it (:func:`grid_interpolate`), 2-6x
+faster on 2 CPU cores (see ``benchmarks/encoding_throughput.py`` and ``docs/performance.md``); the
+same code runs on CUDA. Interpolation always runs in float32 (also under bf16/fp16 autocast).
+Gradients flow to the tables and to the coordinates (through the interpolation weights).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Optional, Sequence
 
 import torch
 from torch import nn
 
 from ._checks import check_last_dims, check_nonnegative_int, check_positive_int
 
-__all__ = ["SinusoidalEncoding"]
+__all__ = [
+    "SinusoidalEncoding",
+    "grid_interpolate",
+    "grid_corners",
+    "DenseGrid",
+    "MultiResGridEncoding",
+    "image_grid_encoding",
+    "spherical_harmonics",
+]
 
 
 class SinusoidalEncoding(nn.Module):
@@ -65,3 +88,279 @@ class SinusoidalEncoding(nn.Module):
 
     def extra_repr(self) -> str:
         return f"in_dim={self.in_dim}, L={self.num_frequencies}, out_dim={self.out_dim}"
+
+
+def _corner_offsets(d: int, device=None) -> torch.Tensor:
+    """``(2^d, d)`` 0/1 offsets of the corners of a unit cell (last coordinate fastest)."""
+    k = torch.arange(2 ** d, device=device)
+    return torch.stack([(k >> (d - 1 - i)) & 1 for i in range(d)], dim=-1)
+
+
+def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Corner indices and ``d``-linear weights of points in a dense grid (row-major, last axis fastest).
+
+    Grid vertices sit at ``x = i / (resolution - 1)`` (``align_corners=True``); points outside
+    ``[0, 1]^d`` are clamped onto the boundary.
+
+    Args:
+        x: ``(M, d)`` coordinates in ``[0, 1]^d``.
+        resolution: ``d`` vertex counts, each ``>= 2``.
+
+    Returns:
+        ``(idx, w)``: ``(M, 2^d)`` long flat row indices and ``(M, 2^d)`` float32 weights summing to 1.
+
+    Example:
+        >>> idx, w = grid_corners(torch.tensor([[0.5, 0.0]]), (3, 2))
+        >>> idx.tolist(), w.tolist()
+        ([[2, 3, 4, 5]], [[1.0, 0.0, 0.0, 0.0]])
+    """
+    d = x.shape[-1]
+    res = torch.as_tensor(list(resolution), device=x.device)
+    p = x.float().clamp(0.0, 1.0) * (res - 1).float()
+    i0 = torch.minimum(p.floor().long(), res - 2)
+    frac = p - i0
+    strides = torch.ones(d, dtype=torch.long, device=x.device)
+    for i in range(d - 2, -1, -1):
+        strides[i] = strides[i + 1] * res[i + 1]
+    offs = _corner_offsets(d, x.device)
+    idx = (i0 * strides).sum(-1, keepdim=True) + (offs * strides).sum(-1)
+    w = torch.where(offs.bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)
+    return idx, w
+
+
+class _Interp(torch.autograd.Function):
+    """``out[m] = sum_k w[m, k] * table[idx[m, k]]`` with a scatter-add backward into the table."""
+
+    @staticmethod
+    def forward(ctx, table, idx, w):
+        M, K = idx.shape
+        rows = table.index_select(0, idx.reshape(-1)).view(M, K, table.shape[1])
+        ctx.save_for_backward(table, idx, w)
+        return torch.bmm(w[:, None, :], rows)[:, 0]
+
+    @staticmethod
+    def backward(ctx, grad):
+        table, idx, w = ctx.saved_tensors
+        grad_table = grad_w = None
+        if ctx.needs_input_grad[0]:
+            src = (w[..., None] * grad[:, None, :].to(w.dtype)).reshape(-1, grad.shape[-1])
+            grad_table = torch.zeros(table.shape[0], grad.shape[-1], dtype=w.dtype, device=w.device)
+            grad_table.index_add_(0, idx.reshape(-1), src)
+        if ctx.needs_input_grad[2]:  # only when the coordinates need a gradient (e.g. pose refinement)
+            M, K = idx.shape
+            rows = table.index_select(0, idx.reshape(-1)).view(M, K, table.shape[1])
+            grad_w = torch.bmm(rows, grad[:, :, None].to(rows.dtype))[..., 0]
+        return grad_table, None, grad_w
+
+
+def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted gather of table rows: ``(T, C)`` table, ``(M, K)`` indices and weights -> ``(M, C)``.
+
+    Differentiable in ``table`` (its gradient is an ``index_add_``) and in ``w`` (a second gather,
+    run only when ``w`` requires a gradient, so the coordinates behind it get one too).
+    Runs in float32 whatever the autocast state.
+
+    Example:
+        >>> table = torch.arange(6.0).view(3, 2).requires_grad_()
+        >>> out = grid_interpolate(table, torch.tensor([[0, 2]]), torch.tensor([[0.25, 0.75]]))
+        >>> out.tolist()
+        [[3.0, 4.0]]
+        >>> out.sum().backward(); table.grad[:, 0].tolist()
+        [0.25, 0.0, 0.75]
+    """
+    if idx.shape != w.shape or idx.ndim != 2:
+        raise ValueError(f"idx and w must both have shape (M, K), got {tuple(idx.shape)} and {tuple(w.shape)}")
+    if table.ndim != 2:
+        raise ValueError(f"table must have shape (T, C), got {tuple(table.shape)}")
+    with torch.autocast(device_type=table.device.type, enabled=False):
+        return _Interp.apply(table.float(), idx, w.float())
+
+
+def _check_coords(x: torch.Tensor, d: int) -> None:
+    check_last_dims("x", x, (d,))
+    if not x.is_floating_point():
+        raise ValueError(f"x must be a floating-point tensor of coordinates in [0, 1]^{d}, got {x.dtype}")
+
+
+class DenseGrid(nn.Module):
+    """A dense ``d``-linear grid of ``channels`` trainable features over ``[0, 1]^d``.
+
+    Args:
+        resolution: vertex counts per axis (``d`` ints, each ``>= 2``), e.g. ``(128, 128, 128)``.
+        channels: features per vertex.
+        init_std: standard deviation of the normal initialisation (0: zeros).
+        init_value: constant added to the initialisation.
+
+    Shapes: ``(..., d)`` in ``[0, 1]^d`` -> ``(..., channels)`` (float32).
+
+    :meth:`corners` and :meth:`interpolate` split the lookup so that several grids of the same
+    resolution share one index computation (the fast field does this).
+
+    Example:
+        >>> grid = DenseGrid((4, 5, 6), channels=3)
+        >>> grid.out_dim, grid(torch.rand(2, 7, 3)).shape, grid.table.shape
+        (3, torch.Size([2, 7, 3]), torch.Size([120, 3]))
+    """
+
+    def __init__(self, resolution: Sequence[int], channels: int, init_std: float = 0.0, init_value: float = 0.0):
+        super().__init__()
+        resolution = tuple(int(r) for r in resolution)
+        if not resolution or any(r < 2 for r in resolution):
+            raise ValueError(f"resolution must be a non-empty sequence of ints >= 2, got {resolution}")
+        check_positive_int("channels", channels)
+        self.resolution = resolution
+        self.in_dim = len(resolution)
+        self.out_dim = channels
+        table = torch.randn(math.prod(resolution), channels) * init_std + init_value
+        self.table = nn.Parameter(table)
+
+    def corners(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M, d)`` coordinates -> ``(M, 2^d)`` corner indices and weights (see :func:`grid_corners`)."""
+        return grid_corners(x, self.resolution)
+
+    def interpolate(self, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Features ``(M, channels)`` from precomputed corners."""
+        return grid_interpolate(self.table, idx, w)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _check_coords(x, self.in_dim)
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, self.in_dim)
+        return self.interpolate(*self.corners(flat)).reshape(*lead, self.out_dim)
+
+
+_PRIMES = (1, 2654435761, 805459861, 3674653429)
+
+
+class MultiResGridEncoding(nn.Module):
+    """instant-ngp's multiresolution grid: ``L`` levels of ``F`` features, concatenated.
+
+    Level ``l`` has ``N_l = floor(base * b^l)`` cells per axis with ``b`` chosen so that the last
+    level has ``max_resolution``; its ``(N_l + 1)^d`` vertices are stored densely when they fit in
+    ``2**log2_hashmap_size`` rows, else hashed into that many rows (spatial hash with instant-ngp's
+    primes). All levels live in one table, so a lookup is one gather.
+
+    Args:
+        in_dim: ``d`` (2 or 3 typically).
+        num_levels: ``L``.
+        features_per_level: ``F``.
+        base_resolution, max_resolution: cells per axis of the coarsest and finest levels.
+        log2_hashmap_size: rows per level at most (``None``: all levels dense).
+        init_scale: features start uniform in ``[-init_scale, init_scale]`` (instant-ngp: 1e-4).
+
+    Shapes: ``(..., d)`` in ``[0, 1]^d`` -> ``(..., L * F)`` (float32).
+
+    Example:
+        >>> enc = MultiResGridEncoding(2, num_levels=4, features_per_level=2, base_resolution=4, max_resolution=32)
+        >>> enc.resolutions, enc.out_dim, enc(torch.rand(10, 2)).shape
+        ([4, 8, 16, 32], 8, torch.Size([10, 8]))
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        num_levels: int = 8,
+        features_per_level: int = 2,
+        base_resolution: int = 16,
+        max_resolution: int = 512,
+        log2_hashmap_size: Optional[int] = None,
+        init_scale: float = 1e-4,
+    ):
+        super().__init__()
+        self.in_dim = check_positive_int("in_dim", in_dim)
+        check_positive_int("num_levels", num_levels)
+        check_positive_int("features_per_level", features_per_level)
+        check_positive_int("base_resolution", base_resolution)
+        if max_resolution < base_resolution:
+            raise ValueError(f"max_resolution ({max_resolution}) must be >= base_resolution ({base_resolution})")
+        if in_dim > len(_PRIMES):
+            raise ValueError(f"in_dim must be <= {len(_PRIMES)}, got {in_dim}")
+        growth = (max_resolution / base_resolution) ** (1.0 / max(num_levels - 1, 1))
+        self.resolutions = [int(math.floor(base_resolution * growth ** l + 1e-6)) for l in range(num_levels)]
+        self.resolutions[-1] = int(max_resolution)
+        cap = None if log2_hashmap_size is None else 2 ** int(log2_hashmap_size)
+        sizes, hashed = [], []
+        for r in self.resolutions:
+            dense = (r + 1) ** in_dim
+            hashed.append(cap is not None and dense > cap)
+            sizes.append(cap if hashed[-1] else dense)
+        self.level_sizes, self.hashed = sizes, hashed
+        offsets = torch.tensor([0] + sizes[:-1]).cumsum(0)
+        self.register_buffer("level_offsets", offsets, persistent=False)
+        self.features_per_level = features_per_level
+        self.out_dim = num_levels * features_per_level
+        self.table = nn.Parameter((torch.rand(sum(sizes), features_per_level) * 2 - 1) * init_scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _check_coords(x, self.in_dim)
+        lead, d = x.shape[:-1], self.in_dim
+        flat = x.reshape(-1, d).float().clamp(0.0, 1.0)
+        offs = _corner_offsets(d, x.device)
+        idx_all, w_all = [], []
+        for l, r in enumerate(self.resolutions):
+            p = flat * r
+            i0 = torch.clamp(p.floor().long(), max=r - 1)
+            frac = p - i0
+            c = i0[:, None, :] + offs  # (M, 2^d, d)
+            if self.hashed[l]:
+                h = c[..., 0] * _PRIMES[0]
+                for i in range(1, d):
+                    h = h ^ (c[..., i] * _PRIMES[i])
+                idx = h % self.level_sizes[l]
+            else:
+                idx = c[..., 0]
+                for i in range(1, d):
+                    idx = idx * (r + 1) + c[..., i]
+            idx_all.append(idx + self.level_offsets[l])
+            w_all.append(torch.where(offs.bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1))
+        L, K, M = len(self.resolutions), 2 ** d, flat.shape[0]
+        idx = torch.stack(idx_all, 1).reshape(M * L, K)
+        w = torch.stack(w_all, 1).reshape(M * L, K)
+        feats = grid_interpolate(self.table, idx, w)  # (M * L, F)
+        return feats.reshape(*lead, self.out_dim)
+
+
+def image_grid_encoding(height: int, width: int) -> MultiResGridEncoding:
+    """The 2D encoding for fitting an ``height x width`` image: a dense multiresolution grid.
+
+    8 levels of 4 features from 16 cells up to the image's larger side (so the finest level can
+    hold every pixel), all stored densely (a 512x512 image: 0.6 M rows of 4 floats).
+
+    Example:
+        >>> enc = image_grid_encoding(512, 512)
+        >>> enc.resolutions[0], enc.resolutions[-1], enc.out_dim
+        (16, 512, 32)
+    """
+    check_positive_int("height", height)
+    check_positive_int("width", width)
+    top = max(height, width, 16)
+    return MultiResGridEncoding(2, num_levels=8, features_per_level=4, base_resolution=16, max_resolution=top,
+                                log2_hashmap_size=None)
+
+
+_C0 = 0.28209479177387814
+_C1 = 0.4886025119029199
+_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+
+
+def spherical_harmonics(directions: torch.Tensor, degree: int) -> torch.Tensor:
+    """Real spherical-harmonic basis up to ``degree`` (0, 1 or 2) of unit ``(..., 3)`` directions.
+
+    Returns:
+        ``(..., (degree + 1)^2)`` basis values (Plenoxels' ordering and signs).
+
+    Example:
+        >>> [round(v, 4) for v in spherical_harmonics(torch.tensor([[0.0, 0.0, 1.0]]), 1).abs()[0].tolist()]
+        [0.2821, 0.0, 0.4886, 0.0]
+    """
+    check_last_dims("directions", directions, (3,))
+    if degree not in (0, 1, 2):
+        raise ValueError(f"degree must be 0, 1 or 2, got {degree}")
+    d = directions.float()
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, _C0)]
+    if degree >= 1:
+        out += [-_C1 * y, _C1 * z, -_C1 * x]
+    if degree >= 2:
+        out += [_C2[0] * x * y, _C2[1] * y * z, _C2[2] * (2 * z * z - x * x - y * y), _C2[3] * x * z, _C2[4] * (x * x - y * y)]
+    return torch.stack(out, dim=-1)

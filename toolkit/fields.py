@@ -1,23 +1,33 @@
-"""Coordinate networks: the shared :class:`MLP`, the 2D :class:`NeuralField2D` and :class:`NeRFField`.
+"""Fields: the shared :class:`MLP`, the 2D :class:`NeuralField2D`, :class:`NeRFField` and :class:`VoxelField`.
 
 The 2D field and the NeRF share the encoding and the MLP: the 2D case is the same kind of network
 with a 2D input and no renderer. A radiance field answers ``field(positions, directions)`` with a
 :class:`FieldOutputs` (density and colour per point) and ``field.density(positions)`` with the
 density alone (what occupancy grids and the coarse-only passes need: no colour head is run).
+
+:class:`VoxelField` stores density and colour directly in two dense grids over the scene box
+(DVGO / Plenoxels): a point's density is ``density_scale * softplus(d(x))`` of the trilinearly
+interpolated raw density (post-activation, so surfaces can be sharper than a voxel), and its colour
+``sigmoid(sum_k c_k(x) Y_k(view) / Y_0)`` of interpolated spherical-harmonic coefficients (degree 0: no
+view dependence; degree 1: 4 coefficients per channel). There is no MLP: a sample costs two gathers
+of 8 table rows and their scatter-add backward, which made it the fastest candidate on a CPU
+(``docs/performance.md``). It also answers :meth:`VoxelField.lookup` / ``density_at`` / ``rgb_at``,
+so a model can find a sample's grid corners once and read density and colour from them.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence
+import math
+from typing import NamedTuple, Optional, Sequence, Union
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_last_dims, check_positive_int
-from .encodings import SinusoidalEncoding
+from ._checks import check_aabb, check_last_dims, check_positive_int
+from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
 
-__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "get_density_activation"]
+__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "get_density_activation"]
 
 
 class MLP(nn.Module):
@@ -197,3 +207,114 @@ class NeRFField(nn.Module):
             c = h
         rgb = torch.sigmoid(self.color_out(F.relu(self.color_hidden(c))))
         return FieldOutputs(sigma, rgb)
+
+
+def _resolution3(resolution: Union[int, Sequence[int]]) -> tuple[int, int, int]:
+    if isinstance(resolution, int) and not isinstance(resolution, bool):
+        resolution = (resolution,) * 3
+    res = tuple(int(r) for r in resolution)
+    if len(res) != 3 or any(r < 2 for r in res):
+        raise ValueError(f"resolution must be an int >= 2 or three of them, got {resolution!r}")
+    return res
+
+
+class VoxelField(nn.Module):
+    """A radiance field stored in dense voxel grids over a box: density and SH colour, no MLP.
+
+    Args:
+        aabb: the box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units); outside it the
+            density is 0.
+        resolution: grid vertices per axis (an int or three ints).
+        sh_degree: 0 (diffuse colour) .. 2 (view-dependent colour).
+        density_scale: ``sigma = density_scale * softplus(raw)`` (larger: faster to become opaque).
+        initial_density: the density everywhere at initialisation.
+
+    Shapes: ``positions (..., 3)`` world points and ``directions (..., 3)`` unit view directions
+    -> :class:`~toolkit.fields.FieldOutputs` with ``density (...)`` (float32, finite, ``>= 0``) and
+    ``rgb (..., 3)`` in ``[0, 1]``; ``field.density(positions) -> (...)``. Positions are mapped to
+    ``[0, 1]^3`` by the box before the grid lookup.
+
+    Example:
+        >>> field = VoxelField([-1, -1, -1, 1, 1, 1], resolution=16, sh_degree=1)
+        >>> out = field(torch.rand(4, 8, 3), torch.nn.functional.normalize(torch.randn(4, 8, 3), dim=-1))
+        >>> out.density.shape, out.rgb.shape, field.density(torch.zeros(5, 3)).shape
+        (torch.Size([4, 8]), torch.Size([4, 8, 3]), torch.Size([5]))
+        >>> float(field.density(torch.tensor([[3.0, 0.0, 0.0]])).detach())   # outside the box
+        0.0
+    """
+
+    def __init__(
+        self,
+        aabb: Sequence[float],
+        resolution: Union[int, Sequence[int]] = 128,
+        sh_degree: int = 1,
+        density_scale: float = 25.0,
+        initial_density: float = 0.01,
+    ):
+        super().__init__()
+        if sh_degree not in (0, 1, 2):
+            raise ValueError(f"sh_degree must be 0, 1 or 2, got {sh_degree}")
+        if not density_scale > 0:
+            raise ValueError(f"density_scale must be positive, got {density_scale}")
+        if not initial_density > 0:
+            raise ValueError(f"initial_density must be positive, got {initial_density}")
+        self.register_buffer("aabb", check_aabb(aabb))
+        self.resolution = _resolution3(resolution)
+        self.sh_degree = sh_degree
+        self.num_sh = (sh_degree + 1) ** 2
+        self.density_scale = float(density_scale)
+        # softplus^-1(initial_density / density_scale)
+        raw0 = math.log(math.expm1(initial_density / density_scale))
+        self.density_grid = DenseGrid(self.resolution, 1, init_value=raw0)
+        self.color_grid = DenseGrid(self.resolution, 3 * self.num_sh)
+
+    def _normalize(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        check_last_dims("positions", positions, (3,))
+        flat = positions.reshape(-1, 3).float()
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        x = (flat - lo) / (hi - lo)
+        inside = ((x >= 0) & (x <= 1)).all(dim=-1)
+        return x, inside
+
+    def _activate(self, raw: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        sigma = self.density_scale * F.softplus(raw.clamp(-60.0, 60.0))
+        return torch.where(inside, sigma, torch.zeros_like(sigma))
+
+    def lookup(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Grid corners of flat ``(M, 3)`` world positions: ``(idx (M, 8), w (M, 8), inside (M,))``.
+
+        Shared by :meth:`density_at` and :meth:`rgb_at`, so a sample's corners are found once.
+        """
+        x, inside = self._normalize(positions)
+        idx, w = self.density_grid.corners(x)
+        return idx, w, inside
+
+    def density_at(self, idx: torch.Tensor, w: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        """``(M,)`` densities from :meth:`lookup`'s corners."""
+        return self._activate(self.density_grid.interpolate(idx, w)[:, 0], inside)
+
+    def rgb_at(self, idx: torch.Tensor, w: torch.Tensor, directions: Optional[torch.Tensor]) -> torch.Tensor:
+        """``(M, 3)`` colours from :meth:`lookup`'s corners and ``(M, 3)`` unit view directions."""
+        coeffs = self.color_grid.interpolate(idx, w).view(-1, 3, self.num_sh)
+        if self.num_sh == 1:
+            return torch.sigmoid(coeffs[..., 0])
+        if directions is None:
+            raise ValueError("directions are required when sh_degree > 0")
+        # the basis divided by Y_0, so that the DC coefficient is the logit itself (an lr of 0.1
+        # moves a colour as fast as a density; with Y_0 = 0.28 colours would learn 3.5x slower)
+        basis = spherical_harmonics(directions.reshape(-1, 3), self.sh_degree) / _C0
+        return torch.sigmoid((coeffs * basis[:, None, :]).sum(-1))
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        """Density ``(...)`` at world ``positions`` ``(..., 3)``; the colour grid is not read."""
+        return self.density_at(*self.lookup(positions)).reshape(positions.shape[:-1])
+
+    def forward(self, positions: torch.Tensor, directions: Optional[torch.Tensor] = None) -> FieldOutputs:
+        lead = positions.shape[:-1]
+        idx, w, inside = self.lookup(positions)
+        sigma = self.density_at(idx, w, inside)
+        if directions is not None:
+            check_last_dims("directions", directions, (3,))
+            directions = directions.expand(*lead, 3)
+        rgb = self.rgb_at(idx, w, directions)
+        return FieldOutputs(sigma.reshape(lead), rgb.reshape(*lead, 3))

@@ -1,8 +1,8 @@
-"""Empty-space skipping: an occupancy grid refreshed from the field, as nerfacc's ``OccGridEstimator``.
+"""Empty-space skipping: box-ray intersection and an occupancy grid refreshed from the field (nerfacc's ``OccGridEstimator``).
 
 :class:`OccupancyGrid` is a *sample filter* for :class:`~toolkit.models.RadianceFieldModel`:
 
-1. it clips every ray's ``[near, far]`` to the scene box (:func:`toolkit.rays.intersect_aabb`) and
+1. it clips every ray's ``[near, far]`` to the scene box (:func:`intersect_aabb`) and
    moves the samples into the clipped interval (same count, same relative placement, so the
    sampler's jitter survives); rays that miss the box get zero-length intervals;
 2. it masks the samples whose cell of a coarse ``R^3`` bit grid is empty;
@@ -27,24 +27,50 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_nonnegative_int, check_positive_int
-from .rays import RayBundle, intersect_aabb
+from ._checks import check_aabb, check_nonnegative_int, check_positive_int, check_tensor
+from .rays import RayBundle
+from .rendering import transmittance_mask
 from .samplers import RaySamples
 
-__all__ = ["OccupancyGrid", "normalize_aabb"]
+__all__ = ["OccupancyGrid", "intersect_aabb"]
 
 
-def normalize_aabb(aabb) -> torch.Tensor:
-    """A ``(6,)`` float32 tensor ``[xmin, ymin, zmin, xmax, ymax, zmax]`` from a list/tensor, checked.
+def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torch.Tensor]:
+    """Clip each ray's ``[near, far]`` to an axis-aligned box (slab method).
+
+    Rays that miss the box get ``near == far`` (zero length: a renderer gives them zero opacity and
+    a field spends no work on them once samples are masked).
+
+    Args:
+        rays: the rays.
+        aabb: ``(6,)`` box ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+
+    Returns:
+        ``(clipped_rays, hit)`` where ``hit`` is a ``(..., 1)`` bool tensor.
 
     Example:
-        >>> normalize_aabb([-1, -1, -1, 1, 1, 1])
-        tensor([-1., -1., -1.,  1.,  1.,  1.])
+        >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -5], [3.0, 0, -5]]),
+        ...                               torch.tensor([[0.0, 0, 1], [0.0, 0, 1]]), 0.0, 10.0)
+        >>> clipped, hit = intersect_aabb(rays, torch.tensor([-1.0, -1, -1, 1, 1, 1]))
+        >>> clipped.near.flatten().tolist(), clipped.far.flatten().tolist(), hit.flatten().tolist()
+        ([4.0, 10.0], [6.0, 10.0], [True, False])
     """
-    box = torch.as_tensor(aabb, dtype=torch.float32).flatten()
-    if box.shape != (6,) or not bool(torch.isfinite(box).all()) or bool((box[3:] <= box[:3]).any()):
-        raise ValueError(f"aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {aabb!r}")
-    return box
+    check_tensor("aabb", aabb)
+    if aabb.shape != (6,):
+        raise ValueError(f"aabb must have shape (6,), got {tuple(aabb.shape)}")
+    aabb = aabb.to(rays.origins)
+    d = rays.directions
+    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+    t0 = (aabb[:3] - rays.origins) * inv
+    t1 = (aabb[3:] - rays.origins) * inv
+    t_enter = torch.minimum(t0, t1).amax(dim=-1, keepdim=True)
+    t_exit = torch.maximum(t0, t1).amin(dim=-1, keepdim=True)
+    near = torch.maximum(rays.near, t_enter)
+    far = torch.minimum(rays.far, t_exit)
+    hit = far > near
+    near = torch.where(hit, near, rays.far)
+    far = torch.where(hit, far, rays.far)
+    return rays.with_bounds(near, far), hit
 
 
 class OccupancyGrid(nn.Module):
@@ -96,7 +122,7 @@ class OccupancyGrid(nn.Module):
         chunk: int = 2 ** 18,
     ):
         super().__init__()
-        box = normalize_aabb(aabb)
+        box = check_aabb(aabb)
         self.resolution = check_positive_int("resolution", resolution)
         self.update_every = check_positive_int("update_every", update_every)
         self.warmup_steps = check_nonnegative_int("warmup_steps", warmup_steps)
@@ -202,11 +228,8 @@ class OccupancyGrid(nn.Module):
             with torch.no_grad():
                 ray_idx, samp_idx = mask.nonzero(as_tuple=True)
                 t = moved.t_mids[ray_idx, samp_idx]
-                pts = clipped.origins[ray_idx] + clipped.directions[ray_idx] * t[:, None]
-                sigma = torch.zeros(mask.shape, dtype=torch.float32, device=mask.device)
-                sigma[ray_idx, samp_idx] = density_fn(pts).float()
-                tau = torch.nan_to_num(sigma, nan=0.0, posinf=1e10).clamp_min(0.0) * moved.deltas.float()
-                # optical depth in front of each sample (exclusive cumsum: no inf - inf)
-                excl = torch.cat([torch.zeros_like(tau[:, :1]), torch.cumsum(tau[:, :-1], dim=-1)], dim=-1)
-                mask = mask & (excl <= -math.log(self.early_stop_eps))
+                sigma = density_fn(clipped.origins[ray_idx] + clipped.directions[ray_idx] * t[:, None])
+                keep = transmittance_mask(sigma.float().reshape(-1), moved.deltas[ray_idx, samp_idx].float(),
+                                          self.early_stop_eps, ray_idx, mask.shape[0])
+                mask = mask.index_put((ray_idx[~keep], samp_idx[~keep]), torch.zeros((), dtype=torch.bool, device=mask.device))
         return clipped, moved.with_mask(mask)

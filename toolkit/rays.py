@@ -1,4 +1,7 @@
-"""Rays from cameras: the seed functions, the :class:`RayBundle` type and random ray batches.
+"""Rays from cameras: the seed functions (transform, pixel_to_camera, pixel_to_ray) and the :class:`RayBundle` type.
+
+Box clipping lives beside the occupancy grid (:func:`toolkit.occupancy.intersect_aabb`); random
+training batches beside the datasets (:class:`toolkit.data.PixelRaySampler`).
 
 Pixel coordinates ``uv`` are continuous with the origin at the image corner, so the centre of pixel
 ``(row i, column j)`` is ``(u, v) = (j + 0.5, i + 0.5)`` (see :func:`pixel_centers`). Poses are
@@ -25,8 +28,6 @@ __all__ = [
     "RayBundle",
     "camera_rays",
     "rays_from_pixels",
-    "intersect_aabb",
-    "PixelRaySampler",
 ]
 
 
@@ -282,111 +283,3 @@ def camera_rays(cameras: Cameras, index: int, near, far) -> RayBundle:
     idx = torch.full(uv.shape[:-1], index % len(cameras), dtype=torch.long, device=cameras.device)
     o, d = pixel_to_ray(cameras.K[index], cameras.c2w[index], uv)
     return RayBundle.from_tensors(o, d, near, far, camera_indices=idx[..., None], pixels=uv)
-
-
-def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torch.Tensor]:
-    """Clip each ray's ``[near, far]`` to an axis-aligned box (slab method).
-
-    Rays that miss the box get ``near == far`` (zero length: a renderer gives them zero opacity and
-    a field spends no work on them once samples are masked).
-
-    Args:
-        rays: the rays.
-        aabb: ``(6,)`` box ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
-
-    Returns:
-        ``(clipped_rays, hit)`` where ``hit`` is a ``(..., 1)`` bool tensor.
-
-    Example:
-        >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -5], [3.0, 0, -5]]),
-        ...                               torch.tensor([[0.0, 0, 1], [0.0, 0, 1]]), 0.0, 10.0)
-        >>> clipped, hit = intersect_aabb(rays, torch.tensor([-1.0, -1, -1, 1, 1, 1]))
-        >>> clipped.near.flatten().tolist(), clipped.far.flatten().tolist(), hit.flatten().tolist()
-        ([4.0, 10.0], [6.0, 10.0], [True, False])
-    """
-    check_tensor("aabb", aabb)
-    if aabb.shape != (6,):
-        raise ValueError(f"aabb must have shape (6,), got {tuple(aabb.shape)}")
-    aabb = aabb.to(rays.origins)
-    d = rays.directions
-    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-    t0 = (aabb[:3] - rays.origins) * inv
-    t1 = (aabb[3:] - rays.origins) * inv
-    t_enter = torch.minimum(t0, t1).amax(dim=-1, keepdim=True)
-    t_exit = torch.maximum(t0, t1).amin(dim=-1, keepdim=True)
-    near = torch.maximum(rays.near, t_enter)
-    far = torch.minimum(rays.far, t_exit)
-    hit = far > near
-    near = torch.where(hit, near, rays.far)
-    far = torch.where(hit, far, rays.far)
-    return rays.with_bounds(near, far), hit
-
-
-class PixelRaySampler:
-    """Random batches of training rays (with their colours) from a set of posed images.
-
-    ``sample(n)`` draws ``n`` pixels uniformly over all pixels of all images (the seeds' global
-    loader); ``sample(n, per_image=True)`` draws the same number from every image.
-
-    Args:
-        images: ``(N, H, W, C)`` float images in ``[0, 1]``.
-        cameras: ``N`` cameras of size ``H x W``.
-        near, far: the ray interval.
-        generator: optional ``torch.Generator`` for reproducible batches.
-
-    Example:
-        >>> from toolkit.cameras import orbit_poses
-        >>> cams = Cameras.from_focal(20.0, orbit_poses(5, 4.0), 16, 16)
-        >>> sampler = PixelRaySampler(torch.rand(5, 16, 16, 3), cams, 2.0, 6.0, torch.Generator().manual_seed(0))
-        >>> rays, rgb = sampler.sample(128)
-        >>> rays.shape, rgb.shape
-        (torch.Size([128]), torch.Size([128, 3]))
-        >>> sampler.sample(10, per_image=True)[0].camera_indices.flatten().tolist()
-        [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
-    """
-
-    def __init__(self, images: torch.Tensor, cameras: Cameras, near, far, generator: torch.Generator | None = None):
-        check_tensor("images", images)
-        if images.ndim != 4:
-            raise ValueError(f"images must have shape (N, H, W, C), got {tuple(images.shape)}")
-        N, H, W, _ = images.shape
-        if N != len(cameras):
-            raise ValueError(f"got {N} images but {len(cameras)} cameras")
-        if (H, W) != (cameras.height, cameras.width):
-            raise ValueError(f"images are {H}x{W} but cameras are {cameras.height}x{cameras.width}")
-        self.images = images
-        self.cameras = cameras
-        self.near, self.far = near, far
-        self.generator = generator
-
-    def _randint(self, high: int, n: int) -> torch.Tensor:
-        # drawn on the generator's device (the CPU by default), then moved to the images' device
-        return torch.randint(high, (n,), generator=self.generator).to(self.images.device)
-
-    def _gather(self, cam: torch.Tensor, flat_pix: torch.Tensor):
-        W = self.cameras.width
-        row, col = flat_pix // W, flat_pix % W
-        uv = torch.stack([col, row], dim=-1).to(self.cameras.c2w.dtype) + 0.5
-        rays = rays_from_pixels(self.cameras, cam, uv, self.near, self.far)
-        return rays, self.images[cam, row, col]
-
-    def sample(self, n: int, per_image: bool = False) -> tuple[RayBundle, torch.Tensor]:
-        """Draw ``n`` rays and their ``(n, C)`` colours."""
-        check_positive_int("n", n)
-        N, H, W, _ = self.images.shape
-        dev = self.images.device
-        if per_image:
-            cam = torch.arange(N, device=dev).repeat_interleave(-(-n // N))[:n]
-            pix = self._randint(H * W, n)
-        else:
-            flat = self._randint(N * H * W, n)
-            cam, pix = flat // (H * W), flat % (H * W)
-        return self._gather(cam, pix)
-
-    def sample_image(self, index: int, n: int) -> tuple[RayBundle, torch.Tensor]:
-        """Draw ``n`` rays from image ``index`` only."""
-        check_positive_int("n", n)
-        _, H, W, _ = self.images.shape
-        pix = self._randint(H * W, n)
-        cam = torch.full((n,), index, dtype=torch.long, device=self.images.device)
-        return self._gather(cam, pix)

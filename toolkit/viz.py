@@ -233,7 +233,7 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
     Example:
         >>> import torch
         >>> from toolkit.cameras import Cameras, orbit_poses
-        >>> from toolkit.data.dataset import SceneDataset, Split
+        >>> from toolkit.data import SceneDataset, Split
         >>> ds = SceneDataset(Split(Cameras.from_focal(10.0, orbit_poses(2, 4.0), 8, 8), torch.rand(2, 8, 8, 3)))
         >>> pl = dataset_scene(ds, n_rays=4, off_screen=True, window_size=(64, 48)); pl.close()
     """

@@ -10,7 +10,7 @@ import json
 import os
 import time
 
-from ..cli import parse_floats
+from ..arguments import parse_floats
 from ..errors import ToolkitError
 
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for"]

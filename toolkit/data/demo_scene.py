@@ -17,7 +17,7 @@ from torch import nn
 
 from ..cameras import Cameras, look_at, orbit_poses
 from ..fields import FieldOutputs
-from ..rays import camera_rays
+from ..models import RadianceFieldModel
 from .npz import save_npz
 
 __all__ = ["AnalyticScene", "render_analytic", "make_demo_dataset"]
@@ -67,15 +67,8 @@ def render_analytic(scene: nn.Module, cameras: Cameras, near: float, far: float,
         >>> img.shape, bool(img.min() >= 0 and img.max() <= 1)
         (torch.Size([2, 4, 4, 3]), True)
     """
-    from ..models import RadianceFieldModel
-
-    model = RadianceFieldModel(scene, num_samples=num_samples).eval()
-    images = []
-    for i in range(len(cameras)):
-        rays = camera_rays(cameras, i, near, far)
-        rgb = torch.cat([model(chunk)["rgb"] for chunk in rays.split(8192)])
-        images.append(rgb.reshape(cameras.height, cameras.width, 3))
-    return torch.stack(images).clamp(0, 1)
+    model = RadianceFieldModel(scene, num_samples=num_samples)
+    return torch.stack([model.render_image(cameras, i, near, far)["rgb"] for i in range(len(cameras))]).clamp(0, 1)
 
 
 def _random_poses(n: int, radius: float, rng: np.random.Generator) -> torch.Tensor:

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..cli import parse_floats
+from ..arguments import parse_floats
 from ..errors import ToolkitError
 
 __all__ = ["register"]
@@ -132,7 +132,8 @@ def _train(args) -> int:
     except ValueError as e:
         raise ToolkitError(str(e)) from None
     res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
-                     val_views=args.val_views, checkpoint_every=args.checkpoint_every, resume=args.resume,
+                     val_views=args.val_views, checkpoint_every=args.checkpoint_every,
+                     checkpoint_minutes=args.checkpoint_minutes, resume=args.resume,
                      seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
@@ -246,6 +247,8 @@ def register(subparsers) -> None:
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--val-views", type=int, help="val images rendered at each validation (default all)")
     p.add_argument("--checkpoint-every", type=int, help="default: --val-every")
+    p.add_argument("--checkpoint-minutes", type=float, default=5.0,
+                   help="also checkpoint after this many minutes of wall clock since the last one (default 5)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--background", help="r,g,b in [0,1] to composite RGBA images on (Blender folders)")
     p.add_argument("--near", type=float)

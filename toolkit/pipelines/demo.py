@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..data import load_dataset
 from ..data.demo_scene import make_demo_dataset
-from ..models import MODEL_PRESETS, _ensure_registered, model_config
+from ..models import MODEL_PRESETS, model_config
 from .render import render_path, scene_orbit
 from .train_nerf import train_nerf
 
@@ -26,7 +26,6 @@ def demo_config(model: str | None = None) -> dict:
         >>> small["model"], small["width"], small["num_samples"]
         ('vanilla', 128, 48)
     """
-    _ensure_registered("fast")
     if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
         return model_config("fast")
     if model not in (None, "fast", "small"):

@@ -7,7 +7,7 @@ import time
 from ..data import SceneDataset, load_dataset
 from ..errors import ToolkitError
 from ..metrics import psnr, ssim
-from .render import model_from_checkpoint, render_image
+from .render import model_from_checkpoint
 
 __all__ = ["evaluate_checkpoint"]
 
@@ -46,7 +46,7 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
     psnrs, ssims, t0 = [], [], time.perf_counter()
     for i in range(len(sp)):
-        out = render_image(model, sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        out = model.render_image(sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
         psnrs.append(psnr(out["rgb"], sp.images[i]))
         ssims.append(ssim(out["rgb"], sp.images[i]))
     elapsed = time.perf_counter() - t0

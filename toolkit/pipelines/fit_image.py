@@ -119,7 +119,7 @@ def fit_image(
 ) -> FitResult:
     """Fit :class:`~toolkit.fields.NeuralField2D` to ``image`` ``(H, W, 3)`` (uint8 or float in ``[0, 1]``).
 
-    ``encoding="grid"`` uses the multiresolution grid encoding of :mod:`toolkit.grid_encodings`.
+    ``encoding="grid"`` uses the multiresolution grid encoding of :mod:`toolkit.encodings`.
     With ``out_dir``, writes ``metrics.csv`` (``step,seconds,psnr``; seconds of training wall clock),
     ``psnr.png``, ``step_XXXXX.png`` snapshots and ``final.png``.
 
@@ -144,7 +144,7 @@ def fit_image(
     torch.manual_seed(seed)
     if encoding == "grid":
         try:
-            from ..grid_encodings import image_grid_encoding
+            from ..encodings import image_grid_encoding
         except ImportError as e:
             raise ToolkitError(f"the grid encoding is not available: {e}") from None
         model = NeuralField2D(width=width, num_layers=num_layers, encoding=image_grid_encoding(H, W))

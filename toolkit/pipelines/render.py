@@ -1,4 +1,4 @@
-"""Rendering trained models: whole images in constant-memory chunks, pose paths, frames and videos."""
+"""Rendering trained models along pose paths: frames and videos (images in chunks: :meth:`toolkit.models.Model.render_image`)."""
 
 from __future__ import annotations
 
@@ -14,50 +14,8 @@ from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
 from ..models import build_model
 from ..plots import colorize, to_uint8
-from ..rays import RayBundle, camera_rays
 
-__all__ = ["render_rays", "render_image", "model_from_checkpoint", "scene_orbit", "render_path", "write_video"]
-
-
-@torch.no_grad()
-def render_rays(model, rays: RayBundle, outputs: Iterable[str] = ("rgb",), chunk: int = 8192, background=None) -> dict:
-    """Render a bundle of any shape in chunks of ``chunk`` rays (memory stays flat with image size).
-
-    Returns a dict of tensors shaped ``(*rays.shape, C)`` on the CPU.
-
-    Example:
-        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
-        >>> rays = RayBundle.from_tensors(torch.zeros(2, 3, 3), torch.tensor([0.0, 0, 1]).expand(2, 3, 3), 2.0, 6.0)
-        >>> out = render_rays(model.eval(), rays, ("rgb", "depth"), chunk=4)
-        >>> out["rgb"].shape, out["depth"].shape
-        (torch.Size([2, 3, 3]), torch.Size([2, 3, 1]))
-    """
-    outputs = tuple(outputs)
-    parts: dict[str, list] = {k: [] for k in outputs}
-    for c in rays.split(chunk):
-        out = model(c, outputs=outputs, background=background)
-        for k in outputs:
-            parts[k].append(out[k].float().cpu())
-    return {k: torch.cat(v).reshape(*rays.shape, -1) for k, v in parts.items()}
-
-
-def render_image(model, cameras: Cameras, index: int, near: float, far: float, outputs=("rgb",), chunk: int = 8192, background=None) -> dict:
-    """Render camera ``index``: a dict of ``(H, W, C)`` tensors (``rgb`` C=3, ``depth``/``opacity`` C=1).
-
-    Example:
-        >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
-        >>> cams = Cameras.from_focal(5.0, orbit_poses(2, 4.0), 4, 6)
-        >>> {k: tuple(v.shape) for k, v in render_image(model, cams, 1, 2.0, 6.0, ("rgb", "opacity")).items()}
-        {'rgb': (4, 6, 3), 'opacity': (4, 6, 1)}
-    """
-    was_training = model.training
-    model.eval()
-    try:
-        dev = next(model.parameters()).device
-        rays = camera_rays(cameras.to(dev), index, near, far)
-        return render_rays(model, rays, outputs, chunk, background)
-    finally:
-        model.train(was_training)
+__all__ = ["model_from_checkpoint", "scene_orbit", "render_path", "write_video"]
 
 
 def model_from_checkpoint(path, device="cpu"):
@@ -145,7 +103,7 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
     need = set(outputs) | ({"opacity"} if "depth" in outputs else set())
     frames: dict[str, list] = {k: [] for k in outputs}
     for i in tqdm(range(len(cameras)), desc="render", disable=not progress, unit="frame"):
-        out = render_image(model, cameras, i, near, far, tuple(sorted(need)), chunk, background)
+        out = model.render_image(cameras, i, near, far, tuple(sorted(need)), chunk, background)
         for k in outputs:
             if k == "rgb":
                 img = to_uint8(out["rgb"])

@@ -1,15 +1,18 @@
 """Train a radiance-field model on a :class:`~toolkit.data.SceneDataset`, with curves and checkpoints.
 
 Every step draws ``batch_rays`` rays at random over all pixels of all training images, renders them
-and takes an Adam step on the MSE (plus the coarse pass's MSE for a hierarchical model); the
-learning rate decays exponentially from ``lr`` to ``lr_final`` over the run's step budget.
+and takes an Adam step on the sum of the model's :meth:`~toolkit.models.Model.loss_dict` (the colour
+MSE, plus the coarse pass's MSE or a regulariser where the model has one). The learning rate decays
+exponentially from ``lr`` to ``lr_final`` over the run's budget: the fraction of the step budget or
+of the time budget spent, whichever is larger, so a time-budgeted run also ends at ``lr_final``.
 
 Written to ``out_dir``:
 
-* ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr`` (``seconds``: wall-clock seconds spent
-  training since the run began, validation and I/O excluded; ``val_psnr`` empty except on validation
-  steps);
-* ``checkpoint.pt`` every ``checkpoint_every`` steps (atomic; ``weights_only`` loadable; model
+* ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr,lr`` (``seconds``: wall-clock seconds
+  spent training since the run began, validation and I/O excluded; ``val_psnr`` empty except on
+  validation steps; ``lr`` the step's base learning rate);
+* ``checkpoint.pt`` every ``checkpoint_every`` steps and every ``checkpoint_minutes`` of wall
+  clock, whichever comes first (atomic; ``weights_only`` loadable; model
   config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
   exactly from it;
 * ``val/step_XXXXXX.png`` (prediction beside ground truth) at each validation; ``psnr.png`` curves.
@@ -26,21 +29,18 @@ from pathlib import Path
 from typing import Optional
 
 import torch
-from torch.nn import functional as F
 
 from .._atomic import atomic_path
 from ..checkpoints import load_checkpoint, save_checkpoint
-from ..data import SceneDataset
+from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config
 from ..plots import image_grid, plot_curves
-from ..rays import PixelRaySampler
-from .render import render_image
 
-__all__ = ["train_nerf", "TrainResult", "validate", "METRICS_COLUMNS"]
+__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
 
-METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr")
+METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr")
 
 
 @dataclass
@@ -82,24 +82,44 @@ def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 
         raise ToolkitError("the val split has no images")
     psnrs, renders = [], []
     for i in views:
-        out = render_image(model, val.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        out = model.render_image(val.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
         renders.append(out["rgb"])
         psnrs.append(psnr(out["rgb"], val.images[i]))
     return float(sum(psnrs) / len(psnrs)), psnrs, renders
 
 
-def _lr_at(cfg: dict, step: int, total_steps: int) -> float:
+def budget_fraction(step: int, seconds: float, steps: Optional[int], minutes: Optional[float]) -> float:
+    """How much of the run's budget is spent: the larger of ``step / steps`` and ``seconds / (60 minutes)``.
+
+    Example:
+        >>> budget_fraction(50, 30.0, 100, None), budget_fraction(10, 90.0, None, 2.0), budget_fraction(10, 90.0, 100, 2.0)
+        (0.5, 0.75, 0.75)
+    """
+    fracs = [0.0]
+    if steps:
+        fracs.append(step / steps)
+    if minutes:
+        fracs.append(seconds / (60.0 * minutes))
+    return min(max(fracs), 1.0)
+
+
+def lr_at(cfg: dict, fraction: float) -> float:
+    """The learning rate ``lr * (lr_final / lr) ** fraction`` at a ``fraction`` of the budget.
+
+    Example:
+        >>> round(lr_at({"lr": 1e-2, "lr_final": 1e-3}, 0.5), 6), lr_at({"lr": 1e-2, "lr_final": 1e-3}, 1.0)
+        (0.003162, 0.001)
+    """
     lr, lr_final = float(cfg["lr"]), float(cfg.get("lr_final", cfg["lr"]))
-    frac = min(step / max(total_steps, 1), 1.0)
-    return lr * (lr_final / lr) ** frac
+    return lr * (lr_final / lr) ** min(max(fraction, 0.0), 1.0)
 
 
 def _make_optimizer(model, lr0: float) -> torch.optim.Adam:
-    """Adam over the model's parameter groups (``model.param_groups(lr)`` if it defines them).
+    """Adam over ``model.param_groups(lr0)``.
 
     Each group remembers its lr relative to ``lr0`` so the schedule scales all groups together.
     """
-    groups = model.param_groups(lr0) if hasattr(model, "param_groups") else [{"params": list(model.parameters()), "lr": lr0}]
+    groups = model.param_groups(lr0)
     for g in groups:
         g.setdefault("lr", lr0)
         g["base_lr_scale"] = g["lr"] / lr0
@@ -135,6 +155,7 @@ def train_nerf(
     val_every: int = 250,
     val_views: Optional[int] = None,
     checkpoint_every: Optional[int] = None,
+    checkpoint_minutes: Optional[float] = 5.0,
     log_every: int = 10,
     resume: bool = False,
     seed: int = 0,
@@ -153,10 +174,13 @@ def train_nerf(
         steps, minutes: the budget (either may be ``None``, not both).
         val_every: validate (and log a ``val_psnr``) every so many steps.
         val_views: how many val images to render each time (default: all).
-        checkpoint_every: checkpoint interval (default ``val_every``).
+        checkpoint_every: checkpoint interval in steps (default ``val_every``).
+        checkpoint_minutes: also checkpoint when this much wall clock has passed since the last
+            one (``None``: steps only), so a slow run killed without warning loses little.
         resume: continue from ``out_dir/checkpoint.pt`` (its config must match ``config``'s model).
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
-        lr_decay_steps: steps over which the lr decays to ``lr_final`` (default ``steps``).
+        lr_decay_steps: steps over which the lr decays to ``lr_final`` (default: the budget,
+            ``steps`` and/or ``minutes``, whichever ends first).
 
     Example:
         >>> import tempfile, os
@@ -168,7 +192,7 @@ def train_nerf(
         >>> out = tempfile.mkdtemp()
         >>> r = train_nerf(ds, cfg, out, steps=2, val_every=2, progress=False)
         >>> r.step, sorted(os.listdir(out)), list(r.history[-1])
-        (2, ['checkpoint.pt', 'metrics.csv', 'psnr.png', 'val'], ['step', 'seconds', 'loss', 'train_psnr', 'val_psnr'])
+        (2, ['checkpoint.pt', 'metrics.csv', 'psnr.png', 'val'], ['step', 'seconds', 'loss', 'train_psnr', 'val_psnr', 'lr'])
     """
     if steps is None and minutes is None:
         raise ValueError("give steps or minutes (or both)")
@@ -176,6 +200,8 @@ def train_nerf(
         raise ValueError(f"steps must be >= 0, got {steps}")
     if val_every < 1 or log_every < 1:
         raise ValueError("val_every and log_every must be >= 1")
+    if checkpoint_minutes is not None and not checkpoint_minutes > 0:
+        raise ValueError(f"checkpoint_minutes must be positive, got {checkpoint_minutes}")
     checkpoint_every = checkpoint_every or val_every
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     out_dir = Path(out_dir)
@@ -221,7 +247,7 @@ def train_nerf(
     views = list(range(len(dataset.val))) if has_val else []
     if has_val and val_views is not None:
         views = views[: max(1, val_views)]
-    total_for_lr = lr_decay_steps or steps or 5000
+    schedule_steps, schedule_minutes = (lr_decay_steps, None) if lr_decay_steps else (steps, minutes)
     batch = int(cfg["batch_rays"])
     scene = {
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
@@ -230,7 +256,11 @@ def train_nerf(
         "aabb": list(cfg["aabb"]) if cfg.get("aabb") is not None else (list(dataset.aabb) if dataset.aabb is not None else None),
     }
 
+    last_checkpoint = time.monotonic()
+
     def checkpoint(step: int) -> None:
+        nonlocal last_checkpoint
+        last_checkpoint = time.monotonic()
         save_checkpoint(ckpt_path, {
             "config": cfg, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "seconds": seconds, "history": history, "scene": scene, "generator_state": generator.get_state(),
@@ -252,19 +282,15 @@ def train_nerf(
         while (steps is None or step < steps) and (minutes is None or seconds < minutes * 60):
             t0 = time.perf_counter()
             step += 1
-            lr = _lr_at(cfg, step, total_for_lr)
+            lr = lr_at(cfg, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
             for g in optimizer.param_groups:
                 g["lr"] = lr * g.get("base_lr_scale", 1.0)
-            if hasattr(model, "before_step"):
-                model.before_step(step)
+            model.before_step(step)
             rays, target = sampler.sample(batch)
             out = model(rays, outputs=("rgb",), background=background, generator=generator)
-            mse = F.mse_loss(out["rgb"], target)
-            loss = mse
-            if "coarse" in out and "rgb" in out["coarse"]:
-                loss = loss + F.mse_loss(out["coarse"]["rgb"], target)
-            if hasattr(model, "extra_loss"):
-                loss = loss + model.extra_loss(out)
+            losses = model.loss_dict(out, target)
+            mse = losses["rgb"]
+            loss = sum(losses.values())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -272,7 +298,8 @@ def train_nerf(
             last = step == steps or (minutes is not None and seconds >= minutes * 60)
             is_val = has_val and (step % val_every == 0 or last)  # the final step is always validated
             if step % log_every == 0 or is_val or step == 1:
-                row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3), "val_psnr": None}
+                row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3),
+                       "val_psnr": None, "lr": float(f"{lr:.6g}")}
                 if is_val:
                     last_val, _, renders = validate(model, dataset, views, background)
                     row["val_psnr"] = round(last_val, 3)
@@ -286,7 +313,8 @@ def train_nerf(
                 if minutes is not None:  # the time budget's ETA (tqdm's own ETA covers the step budget)
                     info["time_left"] = f"{max(0.0, minutes * 60 - seconds) / 60:.1f}min"
                 bar.set_postfix(info)
-            if step % checkpoint_every == 0:
+            if step % checkpoint_every == 0 or (
+                    checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes):
                 checkpoint(step)
             bar.update(1)
     except KeyboardInterrupt:

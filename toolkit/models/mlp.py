@@ -1,4 +1,4 @@
-"""Radiance-field models: a sampler, a field and a renderer composed, rebuilt from a plain config.
+"""The MLP radiance-field models: a sampler, a field and a renderer composed (presets ``vanilla``, ``hierarchical``).
 
 :class:`RadianceFieldModel` runs ``rays -> samples -> field -> weights -> outputs`` with an optional
 hierarchical fine pass (coarse weights -> :class:`~toolkit.samplers.PDFSampler` -> fine field) and an
@@ -6,26 +6,26 @@ optional *sample filter* (empty-space skipping: it masks samples that need no fi
 Masked samples cost nothing: the field runs only on the unmasked positions, and masked ones get
 zero density.
 
-Models are described by a plain ``dict`` (:func:`build_model`), so a checkpoint holds tensors and
-plain config only. Presets (:data:`MODEL_PRESETS`): ``vanilla`` (the CS180 reference: PE 10/4,
-8x256 with a skip at 4, 64 stratified samples) and ``hierarchical`` (adds 128 PDF samples and a fine
-field). Other modules register more with :func:`register_model`.
+Presets (:data:`MLP_PRESETS`, registered in :mod:`toolkit.models.registry`): ``vanilla`` (the CS180
+reference: PE 10/4, 8x256 with a skip at 4, 64 stratified samples) and ``hierarchical`` (adds 128 PDF
+samples and a fine field).
 """
 
 from __future__ import annotations
 
-import copy
 from typing import Callable, Iterable, Optional
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
-from .fields import FieldOutputs, NeRFField
-from .rays import RayBundle
-from .rendering import VolumeRenderer, volume_weights
-from .samplers import PDFSampler, RaySamples, StratifiedSampler
+from ..fields import FieldOutputs, NeRFField
+from ..rays import RayBundle
+from ..rendering import VolumeRenderer, volume_weights
+from ..samplers import PDFSampler, RaySamples, StratifiedSampler
+from .base import Model
 
-__all__ = ["query_field", "RadianceFieldModel", "build_model", "register_model", "MODEL_PRESETS", "model_config"]
+__all__ = ["query_field", "RadianceFieldModel", "MLP_PRESETS", "NERF_DEFAULTS"]
 
 
 def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) -> FieldOutputs:
@@ -63,7 +63,7 @@ def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) ->
     return FieldOutputs(density, rgb)
 
 
-class RadianceFieldModel(nn.Module):
+class RadianceFieldModel(Model):
     """Stratified sampling, a radiance field and volume rendering, with an optional fine pass.
 
     Args:
@@ -78,10 +78,11 @@ class RadianceFieldModel(nn.Module):
 
     Call: ``model(rays, outputs=("rgb",), background=None) -> dict`` with the requested outputs of
     the final pass and, for a hierarchical model, the coarse pass under ``"coarse"`` (training
-    supervises both).
+    supervises both: :meth:`loss_dict`).
 
     Example:
-        >>> model = build_model({"model": "vanilla", "width": 32, "depth": 2, "skips": [], "num_samples": 8})
+        >>> field = NeRFField(width=32, depth=2, skips=())
+        >>> model = RadianceFieldModel(field, num_samples=8)
         >>> rays = RayBundle.from_tensors(torch.zeros(5, 3), torch.tensor([[0.0, 0, 1]]).expand(5, 3), 2.0, 6.0)
         >>> out = model(rays, outputs=("rgb", "depth"))
         >>> out["rgb"].shape, out["depth"].shape
@@ -137,6 +138,14 @@ class RadianceFieldModel(nn.Module):
         result["coarse"] = coarse
         return result
 
+    def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
+        """The colour MSE of the final pass, and of the coarse pass when it rendered colour."""
+        losses = {"rgb": F.mse_loss(outputs["rgb"], target)}
+        coarse = outputs.get("coarse")
+        if coarse is not None and "rgb" in coarse:
+            losses["coarse"] = F.mse_loss(coarse["rgb"], target)
+        return losses
+
 
 def _nerf_field(cfg: dict) -> NeRFField:
     return NeRFField(
@@ -164,7 +173,7 @@ def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
     )
 
 
-_NERF_DEFAULTS = {
+NERF_DEFAULTS = {
     "position_frequencies": 10,
     "direction_frequencies": 4,
     "width": 256,
@@ -174,67 +183,13 @@ _NERF_DEFAULTS = {
     "view_dependent": True,
     "num_samples": 64,
     "background": None,
-    # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over lr_decay_steps
+    # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over the run
     "batch_rays": 4096,
     "lr": 5e-4,
     "lr_final": 5e-5,
 }
 
-MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
-    "vanilla": (dict(_NERF_DEFAULTS), _build_vanilla),
-    "hierarchical": (dict(_NERF_DEFAULTS, num_fine_samples=128), _build_hierarchical),
+MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
+    "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),
+    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128), _build_hierarchical),
 }
-
-
-def register_model(name: str, defaults: dict, builder: Callable[[dict], nn.Module]) -> None:
-    """Register a model preset: ``defaults`` (plain config) and ``builder(config) -> nn.Module``.
-
-    Example:
-        >>> defaults, builder = MODEL_PRESETS["vanilla"]
-        >>> register_model("vanilla_small", dict(defaults, width=32, depth=2, skips=[]), builder)
-        >>> build_model({"model": "vanilla_small"}).field.trunk.layers[0].out_features
-        32
-    """
-    MODEL_PRESETS[name] = (dict(defaults), builder)
-
-
-def _ensure_registered(name: str) -> None:
-    if name not in MODEL_PRESETS:
-        try:  # presets of optional modules register themselves on import
-            from . import fast_nerf  # noqa: F401
-        except ImportError:
-            pass
-
-
-def model_config(name: str, **overrides) -> dict:
-    """The full config of preset ``name`` with ``overrides`` applied (unknown keys are an error).
-
-    Example:
-        >>> model_config("vanilla", width=128)["width"], model_config("hierarchical")["num_fine_samples"]
-        (128, 128)
-    """
-    _ensure_registered(name)
-    if name not in MODEL_PRESETS:
-        raise ValueError(f"unknown model {name!r}; choose from {sorted(MODEL_PRESETS)}")
-    defaults = MODEL_PRESETS[name][0]
-    unknown = set(overrides) - set(defaults) - {"model"}
-    if unknown:
-        raise ValueError(f"unknown settings for model {name!r}: {sorted(unknown)}")
-    cfg = copy.deepcopy(defaults)
-    cfg.update({k: v for k, v in overrides.items() if k != "model"})
-    cfg["model"] = name
-    return cfg
-
-
-def build_model(config: dict) -> nn.Module:
-    """Build a model from a plain config dict with a ``"model"`` key (missing keys take the preset's defaults).
-
-    Example:
-        >>> model = build_model({"model": "hierarchical", "width": 16, "depth": 2, "num_samples": 8, "num_fine_samples": 8})
-        >>> type(model).__name__, model.fine_field is not None
-        ('RadianceFieldModel', True)
-    """
-    if not isinstance(config, dict) or "model" not in config:
-        raise ValueError("config must be a dict with a 'model' key")
-    cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
-    return MODEL_PRESETS[cfg["model"]][1](cfg)

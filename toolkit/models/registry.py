@@ -1,0 +1,67 @@
+"""The model registry: preset name -> (default config, builder), and models rebuilt from plain config.
+
+Models are described by a plain ``dict`` with a ``"model"`` key (:func:`build_model`), so a
+checkpoint holds tensors and plain config only. The built-in presets are imported here explicitly
+(:data:`~toolkit.models.mlp.MLP_PRESETS`: ``vanilla``, ``hierarchical``;
+:data:`~toolkit.models.voxel.VOXEL_PRESETS`: ``fast``): a preset module that fails to import raises
+its own error. Your own presets join with :func:`register_model`.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Callable
+
+from torch import nn
+
+from .mlp import MLP_PRESETS
+from .voxel import VOXEL_PRESETS
+
+__all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model"]
+
+MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRESETS, **VOXEL_PRESETS}
+
+
+def register_model(name: str, defaults: dict, builder: Callable[[dict], nn.Module]) -> None:
+    """Register a model preset: ``defaults`` (plain config) and ``builder(config) -> Model``.
+
+    Example:
+        >>> defaults, builder = MODEL_PRESETS["vanilla"]
+        >>> register_model("vanilla_small", dict(defaults, width=32, depth=2, skips=[]), builder)
+        >>> build_model({"model": "vanilla_small"}).field.trunk.layers[0].out_features
+        32
+    """
+    MODEL_PRESETS[name] = (dict(defaults), builder)
+
+
+def model_config(name: str, **overrides) -> dict:
+    """The full config of preset ``name`` with ``overrides`` applied (unknown keys are an error).
+
+    Example:
+        >>> model_config("vanilla", width=128)["width"], model_config("hierarchical")["num_fine_samples"]
+        (128, 128)
+    """
+    if name not in MODEL_PRESETS:
+        raise ValueError(f"unknown model {name!r}; choose from {sorted(MODEL_PRESETS)}")
+    defaults = MODEL_PRESETS[name][0]
+    unknown = set(overrides) - set(defaults) - {"model"}
+    if unknown:
+        raise ValueError(f"unknown settings for model {name!r}: {sorted(unknown)}")
+    cfg = copy.deepcopy(defaults)
+    cfg.update({k: v for k, v in overrides.items() if k != "model"})
+    cfg["model"] = name
+    return cfg
+
+
+def build_model(config: dict) -> nn.Module:
+    """Build a model from a plain config dict with a ``"model"`` key (missing keys take the preset's defaults).
+
+    Example:
+        >>> model = build_model({"model": "hierarchical", "width": 16, "depth": 2, "num_samples": 8, "num_fine_samples": 8})
+        >>> type(model).__name__, model.fine_field is not None
+        ('RadianceFieldModel', True)
+    """
+    if not isinstance(config, dict) or "model" not in config:
+        raise ValueError("config must be a dict with a 'model' key")
+    cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
+    return MODEL_PRESETS[cfg["model"]][1](cfg)

@@ -1,0 +1,184 @@
+"""The voxel radiance-field model (preset ``fast``): dense grids, empty-space skipping, early termination.
+
+:class:`VoxelModel` is a :class:`~toolkit.models.RadianceFieldModel` whose field is a
+:class:`~toolkit.fields.VoxelField` and whose sample filter is an
+:class:`~toolkit.occupancy.OccupancyGrid` (box clipping and empty-space skipping). It computes the
+occupied samples' grid corners and densities once, uses the densities for early ray termination
+(:func:`~toolkit.rendering.transmittance_mask`), reads colours only for the samples that are kept,
+and renders them packed with the one rendering kernel (:mod:`toolkit.rendering`). Training hooks:
+``before_step`` (the occupancy update, and coarse sampling while the grid warms up),
+``param_groups`` (fused Adam for the big tables) and ``loss_dict`` (colour MSE and a small sparsity
+regulariser: without it, black haze in front of the black background keeps cells occupied).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Optional
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .._checks import check_aabb, check_nonnegative_int
+from ..fields import VoxelField
+from ..occupancy import OccupancyGrid
+from ..rays import RayBundle
+from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
+from .mlp import RadianceFieldModel
+
+__all__ = ["VoxelModel", "build_voxel_model", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
+
+
+class VoxelModel(RadianceFieldModel):
+    """A single-pass voxel radiance field whose samples are filtered by an occupancy grid.
+
+    Same call as :class:`~toolkit.models.RadianceFieldModel`: ``model(rays, outputs=("rgb",),
+    background=None, generator=None) -> dict`` of ``(N, 3)``/``(N, 1)``/``(N, S)`` tensors.
+
+    Args:
+        field: the :class:`~toolkit.fields.VoxelField`.
+        occupancy: the :class:`~toolkit.occupancy.OccupancyGrid`.
+        num_samples: stratified samples per ray over the *clipped* interval.
+        warmup_samples: samples per ray while the occupancy grid warms up (0: ``num_samples``).
+        sparsity_weight: weight of the mean-opacity regulariser in :meth:`loss_dict`.
+        background: default background colour or ``None``.
+        grid_lr_scale: lr of the grid tables relative to the trainer's lr.
+
+    Example:
+        >>> model = build_voxel_model(dict(VOXEL_DEFAULTS, resolution=16, occupancy_resolution=8, num_samples=32))
+        >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -4]]).expand(6, 3), torch.tensor([[0.0, 0, 1]]).expand(6, 3), 2.0, 6.0)
+        >>> out = model(rays, outputs=("rgb", "depth", "opacity"))
+        >>> out["rgb"].shape, out["depth"].shape, out["opacity"].shape
+        (torch.Size([6, 3]), torch.Size([6, 1]), torch.Size([6, 1]))
+    """
+
+    def __init__(self, field: VoxelField, occupancy: OccupancyGrid, num_samples: int = 256,
+                 background: Optional[Iterable[float]] = None, grid_lr_scale: float = 1.0, warmup_samples: int = 0,
+                 sparsity_weight: float = 0.0):
+        if not isinstance(field, VoxelField):
+            raise TypeError(f"VoxelModel needs a VoxelField, got {type(field).__name__}; "
+                            "use RadianceFieldModel(field, sample_filter=OccupancyGrid(...)) for other fields")
+        super().__init__(field, num_samples=num_samples, sample_filter=occupancy, background=background)
+        self.num_samples = num_samples
+        self.warmup_samples = check_nonnegative_int("warmup_samples", warmup_samples)
+        if not sparsity_weight >= 0:
+            raise ValueError(f"sparsity_weight must be >= 0, got {sparsity_weight}")
+        self.sparsity_weight = float(sparsity_weight)
+        self.grid_lr_scale = float(grid_lr_scale)
+
+    def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
+        """Clip, sample, skip empty cells, terminate early and render, touching each sample once.
+
+        Equivalent to sampler -> occupancy filter with early termination -> field on the kept
+        samples -> volume rendering, but the occupied samples' densities are computed once (with
+        gradient) and reused for the early-termination test, the grid corners once for density
+        and colour, and rendering runs on the kept samples packed (``(M,)`` with ray indices).
+        In training mode with ``sparsity_weight > 0`` the result also holds ``"sparsity"``.
+        """
+        outputs = tuple(outputs)
+        unknown = set(outputs) - set(RENDER_OUTPUTS)
+        if unknown:
+            raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {RENDER_OUTPUTS}")
+        rays = rays.flatten()
+        occ: OccupancyGrid = self.sample_filter
+        field: VoxelField = self.field
+        samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
+        clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
+        N, S = samples.mask.shape
+        ray_idx, samp_idx = samples.mask.nonzero(as_tuple=True)
+        t_mid = samples.t_mids[ray_idx, samp_idx]
+        delta = samples.deltas[ray_idx, samp_idx].float()
+        d = clipped.directions[ray_idx]
+        idx, w, inside = field.lookup(clipped.origins[ray_idx] + d * t_mid[:, None])
+        sigma = field.density_at(idx, w, inside)
+        if occ.early_stop_eps > 0 and sigma.numel():
+            keep = transmittance_mask(sigma, delta, occ.early_stop_eps, ray_idx, N)
+            if not bool(keep.all()):
+                sel = keep.nonzero(as_tuple=True)[0]
+                ray_idx, samp_idx, t_mid, delta, d = ray_idx[sel], samp_idx[sel], t_mid[sel], delta[sel], d[sel]
+                idx, w, sigma = idx[sel], w[sel], sigma[sel]
+        weights = volume_weights(sigma.float(), delta, ray_idx, N)
+        rgb = field.rgb_at(idx, w, d).float() if "rgb" in outputs else None
+        result = self.renderer.render(weights, rgb, t_mid.float(), [o for o in outputs if o != "weights"], background,
+                                      ray_indices=ray_idx, num_rays=N)
+        if "weights" in outputs:
+            result["weights"] = weights.new_zeros(N, S).index_put((ray_idx, samp_idx), weights)
+        if self.training and self.sparsity_weight > 0:
+            # the mean opacity of the evaluated samples (pushes density nothing needs towards 0)
+            alpha = -torch.expm1(-(sigma.float() * delta).clamp(max=80.0))
+            result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
+        return result
+
+    def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
+        """Colour MSE, plus ``sparsity_weight * mean(alpha)`` over the evaluated samples when training.
+
+        Without the second term, density that the photometric loss cannot see (black haze in front
+        of a black background, space no training ray crosses) stays where it started and keeps
+        cells occupied.
+        """
+        losses = {"rgb": F.mse_loss(outputs["rgb"], target)}
+        if "sparsity" in outputs:
+            losses["sparsity"] = self.sparsity_weight * outputs["sparsity"]
+        return losses
+
+    def before_step(self, step: int) -> None:
+        """Training hook: refresh the occupancy grid on its schedule; coarse sampling during its warm-up."""
+        warm = step <= self.sample_filter.warmup_steps
+        self.sampler.num_samples = self.warmup_samples if warm and self.warmup_samples else self.num_samples
+        self.sample_filter.update(step, self.field.density)
+
+    def param_groups(self, lr: float) -> list[dict]:
+        """Adam parameter groups: every table at ``lr * grid_lr_scale``, fused on CPU/CUDA."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
+        return [{"params": params, "lr": lr * self.grid_lr_scale, "fused": fused or None}]
+
+
+VOXEL_DEFAULTS = {
+    # field
+    "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
+    "resolution": 128,
+    "sh_degree": 0,
+    "density_scale": 25.0,
+    "initial_density": 0.01,
+    # sampling and empty-space skipping
+    "num_samples": 192,
+    "occupancy_resolution": 64,
+    "occupancy_alpha_threshold": 1e-3,
+    "occupancy_decay": 0.95,
+    "occupancy_update_every": 16,
+    "occupancy_warmup_steps": 64,
+    "warmup_samples": 48,
+    "sparsity_weight": 1e-2,
+    "early_stop_eps": 1e-4,
+    "background": None,
+    # training (read by toolkit.pipelines.train_nerf)
+    "batch_rays": 4096,
+    "lr": 0.1,
+    "lr_final": 0.01,
+}
+
+
+def build_voxel_model(cfg: dict) -> VoxelModel:
+    """Build the ``"fast"`` preset from a config dict (missing keys take :data:`VOXEL_DEFAULTS`).
+
+    Example:
+        >>> m = build_voxel_model({"resolution": 8, "occupancy_resolution": 4})
+        >>> m.field.resolution, m.sample_filter.resolution
+        ((8, 8, 8), 4)
+    """
+    cfg = dict(VOXEL_DEFAULTS, **{k: v for k, v in cfg.items() if k != "model"})
+    check_nonnegative_int("num_samples", cfg["num_samples"])
+    field = VoxelField(cfg["aabb"], cfg["resolution"], cfg["sh_degree"], cfg["density_scale"], cfg["initial_density"])
+    box = check_aabb(cfg["aabb"])
+    # the typical sample spacing: the box diagonal over the samples (an upper bound on a ray's step)
+    step = float((box[3:] - box[:3]).norm()) / max(cfg["num_samples"], 1)
+    occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
+                        alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
+                        update_every=cfg["occupancy_update_every"],
+                        warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
+    return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
+                      warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"])
+
+
+VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
