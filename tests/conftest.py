@@ -1,5 +1,10 @@
 """Shared fixtures for the test suite: the real-data path helper and the Lego fixture.
 
+The tests mirror the package: ``core/`` (cameras, rays, samplers, encodings, fields, rendering,
+occupancy), ``models/``, ``data/``, ``pipelines/`` (commands end to end), ``calibration``; the
+helper modules beside this file (``pipeline_fixtures``, ``calibration_fixtures``) import from any
+of them. End-to-end runs carry the ``slow`` marker: ``python -m pytest -m "not slow"`` skips them.
+
 The data folder is ``../shared/data`` beside the repository root (``<repo>/../shared/data``),
 overridable with the environment variable ``TOOLKIT_DATA``. Tests that need a file skip with a
 reason when it is absent.
@@ -8,11 +13,14 @@ reason when it is absent.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the helper modules, for tests in subfolders
 
 LEGO_FILE = "lego_200x200.npz"
 

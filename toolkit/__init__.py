@@ -9,7 +9,11 @@ Compose the modules in your own code::
     from toolkit.fields import NeRFField, NeuralField2D
     from toolkit.rendering import VolumeRenderer, volume_weights
 
-or run the pipelines behind the ``toolkit`` command (``toolkit --help``).
+or run the pipelines behind the ``toolkit`` command (``toolkit --help``). Value checks on inputs (NaN,
+rigid poses, ``near <= far``) can be switched off in a hot loop: ``with toolkit.value_checks(False):``.
 """
 
+from ._checks import value_checks
+
 __version__ = "0.1.0"
+__all__ = ["value_checks", "__version__"]

@@ -1,14 +1,42 @@
 """Input checks shared by the library: each raises a ``ValueError`` that names the argument.
 
 They run before any work, so a bad call fails fast with a message instead of a shape error deep
-inside a matrix product.
+inside a matrix product. Shape and type checks are free; *value* checks (NaN/inf, rigid poses,
+``near <= far``) read tensor values, which on a GPU is a host sync per call. Like kornia's
+checks they can be switched off where the inputs are known good (a hot loop over validated data):
+``with toolkit.value_checks(False): ...``, or ``TOOLKIT_VALUE_CHECKS=0`` in the environment.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 from typing import Sequence
 
 import torch
+
+_VALUE_CHECKS = os.environ.get("TOOLKIT_VALUE_CHECKS", "1") != "0"
+
+
+def value_checks_enabled() -> bool:
+    """Whether value checks (those that read tensor values) run; see :func:`value_checks`."""
+    return _VALUE_CHECKS
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool):
+    """Turn the value checks on or off inside a ``with`` block (shape checks always run).
+
+    >>> with value_checks(False):
+    ...     check_finite("x", torch.tensor([float("nan")])).shape   # not read, so no error
+    torch.Size([1])
+    """
+    global _VALUE_CHECKS
+    previous, _VALUE_CHECKS = _VALUE_CHECKS, bool(enabled)
+    try:
+        yield
+    finally:
+        _VALUE_CHECKS = previous
 
 
 def check_tensor(name: str, x, ndim_min: int | None = None) -> torch.Tensor:
@@ -35,8 +63,8 @@ def check_last_dims(name: str, x: torch.Tensor, dims: Sequence[int]) -> torch.Te
 
 
 def check_finite(name: str, x: torch.Tensor) -> torch.Tensor:
-    """Raise ``ValueError`` if ``x`` holds NaN or inf."""
-    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+    """Raise ``ValueError`` if ``x`` holds NaN or inf (a value check)."""
+    if _VALUE_CHECKS and x.is_floating_point() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} holds NaN or inf values")
     return x
 
@@ -55,6 +83,8 @@ def check_rigid(name: str, T: torch.Tensor, atol: float = 1e-3) -> torch.Tensor:
     ValueError: c2w is not a rigid transform: last row must be [0, 0, 0, 1]
     """
     check_last_dims(name, T, (4, 4))
+    if not _VALUE_CHECKS:
+        return T
     check_finite(name, T)
     Td = T.detach().to(torch.float64)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=T.device)

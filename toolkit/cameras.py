@@ -246,7 +246,8 @@ def interpolate_poses(c2w_a: torch.Tensor, c2w_b: torch.Tensor, ts: torch.Tensor
     """Poses along the geodesic (screw motion) from ``c2w_a`` to ``c2w_b``, with kornia's ``Se3``.
 
     ``T(t) = T_a exp(t log(T_a^-1 T_b))``: rotation and translation move together at a constant
-    rate; ``t = 0`` gives ``c2w_a`` and ``t = 1`` gives ``c2w_b``.
+    rate; ``t = 0`` gives ``c2w_a`` and ``t = 1`` gives ``c2w_b``. Differentiable in the poses and in
+    ``ts`` (e.g. to optimise a camera path).
 
     Args:
         c2w_a, c2w_b: ``(4, 4)`` rigid camera-to-world poses.
@@ -271,11 +272,11 @@ def interpolate_poses(c2w_a: torch.Tensor, c2w_b: torch.Tensor, ts: torch.Tensor
     A = Se3.from_matrix(c2w_a.double()[None])
     B = Se3.from_matrix(c2w_b.double()[None])
     delta = (A.inverse() * B).log()  # (1, 6)
-    out = []
-    with torch.no_grad():
-        for t in ts.double().flatten():
-            out.append((A * Se3.exp(delta * t)).matrix()[0])
-    return torch.stack(out).to(dtype) if out else torch.zeros(0, 4, 4, dtype=dtype)
+    t = ts.double().flatten()
+    if not t.numel():
+        return torch.zeros(0, 4, 4, dtype=dtype, device=c2w_a.device)
+    # differentiable in both poses and in ts (kornia's Se3 exp/log are)
+    return (A * Se3.exp(delta * t[:, None])).matrix().to(dtype)
 
 
 @dataclass

@@ -107,7 +107,8 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
         resolution: ``d`` vertex counts, each ``>= 2``.
 
     Returns:
-        ``(idx, w)``: ``(M, 2^d)`` long flat row indices and ``(M, 2^d)`` float32 weights summing to 1.
+        ``(idx, w)``: ``(M, 2^d)`` long flat row indices and ``(M, 2^d)`` weights summing to 1 (float32;
+        float64 for float64 input), differentiable in ``x``.
 
     Example:
         >>> idx, w = grid_corners(torch.tensor([[0.5, 0.0]]), (3, 2))
@@ -116,7 +117,8 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
     """
     d = x.shape[-1]
     res = torch.as_tensor(list(resolution), device=x.device)
-    p = x.float().clamp(0.0, 1.0) * (res - 1).float()
+    dtype = torch.float64 if x.dtype == torch.float64 else torch.float32
+    p = x.to(dtype).clamp(0.0, 1.0) * (res - 1).to(dtype)
     i0 = torch.minimum(p.floor().long(), res - 2)
     frac = p - i0
     strides = torch.ones(d, dtype=torch.long, device=x.device)
@@ -158,7 +160,7 @@ def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) ->
 
     Differentiable in ``table`` (its gradient is an ``index_add_``) and in ``w`` (a second gather,
     run only when ``w`` requires a gradient, so the coordinates behind it get one too).
-    Runs in float32 whatever the autocast state.
+    Runs in float32 whatever the autocast state (float64 when table and weights are float64).
 
     Example:
         >>> table = torch.arange(6.0).view(3, 2).requires_grad_()
@@ -172,8 +174,9 @@ def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) ->
         raise ValueError(f"idx and w must both have shape (M, K), got {tuple(idx.shape)} and {tuple(w.shape)}")
     if table.ndim != 2:
         raise ValueError(f"table must have shape (T, C), got {tuple(table.shape)}")
+    dtype = torch.float64 if table.dtype == torch.float64 and w.dtype == torch.float64 else torch.float32
     with torch.autocast(device_type=table.device.type, enabled=False):
-        return _Interp.apply(table.float(), idx, w.float())
+        return _Interp.apply(table.to(dtype), idx, w.to(dtype))
 
 
 def _check_coords(x: torch.Tensor, d: int) -> None:
@@ -356,7 +359,7 @@ def spherical_harmonics(directions: torch.Tensor, degree: int) -> torch.Tensor:
     check_last_dims("directions", directions, (3,))
     if degree not in (0, 1, 2):
         raise ValueError(f"degree must be 0, 1 or 2, got {degree}")
-    d = directions.float()
+    d = directions if directions.dtype == torch.float64 else directions.float()
     x, y, z = d.unbind(-1)
     out = [torch.full_like(x, _C0)]
     if degree >= 1:

@@ -270,8 +270,9 @@ class VoxelField(nn.Module):
 
     def _normalize(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_last_dims("positions", positions, (3,))
-        flat = positions.reshape(-1, 3).float()
-        lo, hi = self.aabb[:3], self.aabb[3:]
+        flat = positions.reshape(-1, 3)
+        flat = flat if flat.dtype == torch.float64 else flat.float()
+        lo, hi = self.aabb[:3].to(flat.dtype), self.aabb[3:].to(flat.dtype)
         x = (flat - lo) / (hi - lo)
         inside = ((x >= 0) & (x <= 1)).all(dim=-1)
         return x, inside

@@ -35,8 +35,12 @@ def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
     return mse_to_psnr(torch.mean((pred.detach().double() - target.detach().double()) ** 2))
 
 
-def ssim(pred: torch.Tensor, target: torch.Tensor, window_size: int = 11) -> float:
-    """Mean SSIM (kornia.metrics.ssim) of two ``(H, W, 3)`` or ``(B, H, W, 3)`` images in ``[0, 1]``.
+def ssim(pred: torch.Tensor, target: torch.Tensor, window_size: int = 11, padding: str = "valid") -> float:
+    """Mean SSIM (kornia.metrics.ssim, Gaussian window sigma 1.5) of ``(H, W, 3)`` or ``(B, H, W, 3)`` images in ``[0, 1]``.
+
+    ``padding="valid"`` (the default) averages only windows that lie inside the image, as
+    torchmetrics (what nerfstudio reports) and scikit-image do, so figures compare with published
+    NeRF tables; ``"same"`` also averages the zero-padded border windows (kornia's default, lower).
 
     Example:
         >>> img = torch.rand(32, 32, 3)
@@ -45,8 +49,12 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window_size: int = 11) -> flo
     """
     if pred.shape != target.shape:
         raise ValueError(f"pred and target shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    if padding not in ("valid", "same"):
+        raise ValueError(f"padding must be 'valid' or 'same', got {padding!r}")
     p, t = pred.detach().float(), target.detach().float()
     if p.ndim == 3:
         p, t = p[None], t[None]
+    if min(p.shape[1], p.shape[2]) < window_size:
+        raise ValueError(f"images of {p.shape[1]}x{p.shape[2]} are smaller than the {window_size}-pixel SSIM window")
     p, t = p.permute(0, 3, 1, 2), t.permute(0, 3, 1, 2)
-    return float(_kornia_ssim(p, t, window_size).mean())
+    return float(_kornia_ssim(p, t, window_size, padding=padding).mean())

@@ -17,7 +17,7 @@ import torch
 from kornia.geometry.camera.perspective import unproject_points
 from kornia.geometry.linalg import transform_points
 
-from ._checks import check_finite, check_last_dims, check_positive_int, check_rigid, check_tensor
+from ._checks import check_finite, check_last_dims, check_positive_int, check_rigid, check_tensor, value_checks_enabled
 from .cameras import Cameras
 
 __all__ = [
@@ -174,9 +174,11 @@ class RayBundle:
             v = getattr(self, name)
             if v.shape != (*shape, 1):
                 raise ValueError(f"{name} must have shape {(*shape, 1)}, got {tuple(v.shape)}")
-        if self.near.numel() and bool((self.near > self.far).any()):
+        if not value_checks_enabled() or not self.near.numel():
+            return
+        if bool((self.near > self.far).any()):
             raise ValueError("near must not exceed far on any ray")
-        if self.near.numel() and bool((self.near < 0).any()):
+        if bool((self.near < 0).any()):
             raise ValueError("near must be non-negative")
 
     @classmethod
@@ -205,8 +207,13 @@ class RayBundle:
         return self.shape.numel()
 
     def _map(self, fn) -> "RayBundle":
-        kw = {f.name: (None if getattr(self, f.name) is None else fn(getattr(self, f.name))) for f in fields(self)}
-        return RayBundle(**kw)
+        # a slice, reshape or copy of a checked bundle is valid: it is built without re-checking
+        # (no host sync per chunk when a renderer splits an image into chunks)
+        out = object.__new__(RayBundle)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            object.__setattr__(out, f.name, None if v is None else fn(v))
+        return out
 
     def __getitem__(self, index) -> "RayBundle":
         return self._map(lambda t: t[index])

@@ -40,7 +40,8 @@ class SceneDataset:
     """Posed images of one scene, split into train / val / test.
 
     Attributes:
-        train, val, test: the splits (``val``/``test`` may be ``None``).
+        train, val, test: the splits (any may be ``None``: a held-out file may hold only a test
+            split; a job asks for the split it needs with :meth:`split`).
         near, far: the ray interval to render.
         background: the colour the images were composited on, ``(3,)`` floats, or ``None``.
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units, or ``None``
@@ -55,7 +56,7 @@ class SceneDataset:
         (torch.Size([3, 8, 8, 3]), (8, 8))
     """
 
-    train: Split
+    train: Optional[Split] = None
     val: Optional[Split] = None
     test: Optional[Split] = None
     near: float = 2.0
@@ -73,4 +74,6 @@ class SceneDataset:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return self.train.cameras.height, self.train.cameras.width
+        """``(H, W)`` of the dataset's cameras (every split has the same)."""
+        first = next(s for s in (self.train, self.val, self.test) if s is not None)
+        return first.cameras.height, first.cameras.width

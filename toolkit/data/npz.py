@@ -21,7 +21,8 @@ from .dataset import SceneDataset, Split
 
 __all__ = ["load_npz", "save_npz", "REQUIRED_KEYS"]
 
-REQUIRED_KEYS = ("images_train", "c2ws_train", "focal")
+REQUIRED_KEYS = ("focal",)  # or K; and at least one split: c2ws_<split>, with images_<split> in one of them
+SPLITS = ("train", "val", "test")
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
@@ -54,8 +55,13 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         path: the file.
         near, far: override the file's ``near``/``far`` (default 2 and 6 when the file has none).
 
+    Every split the file has is loaded (``c2ws_<split>``, with ``images_<split>`` where present); a
+    file holding only a test split loads too (``toolkit eval --split test`` on a held-out file).
+    Which split a job needs is checked where it is used (``SceneDataset.split``).
+
     Raises:
-        ToolkitError: missing keys, images and poses of different counts, bad poses.
+        ToolkitError: no focal/K, no split, no split with images, images and poses of different
+            counts, bad poses.
 
     Example:
         >>> import tempfile, os
@@ -73,11 +79,19 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         keys = set(data.files)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise ToolkitError(f"cannot read {path} as an .npz file: {e}") from None
-    missing = [k for k in REQUIRED_KEYS if k not in keys]
+    layout = "a CS180 dataset has images_train, c2ws_train, focal, and the val/test splits"
+    present = [name for name in SPLITS if f"c2ws_{name}" in keys or f"images_{name}" in keys]
+    missing = [f"c2ws_{name}" for name in present if f"c2ws_{name}" not in keys]
+    if "K" not in keys and "focal" not in keys:
+        missing.append("focal")
+    if not present:
+        missing = ["images_train", "c2ws_train"] + missing
     if missing:
-        raise ToolkitError(f"{path} lacks the keys {missing} (a CS180 dataset has {list(REQUIRED_KEYS)} and the val/test splits)")
-    images_train = _images_to_float("images_train", data["images_train"])
-    _, H, W, _ = images_train.shape
+        raise ToolkitError(f"{path} lacks the keys {missing} ({layout})")
+    images = {name: _images_to_float(f"images_{name}", data[f"images_{name}"]) for name in present if f"images_{name}" in keys}
+    if not images:
+        raise ToolkitError(f"{path} has poses but no images in any split (images_train, images_val or images_test)")
+    _, H, W, _ = next(iter(images.values())).shape
     if "K" in keys:
         K = torch.from_numpy(np.asarray(data["K"], dtype=np.float32))
         if K.shape != (3, 3):
@@ -91,18 +105,15 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
     def split(name: str) -> Split | None:
         ck, ik = f"c2ws_{name}", f"images_{name}"
         if ck not in keys:
-            if ik in keys:
-                raise ToolkitError(f"{path} has {ik} but no {ck}")
             return None
         c2ws = data[ck]
-        images = _images_to_float(ik, data[ik]) if ik in keys else None
-        if images is not None and images.shape[0] != c2ws.shape[0]:
-            raise ToolkitError(f"{path}: {ik} holds {images.shape[0]} images but {ck} holds {c2ws.shape[0]} poses")
-        if images is not None and images.shape[1:3] != (H, W):
-            raise ToolkitError(f"{path}: {ik} are {images.shape[1]}x{images.shape[2]}, train images are {H}x{W}")
-        return Split(_cameras(ck, c2ws, K, H, W), images)
+        imgs = images.get(name)
+        if imgs is not None and imgs.shape[0] != c2ws.shape[0]:
+            raise ToolkitError(f"{path}: {ik} holds {imgs.shape[0]} images but {ck} holds {c2ws.shape[0]} poses")
+        if imgs is not None and imgs.shape[1:3] != (H, W):
+            raise ToolkitError(f"{path}: {ik} are {imgs.shape[1]}x{imgs.shape[2]}, other images are {H}x{W}")
+        return Split(_cameras(ck, c2ws, K, H, W), imgs)
 
-    train = split("train")
     n = float(np.asarray(data["near"])) if "near" in keys else 2.0
     f = float(np.asarray(data["far"])) if "far" in keys else 6.0
     n = n if near is None else near
@@ -115,7 +126,7 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
             raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
         aabb = tuple(float(v) for v in box)
-    return SceneDataset(train=train, val=split("val"), test=split("test"), near=n, far=f, aabb=aabb, source=str(path))
+    return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb, source=str(path))
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,

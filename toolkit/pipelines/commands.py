@@ -128,9 +128,10 @@ def _train(args) -> int:
     if args.no_view_dependence:
         overrides["view_dependent"] = False
     try:
-        cfg = model_config(args.model, **overrides)
+        model_config(args.model, **overrides)  # unknown model or setting: one error line before any work
     except ValueError as e:
         raise ToolkitError(str(e)) from None
+    cfg = {"model": args.model, **overrides}
     res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
                      val_views=args.val_views, checkpoint_every=args.checkpoint_every,
                      checkpoint_minutes=args.checkpoint_minutes, resume=args.resume,

@@ -11,12 +11,16 @@ from .render import model_from_checkpoint
 
 __all__ = ["evaluate_checkpoint"]
 
+SSIM_WINDOW = 11
+
 
 def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192) -> dict:
     """Render every view of ``split`` (``images_<split>`` with ``c2ws_<split>``) and score it.
 
     Returns a JSON-able dict: ``split``, ``num_images``, ``psnr`` (mean of per-image PSNR, as
-    training's validation reports it), ``ssim``, ``psnr_per_image``, ``seconds_per_frame``.
+    training's validation reports it), ``ssim`` (valid windows, comparable with published NeRF
+    tables; ``ssim_window`` says so; ``None`` for images smaller than the window),
+    ``psnr_per_image``, ``seconds_per_frame``.
 
     Example:
         >>> import tempfile, os
@@ -48,13 +52,15 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     for i in range(len(sp)):
         out = model.render_image(sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
         psnrs.append(psnr(out["rgb"], sp.images[i]))
-        ssims.append(ssim(out["rgb"], sp.images[i]))
+        if min(sp.cameras.height, sp.cameras.width) >= SSIM_WINDOW:
+            ssims.append(ssim(out["rgb"], sp.images[i], SSIM_WINDOW))
     elapsed = time.perf_counter() - t0
     return {
         "split": split,
         "num_images": len(sp),
         "psnr": sum(psnrs) / len(psnrs),
-        "ssim": sum(ssims) / len(ssims),
+        "ssim": sum(ssims) / len(ssims) if ssims else None,
+        "ssim_window": "gaussian 11x11, sigma 1.5, valid windows only (as torchmetrics/nerfstudio and scikit-image)",
         "psnr_per_image": psnrs,
         "seconds_per_frame": elapsed / len(sp),
         "checkpoint_step": int(ckpt["step"]),

@@ -31,6 +31,7 @@ from typing import Optional
 import torch
 
 from .._atomic import atomic_path
+from .._checks import value_checks
 from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
@@ -168,8 +169,10 @@ def train_nerf(
 
     Args:
         dataset: the scene (needs a train split; val images for validation).
-        config: a model config (:func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and
-            ``lr_final`` are read from it.
+        config: a model config (``{"model": name, **settings}``; missing settings take the preset's
+            defaults, :func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and ``lr_final``
+            are read from it. The dataset's scene box (``dataset.aabb``) and background fill the
+            model's ``aabb`` / ``background`` when ``config`` does not set them.
         out_dir: where metrics, renders and the checkpoint go.
         steps, minutes: the budget (either may be ``None``, not both).
         val_every: validate (and log a ``val_psnr``) every so many steps.
@@ -209,6 +212,9 @@ def train_nerf(
     ckpt_path, metrics_path = out_dir / "checkpoint.pt", out_dir / "metrics.csv"
 
     cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
+    # scene facts the dataset knows travel into the model's config, unless the config sets them
+    if "aabb" in cfg and "aabb" not in config and dataset.aabb is not None:
+        cfg["aabb"] = list(dataset.aabb)
     if cfg.get("background") is None and dataset.background is not None:
         cfg["background"] = list(dataset.background)
     background = None if cfg.get("background") is None else torch.tensor(cfg["background"], dtype=torch.float32, device=device)
@@ -286,7 +292,8 @@ def train_nerf(
             for g in optimizer.param_groups:
                 g["lr"] = lr * g.get("base_lr_scale", 1.0)
             model.before_step(step)
-            rays, target = sampler.sample(batch)
+            with value_checks(False):  # the sampler's images and cameras were checked when it was built
+                rays, target = sampler.sample(batch)
             out = model(rays, outputs=("rgb",), background=background, generator=generator)
             losses = model.loss_dict(out, target)
             mse = losses["rgb"]

@@ -100,7 +100,7 @@ def test_field_density_is_zero_outside_the_box_and_sh_basis():
 def test_hooks_train_a_step_and_checkpoint_roundtrip():
     model = build_model(TINY)
     opt = torch.optim.Adam(model.param_groups(0.1), lr=0.1)
-    assert opt.param_groups[0].get("fused") in (True, None)
+    assert opt.param_groups[0]["fused"] is True  # float32 tables on the CPU take the fused Adam
     before = model.field.density_grid.table.detach().clone()
     for step in (1, 2, 3, 4):
         model.before_step(step)

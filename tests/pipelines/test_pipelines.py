@@ -12,6 +12,8 @@ import torch
 
 from pipeline_fixtures import TINY_MODEL, run_toolkit, tiny_dataset
 
+pytestmark = pytest.mark.slow  # end-to-end runs of the commands
+
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):

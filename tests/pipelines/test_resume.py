@@ -9,9 +9,12 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 
 from pipeline_fixtures import ROOT, TINY_MODEL, run_toolkit, tiny_dataset
+
+pytestmark = pytest.mark.slow  # end-to-end runs of the commands
 
 
 def test_sigkill_then_resume_continues_from_checkpoint(tmp_path):
@@ -42,6 +45,15 @@ def test_sigkill_then_resume_continues_from_checkpoint(tmp_path):
     k = killed["step"]
     assert k >= 20 and k % 10 == 0
 
+    # a resume with nothing left to train writes back exactly the weights it restored (a fresh
+    # initialisation, or a load that silently skipped a tensor, would differ)
+    run_toolkit("train", data, "--out", out, "--steps", k, "--val-every", 10, "--checkpoint-every", 10, *TINY_MODEL,
+                "--resume", "--quiet")
+    restored = torch.load(ckpt_path, weights_only=True)
+    assert restored["step"] == k
+    for n in killed["model"]:
+        assert torch.equal(killed["model"][n], restored["model"][n]), n
+
     target = k + 15
     run_toolkit("train", data, "--out", out, "--steps", target, "--val-every", 10, "--checkpoint-every", 10, *TINY_MODEL,
                 "--resume", "--quiet")
@@ -56,5 +68,5 @@ def test_sigkill_then_resume_continues_from_checkpoint(tmp_path):
     before = [float(r["seconds"]) for r in rows if int(r["step"]) <= k]
     after = [float(r["seconds"]) for r in rows if int(r["step"]) > k]
     assert after and min(after) >= max(before)
-    # the restored weights are the checkpoint's: the first resumed step starts from them, not from a fresh init
+    # and the resumed steps trained on from there
     assert not all(torch.equal(killed["model"][n], resumed["model"][n]) for n in killed["model"])

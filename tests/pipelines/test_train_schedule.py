@@ -1,0 +1,72 @@
+"""Training budgets: the learning rate follows a time budget, checkpoints come on a wall-clock interval."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import toolkit.pipelines.train_nerf as train_module
+from toolkit.cameras import Cameras, orbit_poses
+from toolkit.data import SceneDataset, Split
+from toolkit.pipelines.train_nerf import budget_fraction, lr_at, train_nerf
+
+TINY = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "batch_rays": 16,
+        "lr": 1e-2, "lr_final": 1e-4}
+
+
+def _dataset():
+    cams = Cameras.from_focal(5.0, orbit_poses(3, 4.0), 6, 6)
+    g = torch.Generator().manual_seed(0)
+    return SceneDataset(train=Split(cams, torch.rand(3, 6, 6, 3, generator=g)))
+
+
+def _decayed(lr: float) -> float:
+    """How far along the log-linear schedule from lr 1e-2 to 1e-4 an lr is (0 at the start, 1 at the end)."""
+    return math.log(1e-2 / lr) / math.log(1e-2 / 1e-4)
+
+
+def test_a_time_budget_ends_at_lr_final(tmp_path):
+    result = train_nerf(_dataset(), TINY, tmp_path, steps=None, minutes=0.03, log_every=1, progress=False)
+    lrs = [r["lr"] for r in result.history]
+    assert result.step > 20 and lrs == sorted(lrs, reverse=True)
+    assert _decayed(lrs[-1]) > 0.9, f"after the whole time budget the lr is {lrs[-1]:.3g}, not near lr_final 1e-4"
+    assert _decayed(lrs[len(lrs) // 2]) == pytest.approx(result.history[len(lrs) // 2]["seconds"] / 1.8, abs=0.1)
+
+
+def test_a_step_budget_decays_over_its_steps(tmp_path):
+    result = train_nerf(_dataset(), TINY, tmp_path, steps=40, log_every=1, progress=False)
+    assert [round(_decayed(r["lr"]), 6) for r in result.history][::13] == [round(s / 40, 6) for s in (1, 14, 27, 40)]
+
+
+def test_budget_fraction_takes_the_budget_that_ends_first():
+    assert budget_fraction(10, 30.0, 100, 1.0) == 0.5
+    assert budget_fraction(80, 30.0, 100, 1.0) == 0.8
+    assert budget_fraction(500, 300.0, 100, 1.0) == 1.0
+    assert lr_at({"lr": 1.0, "lr_final": 0.01}, 0.5) == pytest.approx(0.1)
+
+
+def test_checkpoints_on_a_wall_clock_interval(tmp_path, monkeypatch):
+    saved = []
+    real = train_module.save_checkpoint
+    monkeypatch.setattr(train_module, "save_checkpoint", lambda path, obj: (saved.append(obj["step"]), real(path, obj))[1])
+    train_nerf(_dataset(), TINY, tmp_path / "a", steps=6, val_every=1000, checkpoint_every=1000,
+               checkpoint_minutes=1e-9, progress=False)
+    assert saved == [1, 2, 3, 4, 5, 6, 6]  # every step (the interval has always passed), then the final one
+    saved.clear()
+    train_nerf(_dataset(), TINY, tmp_path / "b", steps=6, val_every=1000, checkpoint_every=1000, progress=False)
+    assert saved == [6]  # the default 5-minute interval never came: only the final checkpoint
+    with pytest.raises(ValueError, match="checkpoint_minutes"):
+        train_nerf(_dataset(), TINY, tmp_path / "c", steps=1, checkpoint_minutes=0, progress=False)
+
+
+def test_the_dataset_box_travels_into_the_model_unless_set(tmp_path):
+    ds = _dataset()
+    ds.aabb = (-0.5, -0.4, -0.3, 0.5, 0.4, 0.3)
+    fast = {"model": "fast", "resolution": 8, "occupancy_resolution": 4, "num_samples": 16, "batch_rays": 16}
+    r = train_nerf(ds, fast, tmp_path / "a", steps=1, progress=False)
+    assert r.model.field.aabb.tolist() == pytest.approx(list(ds.aabb))
+    assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["scene"]["aabb"] == pytest.approx(list(ds.aabb))
+    r = train_nerf(ds, dict(fast, aabb=[-1, -1, -1, 1, 1, 1]), tmp_path / "b", steps=1, progress=False)
+    assert r.model.field.aabb.tolist() == [-1, -1, -1, 1, 1, 1]
