@@ -62,7 +62,7 @@ def pack_offsets(ray_indices: torch.Tensor, num_rays: int) -> tuple[torch.Tensor
     """
     counts = torch.bincount(ray_indices, minlength=num_rays)
     starts = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(ray_indices.numel(), device=ray_indices.device) - starts[ray_indices]
+    slot = torch.arange(ray_indices.numel(), device=ray_indices.device) - starts.index_select(0, ray_indices)
     return slot, (int(counts.max()) if ray_indices.numel() else 0)
 
 
@@ -80,8 +80,10 @@ def _exclusive_cumsum(tau, ray_indices=None, num_rays=None):
     if ray_indices is None:
         return torch.cat([torch.zeros_like(tau[..., :1]), torch.cumsum(tau[..., :-1], dim=-1)], dim=-1)
     slot, K = pack_offsets(ray_indices, num_rays)
-    padded = tau.new_zeros(num_rays, K + 1).index_put((ray_indices, slot + 1), tau)
-    return torch.cumsum(padded, dim=-1)[ray_indices, slot]
+    # rows of K + 1 with a leading zero: the inclusive cumsum at a sample's slot is the sum in front of it
+    at = ray_indices * (K + 1) + slot  # flat indices: 1-D gathers and scatters are the fast ones
+    padded = tau.new_zeros(num_rays * (K + 1)).index_put((at + 1,), tau)
+    return torch.cumsum(padded.view(num_rays, K + 1), dim=-1).view(-1).index_select(0, at)
 
 
 def _check_samples(sigmas, deltas, ray_indices, num_rays):
