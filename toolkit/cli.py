@@ -8,7 +8,7 @@ import sys
 
 from .errors import ToolkitError
 
-COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands"]
+COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands", "toolkit.export_commands"]
 
 
 def parse_floats(text: str, n: int, name: str) -> list:
