@@ -160,7 +160,7 @@ def _keep_largest(mesh, keep: int):
         out = conn
     else:
         top = np.argsort(-counts, kind="stable")[:keep]
-        out = conn.extract_cells(np.flatnonzero(np.isin(region, top))).extract_surface()
+        out = conn.extract_cells(np.flatnonzero(np.isin(region, top))).extract_surface(algorithm="dataset_surface")
     for name in ("RegionId", "vtkOriginalPointIds", "vtkOriginalCellIds"):
         for data in (out.point_data, out.cell_data):
             if name in data:
