@@ -419,3 +419,28 @@ def test_cli_bad_input_points_and_cameras(tmp_path, trained, capsys, args, expec
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], err
     assert os.listdir(tmp_path) == []
+
+
+def test_mesh_depth_render_matches_the_ray_sphere_intersection():
+    """pyvista's z-buffer as depth along unit rays, against the closed-form hit of a unit sphere."""
+    from toolkit.cameras import look_at
+    from toolkit.export import render_mesh_depth
+    from toolkit.rays import camera_rays
+
+    c2w = look_at(torch.tensor([0.3, 0.2, 4.0]), torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))
+    H, W = 60, 80
+    K = np.array([[80.0, 0, 46], [0, 80, 26], [0, 0, 1]])  # principal point off centre
+    depth = render_mesh_depth(pyvista.Sphere(radius=1.0, theta_resolution=200, phi_resolution=200), c2w.numpy(), K, H, W)
+    rays = camera_rays(Cameras.from_K(torch.tensor(K, dtype=torch.float32), c2w[None], H, W), 0, 0.0, 10.0)
+    o, d = rays.origins.double(), rays.directions.double()
+    b = (o * d).sum(-1)
+    disc = b * b - ((o * o).sum(-1) - 1.0)
+    truth = torch.where(disc >= 0, -b - disc.clamp_min(0).sqrt(), torch.tensor(float("nan"), dtype=torch.float64)).numpy()
+    hit = ~np.isnan(truth)
+    # silhouettes agree within half a pixel: fewer disagreeing pixels than half the disc's perimeter
+    # (measured: 38 of 1340 hit pixels; pyvista's silhouette sits about 0.4 px from the ray-traced one,
+    # the same in pixels at 60x80, 61x81 and 120x160: a rasterisation convention, not the camera)
+    perimeter = 2 * math.pi * math.sqrt(hit.sum() / math.pi)
+    assert (np.isnan(depth) != ~hit).sum() < 0.5 * perimeter
+    # measured: median 0.0075, mean 0.013 (scene units; the camera is 3 from the surface)
+    assert np.nanmedian(np.abs(depth - truth)) < 0.015

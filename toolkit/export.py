@@ -33,7 +33,7 @@ from ._atomic import atomic_path
 from .errors import ToolkitError
 
 __all__ = ["MESH_FORMATS", "SCENE_FORMATS", "grid_shape", "default_level", "sample_density", "extract_mesh",
-           "ray_colors", "extract_points", "camera_scene", "scene_polydata", "save_mesh", "save_scene"]
+           "ray_colors", "extract_points", "render_mesh_depth", "camera_scene", "scene_polydata", "save_mesh", "save_scene"]
 
 MESH_FORMATS = (".ply", ".obj", ".stl", ".vtk", ".glb")
 SCENE_FORMATS = (".glb", ".ply", ".obj", ".stl", ".vtk")
@@ -299,6 +299,54 @@ def extract_points(model, cameras, near: float, far: float, acc_thresh: float = 
     if len(points):
         cloud.point_data["rgb"] = np.clip(np.round(colors * 255.0), 0, 255).astype(np.uint8)
     return cloud
+
+
+def render_mesh_depth(mesh, c2w, K, height: int, width: int, near: Optional[float] = None,
+                      far: Optional[float] = None) -> np.ndarray:
+    """The distance along each pixel-centre ray to ``mesh``, rendered by pyvista (offscreen z-buffer).
+
+    The pinhole camera ``c2w`` ``(4, 4)`` (OpenCV axes) with intrinsics ``K`` ``(3, 3)`` (square
+    pixels: ``fy`` sets the field of view; the principal point shifts the window) is rebuilt as a
+    VTK camera; the z-buffer's depth along the optical axis is divided by the cosine of each ray's
+    angle to it, so the result compares with a field's depth along unit rays. The clipping planes
+    ``near``/``far`` default to the mesh's bounding sphere seen from the camera (a tight range keeps
+    the z-buffer precise). Returns ``(H, W)`` float64, ``nan`` where no surface is seen.
+
+    Example:
+        >>> import pyvista
+        >>> from toolkit.cameras import look_at
+        >>> c2w = look_at(torch.tensor([0.0, 0, 4]), torch.zeros(3), torch.tensor([0.0, 1, 0])).numpy()
+        >>> K = np.array([[40.0, 0, 16], [0, 40, 16], [0, 0, 1]])
+        >>> d = render_mesh_depth(pyvista.Sphere(radius=1.0, theta_resolution=64, phi_resolution=64), c2w, K, 32, 32)
+        >>> round(float(d[16, 16]), 2), bool(np.isnan(d[0, 0]))
+        (3.0, True)
+    """
+    pv = _pv()
+    c2w = np.asarray(c2w, dtype=np.float64).reshape(4, 4)
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    b = np.asarray(mesh.bounds, dtype=np.float64)
+    centre, radius = 0.5 * (b[0::2] + b[1::2]), 0.5 * float(np.linalg.norm(b[1::2] - b[0::2]))
+    dist = float(np.linalg.norm(centre - c2w[:3, 3]))
+    far = far if far is not None else 1.01 * (dist + radius)
+    near = near if near is not None else max(1e-4 * far, 0.99 * (dist - radius))
+    pl = pv.Plotter(off_screen=True, window_size=[int(width), int(height)])
+    try:
+        pl.add_mesh(mesh, color="white", lighting=False)
+        cam = pl.camera
+        eye, fwd, up = c2w[:3, 3], c2w[:3, 2], -c2w[:3, 1]
+        cam.position, cam.focal_point, cam.up = tuple(eye), tuple(eye + fwd), tuple(up)
+        cam.view_angle = math.degrees(2.0 * math.atan(0.5 * height / K[1, 1]))
+        cam.SetWindowCenter(-2.0 * (K[0, 2] - 0.5 * width) / width, 2.0 * (K[1, 2] - 0.5 * height) / height)
+        cam.clipping_range = (near, far)
+        pl.camera_set = True  # keep this camera: show() would otherwise reset it to fit the mesh
+        pl.show(auto_close=False)
+        z = -np.asarray(pl.get_image_depth(fill_value=np.nan, reset_camera_clipping_range=False), dtype=np.float64)
+        z[~(z < near + 0.9999 * (far - near))] = np.nan  # the far plane: background
+    finally:
+        pl.close()
+    u = (np.arange(width) + 0.5 - K[0, 2]) / K[0, 0]
+    v = (np.arange(height) + 0.5 - K[1, 2]) / K[1, 1]
+    return z * np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)
 
 
 def camera_scene(c2ws, K, height: int, width: int, images=None, aabb=None, tag_size: Optional[float] = None,
