@@ -424,13 +424,13 @@ def test_cli_bad_input_points_and_cameras(tmp_path, trained, capsys, args, expec
 def test_mesh_depth_render_matches_the_ray_sphere_intersection():
     """pyvista's z-buffer as depth along unit rays, against the closed-form hit of a unit sphere."""
     from toolkit.cameras import look_at
-    from toolkit.export import render_mesh_depth
+    from toolkit.export import render_mesh
     from toolkit.rays import camera_rays
 
     c2w = look_at(torch.tensor([0.3, 0.2, 4.0]), torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))
     H, W = 60, 80
     K = np.array([[80.0, 0, 46], [0, 80, 26], [0, 0, 1]])  # principal point off centre
-    depth = render_mesh_depth(pyvista.Sphere(radius=1.0, theta_resolution=200, phi_resolution=200), c2w.numpy(), K, H, W)
+    _, depth = render_mesh(pyvista.Sphere(radius=1.0, theta_resolution=200, phi_resolution=200), c2w.numpy(), K, H, W)
     rays = camera_rays(Cameras.from_K(torch.tensor(K, dtype=torch.float32), c2w[None], H, W), 0, 0.0, 10.0)
     o, d = rays.origins.double(), rays.directions.double()
     b = (o * d).sum(-1)

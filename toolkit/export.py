@@ -33,7 +33,7 @@ from ._atomic import atomic_path
 from .errors import ToolkitError
 
 __all__ = ["MESH_FORMATS", "SCENE_FORMATS", "grid_shape", "default_level", "sample_density", "extract_mesh",
-           "ray_colors", "extract_points", "render_mesh_depth", "camera_scene", "scene_polydata", "save_mesh", "save_scene"]
+           "ray_colors", "extract_points", "render_mesh", "camera_scene", "scene_polydata", "save_mesh", "save_scene"]
 
 MESH_FORMATS = (".ply", ".obj", ".stl", ".vtk", ".glb")
 SCENE_FORMATS = (".glb", ".ply", ".obj", ".stl", ".vtk")
@@ -301,25 +301,27 @@ def extract_points(model, cameras, near: float, far: float, acc_thresh: float = 
     return cloud
 
 
-def render_mesh_depth(mesh, c2w, K, height: int, width: int, near: Optional[float] = None,
-                      far: Optional[float] = None) -> np.ndarray:
-    """The distance along each pixel-centre ray to ``mesh``, rendered by pyvista (offscreen z-buffer).
+def render_mesh(mesh, c2w, K, height: int, width: int, near: Optional[float] = None,
+                far: Optional[float] = None) -> tuple[np.ndarray, np.ndarray]:
+    """``mesh`` seen by a pinhole camera, rendered by pyvista offscreen: ``(image, depth)``.
 
-    The pinhole camera ``c2w`` ``(4, 4)`` (OpenCV axes) with intrinsics ``K`` ``(3, 3)`` (square
-    pixels: ``fy`` sets the field of view; the principal point shifts the window) is rebuilt as a
-    VTK camera; the z-buffer's depth along the optical axis is divided by the cosine of each ray's
-    angle to it, so the result compares with a field's depth along unit rays. The clipping planes
-    ``near``/``far`` default to the mesh's bounding sphere seen from the camera (a tight range keeps
-    the z-buffer precise). Returns ``(H, W)`` float64, ``nan`` where no surface is seen.
+    The camera ``c2w`` ``(4, 4)`` (OpenCV axes) with intrinsics ``K`` ``(3, 3)`` (square pixels:
+    ``fy`` sets the field of view; the principal point shifts the window) is rebuilt as a VTK
+    camera. ``image`` is ``(H, W, 3)`` uint8 (the ``"rgb"`` vertex colours if any, else grey, lit,
+    on white). ``depth`` is ``(H, W)`` float64, the distance along each pixel-centre ray (the
+    z-buffer's depth along the optical axis divided by the cosine of the ray's angle to it, so it
+    compares with a field's depth along unit rays), ``nan`` where no surface is seen. The clipping
+    planes ``near``/``far`` default to the mesh's bounding sphere seen from the camera (a tight
+    range keeps the z-buffer precise).
 
     Example:
         >>> import pyvista
         >>> from toolkit.cameras import look_at
         >>> c2w = look_at(torch.tensor([0.0, 0, 4]), torch.zeros(3), torch.tensor([0.0, 1, 0])).numpy()
         >>> K = np.array([[40.0, 0, 16], [0, 40, 16], [0, 0, 1]])
-        >>> d = render_mesh_depth(pyvista.Sphere(radius=1.0, theta_resolution=64, phi_resolution=64), c2w, K, 32, 32)
-        >>> round(float(d[16, 16]), 2), bool(np.isnan(d[0, 0]))
-        (3.0, True)
+        >>> img, d = render_mesh(pyvista.Sphere(radius=1.0, theta_resolution=64, phi_resolution=64), c2w, K, 32, 32)
+        >>> img.shape, round(float(d[16, 16]), 2), bool(np.isnan(d[0, 0]))
+        ((32, 32, 3), 3.0, True)
     """
     pv = _pv()
     c2w = np.asarray(c2w, dtype=np.float64).reshape(4, 4)
@@ -331,7 +333,11 @@ def render_mesh_depth(mesh, c2w, K, height: int, width: int, near: Optional[floa
     near = near if near is not None else max(1e-4 * far, 0.99 * (dist - radius))
     pl = pv.Plotter(off_screen=True, window_size=[int(width), int(height)])
     try:
-        pl.add_mesh(mesh, color="white", lighting=False)
+        pl.set_background("white")
+        if "rgb" in mesh.point_data:
+            pl.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
+        else:
+            pl.add_mesh(mesh, color="lightgrey", smooth_shading=True)
         cam = pl.camera
         eye, fwd, up = c2w[:3, 3], c2w[:3, 2], -c2w[:3, 1]
         cam.position, cam.focal_point, cam.up = tuple(eye), tuple(eye + fwd), tuple(up)
@@ -340,14 +346,14 @@ def render_mesh_depth(mesh, c2w, K, height: int, width: int, near: Optional[floa
         cam.clipping_range = (near, far)
         pl.camera_set = True  # keep this camera: show() would otherwise reset it to fit the mesh
         pl.show(auto_close=False)
+        image = np.asarray(pl.screenshot(return_img=True))[..., :3].copy()
         z = -np.asarray(pl.get_image_depth(fill_value=np.nan, reset_camera_clipping_range=False), dtype=np.float64)
         z[~(z < near + 0.9999 * (far - near))] = np.nan  # the far plane: background
     finally:
         pl.close()
     u = (np.arange(width) + 0.5 - K[0, 2]) / K[0, 0]
     v = (np.arange(height) + 0.5 - K[1, 2]) / K[1, 1]
-    return z * np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)
-
+    return image, z * np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)
 
 def camera_scene(c2ws, K, height: int, width: int, images=None, aabb=None, tag_size: Optional[float] = None,
                  mesh=None, frustum_depth: Optional[float] = None, window_size=(1024, 768)):
