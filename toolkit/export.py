@@ -91,6 +91,7 @@ def sample_density(density_fn: Callable, aabb, resolution: int = 256, chunk: int
 
     ``density_fn`` maps positions ``(N, 3)`` (float32 tensors) to densities ``(N,)``. Positions are
     made ``chunk`` at a time from their flat indices, so memory beyond the volume is one chunk.
+    A ``nan`` density is stored as 0, an infinite one as the largest float32.
 
     Example:
         >>> vol, h = sample_density(lambda x: x.norm(dim=-1), [-1, -1, -1, 1, 1, 1], 3, chunk=5)
@@ -107,8 +108,8 @@ def sample_density(density_fn: Callable, aabb, resolution: int = 256, chunk: int
         idx = torch.arange(start, min(start + chunk, total), device=device)
         ijk = torch.stack([idx // (ny * nz), (idx // nz) % ny, idx % nz], dim=-1)
         pts = lo + ijk.to(torch.float32) * h
-        d = density_fn(pts)
-        vol[start:start + len(idx)] = d.reshape(-1).float().cpu().numpy()
+        d = torch.nan_to_num(density_fn(pts).reshape(-1).float(), nan=0.0)  # inf -> the largest float32
+        vol[start:start + len(idx)] = d.cpu().numpy()
     return vol.reshape(nx, ny, nz), h
 
 
@@ -212,9 +213,6 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
     if level is None:
         level = default_level(h)
     level = float(level)
-    finite = np.isfinite(vol)
-    if not finite.all():
-        vol = np.where(finite, vol, np.float32(0.0))
     vmin, vmax = float(vol.min()), float(vol.max())
     if not vmin < level < vmax:
         raise ToolkitError(f"empty surface: the density in the box lies in [{vmin:.4g}, {vmax:.4g}] and never crosses "
