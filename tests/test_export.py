@@ -230,6 +230,7 @@ def test_mesh_formats_read_back(tmp_path, coloured_mesh, ext):
         assert back.n_points == coloured_mesh.n_points and back.n_cells == coloured_mesh.n_cells
         # glTF is y-up: the exporter turns the z-up scene, so the z extent becomes the y extent
         assert np.allclose(np.ptp(back.points, axis=0)[[0, 2, 1]], np.ptp(coloured_mesh.points, axis=0), atol=1e-5)
+        assert back.point_data["COLOR_0"].shape[0] == coloured_mesh.n_points  # vertex colours travel
     else:
         assert back.n_points == coloured_mesh.n_points and back.n_cells == coloured_mesh.n_cells
         assert np.allclose(np.sort(back.points, axis=0), np.sort(coloured_mesh.points, axis=0), atol=1e-5)

@@ -185,6 +185,7 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
         color_model: a ray model (``model(rays, outputs, background)``); each vertex gets the colour
             seen looking at it along minus its normal (:func:`ray_colors`, rays 4 voxels long).
         color_fn: or positions ``(N, 3)`` -> colours ``(N, 3)`` in [0, 1], queried at the vertices.
+        device: where the positions are made (the density function's device).
 
     Returns:
         a ``pyvista.PolyData`` of triangles with outward point normals (``"Normals"``) and, with a
@@ -217,11 +218,11 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
     if not vmin < level < vmax:
         raise ToolkitError(f"empty surface: the density in the box lies in [{vmin:.4g}, {vmax:.4g}] and never crosses "
                            f"level {level:.4g}; choose a level in that range or check the box")
-    verts, faces, normals, _ = marching_cubes(vol, level=level, spacing=(h, h, h), gradient_direction="descent")
+    verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(h, h, h), gradient_direction="descent")
     del vol
     verts = verts.astype(np.float64) + box[:3]
-    # skimage winds the triangles with normals pointing up the gradient; reverse them so the faces
-    # (and the normals pyvista computes from them) point out of the dense region, like `normals`
+    # skimage winds the triangles so that their normals point up the density's gradient; reversed,
+    # the faces (and the point normals computed from them) point out of the dense region
     faces = faces[:, ::-1]
     cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces.astype(np.int64)]).ravel()
     mesh = pv.PolyData(verts, faces=cells)
