@@ -106,13 +106,13 @@ def cost_child(resolution: int, chunk: int) -> dict:
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1), "chunk": chunk}
 
 
-def lego(checkpoint: str, resolution: int, views: int) -> dict:
+def lego(checkpoint: str, resolution: int, views: int, fractions) -> dict:
     import numpy as np
     import torch
 
-    from toolkit.cameras import Cameras
     from toolkit.data import load_dataset
-    from toolkit.export import extract_mesh, render_mesh
+    from toolkit.errors import ToolkitError
+    from toolkit.export import default_level, mesh_from_volume, render_mesh, sample_density
     from toolkit.export_commands import scene_box
     from toolkit.pipelines.render import model_from_checkpoint, render_image
 
@@ -121,32 +121,44 @@ def lego(checkpoint: str, resolution: int, views: int) -> dict:
     box = scene_box(None, ckpt)
     t0 = time.perf_counter()
     with torch.no_grad():
-        mesh = extract_mesh(model.density, box, resolution)
-    export_s = time.perf_counter() - t0
+        vol, h = sample_density(model.density, box, resolution)
+    sample_s = time.perf_counter() - t0
     scene = ckpt["scene"]
     ds = load_dataset(scene["data"])
     val = ds.split("val")
     n = min(views, len(val))
-    errs, missed, opaque = [], 0, 0
-    for i in range(n):
+    fields = []
+    for i in range(n):  # the field's depth, once per view
         out = render_image(model, val.cameras, i, ds.near, ds.far, ("depth", "opacity"))
         acc = out["opacity"][..., 0].numpy()
-        field = out["depth"][..., 0].numpy() / np.maximum(acc, 1e-6)
-        _, mdepth = render_mesh(mesh, val.cameras.c2w[i].numpy(), val.cameras.K[i].numpy(), val.cameras.height,
-                                val.cameras.width)
-        m = acc > 0.5
-        opaque += int(m.sum())
-        hit = m & np.isfinite(mdepth)
-        missed += int((m & ~np.isfinite(mdepth)).sum())
-        errs.append(np.abs(mdepth[hit] - field[hit]))
-    e = np.concatenate(errs)
+        fields.append((out["depth"][..., 0].numpy() / np.maximum(acc, 1e-6), acc > 0.5))
+    rows = []
+    for frac in fractions:
+        level = frac * default_level(h)
+        t0 = time.perf_counter()
+        try:
+            mesh = mesh_from_volume(vol, box[:3], h, level)
+        except ToolkitError as e:
+            rows.append({"fraction": frac, "level": level, "error": str(e)})
+            continue
+        mc_s = time.perf_counter() - t0
+        errs, missed, opaque = [], 0, 0
+        for i, (field, m) in enumerate(fields):
+            _, mdepth = render_mesh(mesh, val.cameras.c2w[i].numpy(), val.cameras.K[i].numpy(), val.cameras.height,
+                                    val.cameras.width)
+            opaque += int(m.sum())
+            hit = m & np.isfinite(mdepth)
+            missed += int((m & ~np.isfinite(mdepth)).sum())
+            errs.append(np.abs(mdepth[hit] - field[hit]))
+        e = np.concatenate(errs)
+        rows.append({"fraction": frac, "level": level, "vertices": mesh.n_points, "faces": mesh.n_cells,
+                     "marching_cubes_s": mc_s, "opaque_pixels": opaque, "median": float(np.median(e)) if e.size else float("nan"),
+                     "p90": float(np.percentile(e, 90)) if e.size else float("nan"), "missed": missed / max(1, opaque)})
     hist = ckpt.get("history") or []
-    val_psnr = next((h.get("val_psnr") for h in reversed(hist) if h.get("val_psnr") not in (None, "")), None)
+    val_psnr = next((r.get("val_psnr") for r in reversed(hist) if r.get("val_psnr") not in (None, "")), None)
     return {"checkpoint": checkpoint, "train_step": ckpt.get("step"), "train_seconds": round(float(ckpt.get("seconds", 0)), 1),
-            "val_psnr": val_psnr, "box": box, "resolution": resolution, "level": float(mesh.field_data["level"][0]),
-            "voxel": float(mesh.field_data["voxel"][0]), "vertices": mesh.n_points, "faces": mesh.n_cells,
-            "export_s": round(export_s, 1), "views": n, "opaque_pixels": opaque, "median_abs_depth_error": float(np.median(e)),
-            "p90_abs_depth_error": float(np.percentile(e, 90)), "mesh_missed_share": missed / max(1, opaque)}
+            "val_psnr": val_psnr, "box": box, "resolution": resolution, "voxel": h, "sample_s": round(sample_s, 1),
+            "views": n, "rows": rows}
 
 
 def main() -> None:
@@ -158,12 +170,18 @@ def main() -> None:
     p.add_argument("--checkpoint", help="a --model fast run on Lego (optional)")
     p.add_argument("--lego-resolution", type=int, default=256)
     p.add_argument("--views", type=int, default=10)
+    p.add_argument("--level-fractions", default="1,0.5,0.25,0.125", help="Lego levels, as fractions of ln 2 / voxel")
+    p.add_argument("--skip-synthetic", action="store_true", help="only the Lego part (prints it, writes nothing)")
     p.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         print(json.dumps(cost_child(args.child, args.chunk)))
         return
     load_before = _uptime()
+    if args.skip_synthetic:
+        print(json.dumps(lego(args.checkpoint, args.lego_resolution, args.views,
+                              [float(f) for f in args.level_fractions.split(",")]), indent=1))
+        return
     acc = accuracy([int(r) for r in args.accuracy_resolutions.split(",")])
     costs = []
     for res in (int(r) for r in args.resolutions.split(",")):
@@ -173,7 +191,8 @@ def main() -> None:
             raise SystemExit(proc.stderr)
         costs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(costs[-1], flush=True)
-    lg = lego(args.checkpoint, args.lego_resolution, args.views) if args.checkpoint else None
+    fractions = [float(f) for f in args.level_fractions.split(",")]
+    lg = lego(args.checkpoint, args.lego_resolution, args.views, fractions) if args.checkpoint else None
     load_after = _uptime()
     threads = os.environ.get("OMP_NUM_THREADS", "(unset)")
     lines = ["# Mesh export: accuracy, cost, Lego", "",
@@ -199,14 +218,20 @@ def main() -> None:
     if lg:
         lines += ["", "## Lego: the mesh's depth against the field's", "",
                   f"Checkpoint `{lg['checkpoint']}`: `--model fast`, {lg['train_step']} steps, {lg['train_seconds']} s of "
-                  f"training, val PSNR {lg['val_psnr']} dB. Mesh at {lg['resolution']} samples along the box "
-                  f"{lg['box']} (voxel {lg['voxel']:.4f}), default level {lg['level']:.1f}: {lg['vertices']} vertices, "
-                  f"{lg['faces']} faces, exported in {lg['export_s']} s.", "",
-                  f"Over {lg['views']} val views, {lg['opaque_pixels']} pixels with opacity > 0.5:", "",
-                  f"- median |mesh depth - field depth/opacity|: {lg['median_abs_depth_error']:.4f} scene units "
-                  f"({lg['median_abs_depth_error'] / lg['voxel']:.2f} voxels)",
-                  f"- 90th percentile: {lg['p90_abs_depth_error']:.4f} scene units ({lg['p90_abs_depth_error'] / lg['voxel']:.2f} voxels)",
-                  f"- pixels where the mesh shows no surface: {100 * lg['mesh_missed_share']:.2f} %"]
+                  f"training, val PSNR {lg['val_psnr']} dB. Density sampled at {lg['resolution']} samples along the box "
+                  f"{lg['box']} (voxel {lg['voxel']:.4f}) in {lg['sample_s']} s; meshes at several levels (the first is "
+                  f"the default, ln 2 / voxel), each rendered with pyvista from {lg['views']} val cameras and compared, on "
+                  "the pixels where the field's opacity is above 0.5, with the field's depth / opacity (scene units; the "
+                  "cameras are about 4 from the centre).", "",
+                  "| level | fraction of default | vertices | faces | opaque pixels | median abs depth error | "
+                  "90th percentile | share of those pixels the mesh misses |", "|---|---|---|---|---|---|---|---|"]
+        for r in lg["rows"]:
+            if "error" in r:
+                lines.append(f"| {r['level']:.1f} | {r['fraction']} | {r['error']} | | | | | |")
+                continue
+            lines.append(f"| {r['level']:.1f} | {r['fraction']} | {r['vertices']} | {r['faces']} | {r['opaque_pixels']} | "
+                         f"{r['median']:.4f} ({r['median'] / lg['voxel']:.2f} voxels) | {r['p90']:.4f} "
+                         f"({r['p90'] / lg['voxel']:.1f} voxels) | {100 * r['missed']:.1f} % |")
     text = "\n".join(lines) + "\n"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

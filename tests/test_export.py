@@ -150,6 +150,18 @@ def test_chunked_sampling_gives_the_same_mesh():
     assert a.n_points == b.n_points and np.allclose(a.points, b.points)
 
 
+def test_one_volume_several_levels():
+    """Sampling once and meshing at several levels gives what extract_mesh gives at each."""
+    from toolkit.export import mesh_from_volume, sample_density
+
+    vol, h = sample_density(smooth_sphere, BOX, 32)
+    for level in (None, 0.5 * BIG):
+        a = mesh_from_volume(vol, BOX[:3], h, level)
+        b = extract_mesh(smooth_sphere, BOX, 32, level=level)
+        assert np.allclose(a.points, b.points)
+    assert radial_error(mesh_from_volume(vol, BOX[:3], h, 0.5 * BIG), R).mean() < 0.1 * h  # sigmoid midpoint: R
+
+
 def test_vertex_colours_from_the_ray_model_match_the_field_colour():
     model = SphereRayModel()
     mesh = extract_mesh(model.density, BOX, 48, color_model=model)

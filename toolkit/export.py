@@ -32,7 +32,7 @@ import torch
 from ._atomic import atomic_path
 from .errors import ToolkitError
 
-__all__ = ["MESH_FORMATS", "SCENE_FORMATS", "grid_shape", "default_level", "sample_density", "extract_mesh",
+__all__ = ["MESH_FORMATS", "SCENE_FORMATS", "grid_shape", "default_level", "sample_density", "mesh_from_volume", "extract_mesh",
            "ray_colors", "extract_points", "render_mesh", "camera_scene", "scene_polydata", "save_mesh", "save_scene"]
 
 MESH_FORMATS = (".ply", ".obj", ".stl", ".vtk", ".glb")
@@ -169,10 +169,64 @@ def _keep_largest(mesh, keep: int):
     return out
 
 
+def mesh_from_volume(volume: np.ndarray, origin, voxel: float, level: Optional[float] = None, keep: Optional[int] = None,
+                     target_faces: Optional[int] = None):
+    """Marching cubes of a sampled density ``volume`` ``(nx, ny, nz)`` (sample ``[i, j, k]`` at
+    ``origin + voxel * (i, j, k)``, world units), as from :func:`sample_density`.
+
+    ``level`` defaults to :func:`default_level` of ``voxel``; ``keep`` and ``target_faces`` as in
+    :func:`extract_mesh`. Sampling once and calling this for several levels tries levels cheaply.
+    Returns a ``pyvista.PolyData`` of triangles with outward point normals (``"Normals"``);
+    ``field_data`` records ``level`` and ``voxel``.
+
+    Raises:
+        ToolkitError: the volume never crosses ``level`` (an empty surface).
+
+    Example:
+        >>> vol, h = sample_density(lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float(), [-1, -1, -1, 1, 1, 1], 24)
+        >>> [mesh_from_volume(vol, (-1, -1, -1), h, level).n_points > 0 for level in (1.0, 50.0)]
+        [True, True]
+    """
+    from skimage.measure import marching_cubes
+
+    pv = _pv()
+    if keep is not None and keep < 1:
+        raise ToolkitError(f"keep must be at least 1, got {keep}")
+    if target_faces is not None and target_faces < 4:
+        raise ToolkitError(f"target_faces must be at least 4, got {target_faces}")
+    volume = np.asarray(volume, dtype=np.float32)
+    if volume.ndim != 3 or min(volume.shape) < 2:
+        raise ValueError(f"volume must be (nx, ny, nz) with every size >= 2, got {volume.shape}")
+    h = float(voxel)
+    level = default_level(h) if level is None else float(level)
+    vmin, vmax = float(volume.min()), float(volume.max())
+    if not vmin < level < vmax:
+        raise ToolkitError(f"empty surface: the density in the box lies in [{vmin:.4g}, {vmax:.4g}] and never crosses "
+                           f"level {level:.4g}; choose a level in that range or check the box")
+    verts, faces, _, _ = marching_cubes(volume, level=level, spacing=(h, h, h), gradient_direction="descent")
+    verts = verts.astype(np.float64) + np.asarray(origin, dtype=np.float64).reshape(3)
+    # skimage winds the triangles so that their normals point up the density's gradient; reversed,
+    # the faces (and the point normals computed from them) point out of the dense region
+    faces = faces[:, ::-1]
+    cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces.astype(np.int64)]).ravel()
+    mesh = pv.PolyData(verts, faces=cells)
+    if keep is not None:
+        mesh = _keep_largest(mesh, int(keep))
+    if target_faces is not None and mesh.n_cells > target_faces:
+        mesh = mesh.triangulate().decimate(1.0 - target_faces / mesh.n_cells)
+    mesh = mesh.compute_normals(point_normals=True, cell_normals=False, split_vertices=False, auto_orient_normals=False,
+                                consistent_normals=False)
+    mesh.field_data["level"] = np.array([level])
+    mesh.field_data["voxel"] = np.array([h])
+    return mesh
+
+
 def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optional[float] = None,
                  chunk: int = 262144, keep: Optional[int] = None, target_faces: Optional[int] = None,
                  color_model=None, color_fn: Optional[Callable] = None, device=None):
     """A triangle mesh of the surface where the density equals ``level``, in world units.
+
+    :func:`sample_density` over the box, then :func:`mesh_from_volume`, then vertex colours.
 
     Args:
         density_fn: positions ``(N, 3)`` -> densities ``(N,)`` (e.g. ``model.density``).
@@ -202,36 +256,14 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
         >>> mesh.n_faces > 100, bool(abs(r.mean() - 0.5) < float(mesh.field_data["voxel"][0]))
         (True, True)
     """
-    from skimage.measure import marching_cubes
-
-    pv = _pv()
     if keep is not None and keep < 1:
         raise ToolkitError(f"keep must be at least 1, got {keep}")
     if target_faces is not None and target_faces < 4:
         raise ToolkitError(f"target_faces must be at least 4, got {target_faces}")
     box = _aabb(aabb)
     vol, h = sample_density(density_fn, box, resolution, chunk, device)
-    if level is None:
-        level = default_level(h)
-    level = float(level)
-    vmin, vmax = float(vol.min()), float(vol.max())
-    if not vmin < level < vmax:
-        raise ToolkitError(f"empty surface: the density in the box lies in [{vmin:.4g}, {vmax:.4g}] and never crosses "
-                           f"level {level:.4g}; choose a level in that range or check the box")
-    verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(h, h, h), gradient_direction="descent")
+    mesh = mesh_from_volume(vol, box[:3], h, level, keep, target_faces)
     del vol
-    verts = verts.astype(np.float64) + box[:3]
-    # skimage winds the triangles so that their normals point up the density's gradient; reversed,
-    # the faces (and the point normals computed from them) point out of the dense region
-    faces = faces[:, ::-1]
-    cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces.astype(np.int64)]).ravel()
-    mesh = pv.PolyData(verts, faces=cells)
-    if keep is not None:
-        mesh = _keep_largest(mesh, int(keep))
-    if target_faces is not None and mesh.n_cells > target_faces:
-        mesh = mesh.triangulate().decimate(1.0 - target_faces / mesh.n_cells)
-    mesh = mesh.compute_normals(point_normals=True, cell_normals=False, split_vertices=False, auto_orient_normals=False,
-                                consistent_normals=False)
     if color_model is not None or color_fn is not None:
         if color_model is not None:
             rgb = ray_colors(color_model, mesh.points, mesh.point_data["Normals"], 4.0 * h)
@@ -239,8 +271,6 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
             with torch.no_grad():
                 rgb = color_fn(torch.as_tensor(np.asarray(mesh.points), dtype=torch.float32)).float().cpu().numpy()
         mesh.point_data["rgb"] = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
-    mesh.field_data["level"] = np.array([level])
-    mesh.field_data["voxel"] = np.array([h])
     return mesh
 
 
