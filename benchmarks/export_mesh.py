@@ -88,6 +88,7 @@ def cost_child(resolution: int, chunk: int) -> dict:
     scene = AnalyticScene()
     box = [-1.2, -1.2, -1.2, 1.2, 1.2, 1.2]
     extract_mesh(scene.density, box, 8, level=25.0)  # warm-up: first calls load VTK's filters
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # interpreter, torch, VTK
     tracemalloc.start()
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -103,10 +104,11 @@ def cost_child(resolution: int, chunk: int) -> dict:
     return {"resolution": resolution, "vertices": mesh.n_points, "faces": mesh.n_cells, "sample_s": round(sample_s, 2),
             "export_s": round(total_s, 2),
             "volume_mib": round(resolution ** 3 * 4 / 2 ** 20, 1), "tracemalloc_peak_mib": round(peak / 2 ** 20, 1),
-            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1), "chunk": chunk}
+            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "rss_before_mib": round(base_rss, 1), "chunk": chunk}
 
 
-def lego(checkpoint: str, resolution: int, views: int, fractions) -> dict:
+def lego(checkpoint: str, resolution: int, views: int, fractions, figure=None) -> dict:
     import numpy as np
     import torch
 
@@ -133,6 +135,7 @@ def lego(checkpoint: str, resolution: int, views: int, fractions) -> dict:
         acc = out["opacity"][..., 0].numpy()
         fields.append((out["depth"][..., 0].numpy() / np.maximum(acc, 1e-6), acc > 0.5))
     rows = []
+    pictures = [("val view 0", (val.images[0].numpy() * 255).astype(np.uint8))] if val.images is not None else []
     for frac in fractions:
         level = frac * default_level(h)
         t0 = time.perf_counter()
@@ -144,16 +147,33 @@ def lego(checkpoint: str, resolution: int, views: int, fractions) -> dict:
         mc_s = time.perf_counter() - t0
         errs, missed, opaque = [], 0, 0
         for i, (field, m) in enumerate(fields):
-            _, mdepth = render_mesh(mesh, val.cameras.c2w[i].numpy(), val.cameras.K[i].numpy(), val.cameras.height,
+            image, mdepth = render_mesh(mesh, val.cameras.c2w[i].numpy(), val.cameras.K[i].numpy(), val.cameras.height,
                                     val.cameras.width)
             opaque += int(m.sum())
             hit = m & np.isfinite(mdepth)
             missed += int((m & ~np.isfinite(mdepth)).sum())
             errs.append(np.abs(mdepth[hit] - field[hit]))
+            if i == 0:
+                pictures.append((f"mesh at level {level:.1f}: misses {100 * (m & ~np.isfinite(mdepth)).sum() / max(1, m.sum()):.0f} %"
+                                 " of the opaque pixels", image))
         e = np.concatenate(errs)
         rows.append({"fraction": frac, "level": level, "vertices": mesh.n_points, "faces": mesh.n_cells,
                      "marching_cubes_s": mc_s, "opaque_pixels": opaque, "median": float(np.median(e)) if e.size else float("nan"),
                      "p90": float(np.percentile(e, 90)) if e.size else float("nan"), "missed": missed / max(1, opaque)})
+    if figure is not None and pictures:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(pictures), figsize=(3.2 * len(pictures), 3.6))
+        for ax, (title, img) in zip(np.atleast_1d(axes), pictures):
+            ax.imshow(img)
+            ax.set_title(title, fontsize=7)
+            ax.axis("off")
+        fig.tight_layout()
+        fig.savefig(figure, dpi=110)
+        plt.close(fig)
     hist = ckpt.get("history") or []
     val_psnr = next((r.get("val_psnr") for r in reversed(hist) if r.get("val_psnr") not in (None, "")), None)
     return {"checkpoint": checkpoint, "train_step": ckpt.get("step"), "train_seconds": round(float(ckpt.get("seconds", 0)), 1),
@@ -192,7 +212,9 @@ def main() -> None:
         costs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(costs[-1], flush=True)
     fractions = [float(f) for f in args.level_fractions.split(",")]
-    lg = lego(args.checkpoint, args.lego_resolution, args.views, fractions) if args.checkpoint else None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    lg = lego(args.checkpoint, args.lego_resolution, args.views, fractions, out / "export_mesh_lego.png") if args.checkpoint else None
     load_after = _uptime()
     threads = os.environ.get("OMP_NUM_THREADS", "(unset)")
     lines = ["# Mesh export: accuracy, cost, Lego", "",
@@ -208,13 +230,14 @@ def main() -> None:
                      f"{r['chamfer_voxels']:.3f} | {r['max_vertex_error_voxels']:.3f} |")
     lines += ["", "## Time and memory (demo scene's closed-form density, level 25, box [-1.2, 1.2]^3)", "",
               "| resolution | vertices | faces | density sampling s | whole export s | float32 volume MiB | "
-              "tracemalloc peak MiB | peak RSS MiB |", "|---|---|---|---|---|---|---|---|"]
+              "tracemalloc peak MiB | RSS before sampling MiB | peak RSS MiB |", "|---|---|---|---|---|---|---|---|---|"]
     for c in costs:
         lines.append(f"| {c['resolution']}^3 | {c['vertices']} | {c['faces']} | {c['sample_s']} | "
-                     f"{c['export_s']} | {c['volume_mib']} | {c['tracemalloc_peak_mib']} | {c['peak_rss_mib']} |")
+                     f"{c['export_s']} | {c['volume_mib']} | {c['tracemalloc_peak_mib']} | {c['rss_before_mib']} | {c['peak_rss_mib']} |")
     lines += ["", f"Density queries in chunks of {args.chunk} points; the sampling time is measured in a separate pass "
               "before the export (the export repeats it); the rest of the export is marching cubes and the mesh's normals. "
-              "The peak RSS includes the interpreter, torch and VTK (about 390 MiB at 64^3)."]
+              "Each resolution runs in a child process of its own; 'RSS before sampling' is its peak after the imports "
+              "and a tiny warm-up export (interpreter, torch, VTK)."]
     if lg:
         lines += ["", "## Lego: the mesh's depth against the field's", "",
                   f"Checkpoint `{lg['checkpoint']}`: `--model fast`, {lg['train_step']} steps, {lg['train_seconds']} s of "
@@ -232,9 +255,8 @@ def main() -> None:
             lines.append(f"| {r['level']:.1f} | {r['fraction']} | {r['vertices']} | {r['faces']} | {r['opaque_pixels']} | "
                          f"{r['median']:.4f} ({r['median'] / lg['voxel']:.2f} voxels) | {r['p90']:.4f} "
                          f"({r['p90'] / lg['voxel']:.1f} voxels) | {100 * r['missed']:.1f} % |")
+        lines += ["", "![Lego val view 0 and the meshes at each level, rendered by pyvista](export_mesh_lego.png)"]
     text = "\n".join(lines) + "\n"
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     from toolkit._atomic import atomic_path
 
     with atomic_path(out / "export_mesh.md") as tmp:
