@@ -191,6 +191,7 @@ def main() -> None:
     p.add_argument("--lego-resolution", type=int, default=256)
     p.add_argument("--views", type=int, default=10)
     p.add_argument("--level-fractions", default="1,0.5,0.25,0.125", help="Lego levels, as fractions of ln 2 / voxel")
+    p.add_argument("--note", help="a line for the report, e.g. how the checkpoint was trained")
     p.add_argument("--skip-synthetic", action="store_true", help="only the Lego part (prints it, writes nothing)")
     p.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -221,7 +222,7 @@ def main() -> None:
              f"Measured by `OMP_NUM_THREADS={threads} python benchmarks/export_mesh.py"
              f"{' --checkpoint ' + args.checkpoint if args.checkpoint else ''}` on {platform.processor() or platform.machine()}, "
              f"{os.cpu_count()} cores shared with other work, CPU only.", "",
-             f"- load before: `{load_before}`", f"- load after: `{load_after}`", "",
+             f"- load before: `{load_before}`", f"- load after: `{load_after}`", ""] + ([args.note, ""] if args.note else []) + [
              "## Accuracy against a known surface (default level ln 2 / voxel, box [-1, 1]^3)", "",
              "| sphere | resolution | voxel | level | true radius | Chamfer (voxels) | max vertex error (voxels) |",
              "|---|---|---|---|---|---|---|"]
