@@ -450,10 +450,28 @@ def test_mesh_depth_render_matches_the_ray_sphere_intersection():
     disc = b * b - ((o * o).sum(-1) - 1.0)
     truth = torch.where(disc >= 0, -b - disc.clamp_min(0).sqrt(), torch.tensor(float("nan"), dtype=torch.float64)).numpy()
     hit = ~np.isnan(truth)
-    # silhouettes agree within half a pixel: fewer disagreeing pixels than half the disc's perimeter
-    # (measured: 38 of 1340 hit pixels; pyvista's silhouette sits about 0.4 px from the ray-traced one,
-    # the same in pixels at 60x80, 61x81 and 120x160: a rasterisation convention, not the camera)
-    perimeter = 2 * math.pi * math.sqrt(hit.sum() / math.pi)
-    assert (np.isnan(depth) != ~hit).sum() < 0.5 * perimeter
-    # measured: median 0.0075, mean 0.013 (scene units; the camera is 3 from the surface)
-    assert np.nanmedian(np.abs(depth - truth)) < 0.015
+    # measured: the same pixels (0 of 4800 differ), median error 3e-5, mean 7e-5 (the polygons' chords)
+    assert (np.isnan(depth) != ~hit).sum() <= 4
+    assert np.nanmedian(np.abs(depth - truth)) < 1e-3 and np.nanmax(np.abs(depth - truth)) < 0.05
+
+
+def test_mesh_render_camera_is_exact_on_a_quad():
+    """A flat rectangle seen head-on, principal point off centre: the covered pixels are exactly those
+    whose centre ray meets it, and the depth is the ray's distance to the plane."""
+    from toolkit.cameras import look_at
+    from toolkit.export import render_mesh
+    from toolkit.rays import camera_rays
+
+    c2w = look_at(torch.tensor([0.2, -0.1, 4.0]), torch.tensor([0.2, -0.1, 0.0]), torch.tensor([0.0, 1.0, 0.0]))
+    H, W = 60, 80
+    K = np.array([[80.0, 0, 37.3], [0, 80, 33.6], [0, 0, 1]])
+    x0, x1, y0, y1 = 0.13, 1.07, 0.21, 0.74
+    quad = pyvista.PolyData(np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0.0]]), faces=np.array([4, 0, 1, 2, 3]))
+    _, depth = render_mesh(quad, c2w.numpy(), K, H, W, near=1.0, far=10.0)
+    rays = camera_rays(Cameras.from_K(torch.tensor(K, dtype=torch.float32), c2w[None], H, W), 0, 0.0, 10.0)
+    o, d = rays.origins.double(), rays.directions.double()
+    t = -o[..., 2] / d[..., 2]
+    p = o + t[..., None] * d
+    inside = ((p[..., 0] > x0) & (p[..., 0] < x1) & (p[..., 1] > y0) & (p[..., 1] < y1)).numpy()
+    assert inside.sum() > 150 and np.array_equal(np.isfinite(depth), inside)
+    assert np.abs(depth[inside] - t.numpy()[inside]).max() < 1e-3

@@ -360,8 +360,11 @@ def render_mesh(mesh, c2w, K, height: int, width: int, near: Optional[float] = N
     dist = float(np.linalg.norm(centre - c2w[:3, 3]))
     far = far if far is not None else 1.01 * (dist + radius)
     near = near if near is not None else max(1e-4 * far, 0.99 * (dist - radius))
+    # one sample per pixel, at its centre: with multisampling (pyvista's default) the depth read back
+    # is one sub-sample's, off the centre (measured: 0.1 px across and 0.4 px down with 4 samples)
     pl = pv.Plotter(off_screen=True, window_size=[int(width), int(height)])
     try:
+        pl.render_window.SetMultiSamples(0)
         pl.set_background("white")
         if "rgb" in mesh.point_data:
             pl.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
