@@ -2,16 +2,16 @@
 
 1. Accuracy: spheres whose level set is known in closed form (a smooth one, density
    ``2000 sigmoid((0.6 - |x|) / 0.05)``, and a hard one, 2000 inside and 0 outside), exported at
-   several resolutions over ``[-1, 1]^3`` with the default level ``ln 2 / voxel``; the symmetric
+   several resolutions over ``[-1, 1]^3`` at the half-opacity level ``ln 2 / voxel``; the symmetric
    Chamfer distance (mesh vertices to the sphere, sphere points to the mesh), in voxels.
 2. Cost: :func:`toolkit.export.extract_mesh` of the demo scene's closed-form density
    (:class:`toolkit.data.demo_scene.AnalyticScene`) over ``[-1.2, 1.2]^3`` at 256^3 and 512^3, each
    in a child process of its own so that ``peak_rss_mib`` (``ru_maxrss``) is that export's; the
    float32 volume alone is 64 MiB and 512 MiB. ``tracemalloc`` sees numpy's and Python's
    allocations (the volume, marching cubes' output), not torch's. The level is 25, half the
-   scene's peak density: the default ``ln 2 / voxel`` is above the peak (50) from 256^3 on.
-3. Lego (``--checkpoint``, a ``--model fast`` run on ``lego_200x200.npz``): the mesh at the default
-   level, its depth rendered with pyvista from every val camera (:func:`toolkit.export.render_mesh`)
+   scene's peak density: ``ln 2 / voxel`` is above the peak (50) from 256^3 on.
+3. Lego (``--checkpoint``, a ``--model fast`` run on ``lego_200x200.npz``): meshes at fractions of
+   ``ln 2 / voxel`` (the default level, ``-ln(0.9) / voxel``, is 0.152 of it), its depth rendered with pyvista from every val camera (:func:`toolkit.export.render_mesh`)
    against the field's depth normalised by opacity where the opacity is above 0.5: median and 90th
    percentile of the absolute difference, in scene units, and the share of those pixels the mesh
    misses.
@@ -116,7 +116,7 @@ def lego(checkpoint: str, resolution: int, views: int, fractions, figure=None) -
     from toolkit.errors import ToolkitError
     from toolkit.export import default_level, mesh_from_volume, render_mesh, sample_density
     from toolkit.export_commands import scene_box
-    from toolkit.pipelines.render import model_from_checkpoint, render_image
+    from toolkit.pipelines.render import model_from_checkpoint
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     model, ckpt = model_from_checkpoint(checkpoint)
@@ -131,7 +131,7 @@ def lego(checkpoint: str, resolution: int, views: int, fractions, figure=None) -
     n = min(views, len(val))
     fields = []
     for i in range(n):  # the field's depth, once per view
-        out = render_image(model, val.cameras, i, ds.near, ds.far, ("depth", "opacity"))
+        out = model.render_image(val.cameras, i, ds.near, ds.far, ("depth", "opacity"))
         acc = out["opacity"][..., 0].numpy()
         fields.append((out["depth"][..., 0].numpy() / np.maximum(acc, 1e-6), acc > 0.5))
     rows = []

@@ -7,7 +7,7 @@ example takes the toolkit's generated demo scene (:class:`toolkit.data.demo_scen
 soft spheres whose density is known in closed form, so no training is needed) and:
 
 1. samples its density on a grid over the scene box and runs marching cubes at the default
-   level, the density at which one voxel is half opaque (``ln 2 / voxel``), with vertex colours
+   level, the density at which one voxel absorbs a tenth of the light (``-ln(0.9) / voxel``), with vertex colours
    from the field (:func:`toolkit.export.extract_mesh`);
 2. writes it as a PLY file any 3D tool opens, reads it back, and renders it with pyvista from one
    of the dataset's cameras (:func:`toolkit.export.render_mesh`), next to the volume rendering of

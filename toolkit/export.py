@@ -12,9 +12,11 @@
 The default level
 -----------------
 A density ``sigma`` (per world unit) makes a segment of length ``h`` absorb ``alpha = 1 - exp(-sigma h)``
-of the light. :func:`default_level` is the density at which one voxel (``h`` = the grid spacing) is
-half opaque: ``sigma = ln 2 / h``. The surface is where the field becomes opaque at the resolution
-the mesh is sampled at; a finer grid asks for a higher density.
+of the light. :func:`default_level` is the density at which one voxel (``h`` = the grid spacing)
+absorbs a tenth of it: ``sigma = -ln(0.9) / h`` (about ``0.105 / h``). The half-opacity level
+``ln 2 / h`` sits deep inside the soft surfaces a trained field learns: on a 4-minute ``fast`` Lego
+run its mesh covers only 16 % of the pixels the field renders opaque, a sixth of it about 95 %
+(``benchmarks/results/export_mesh.md``). A finer grid asks for a higher density.
 
 Units are world units throughout (the same as the cameras' positions and the checkpoint's box).
 """
@@ -73,16 +75,21 @@ def grid_shape(aabb, resolution: int) -> tuple[tuple[int, int, int], float]:
     return shape, h
 
 
-def default_level(voxel: float) -> float:
-    """The density at which one voxel of side ``voxel`` is half opaque: ``ln 2 / voxel``.
+DEFAULT_VOXEL_OPACITY = 0.1
+
+
+def default_level(voxel: float, opacity: float = DEFAULT_VOXEL_OPACITY) -> float:
+    """The density at which one voxel of side ``voxel`` has ``opacity``: ``-ln(1 - opacity) / voxel``.
 
     Example:
         >>> round(default_level(0.01), 3)
-        69.315
+        10.536
         >>> round(1 - math.exp(-default_level(0.01) * 0.01), 6)   # the opacity of one voxel
-        0.5
+        0.1
     """
-    return math.log(2.0) / voxel
+    if not 0.0 < opacity < 1.0:
+        raise ValueError(f"opacity must lie in (0, 1), got {opacity}")
+    return -math.log1p(-opacity) / voxel
 
 
 @torch.no_grad()
@@ -232,7 +239,7 @@ def extract_mesh(density_fn: Callable, aabb, resolution: int = 256, level: Optio
         density_fn: positions ``(N, 3)`` -> densities ``(N,)`` (e.g. ``model.density``).
         aabb: the box ``[x0, y0, z0, x1, y1, z1]`` to sample.
         resolution: samples along the box's longest side (cubic voxels; see :func:`grid_shape`).
-        level: the density of the surface; default :func:`default_level` of the voxel, ``ln 2 / h``.
+        level: the density of the surface; default :func:`default_level` of the voxel, ``-ln(0.9) / h``.
         chunk: positions per ``density_fn`` call (memory: the float32 volume plus one chunk).
         keep: keep only the ``keep`` connected pieces with the most faces (floaters go).
         target_faces: decimate (``pyvista.PolyData.decimate``) to about this many faces.
@@ -295,7 +302,6 @@ def extract_points(model, cameras, near: float, far: float, acc_thresh: float = 
         >>> cloud.n_points, cloud.point_data["rgb"].shape
         (48, (48, 3))
     """
-    from .pipelines.render import render_rays
     from .rays import camera_rays
 
     pv = _pv()
@@ -310,7 +316,7 @@ def extract_points(model, cameras, near: float, far: float, acc_thresh: float = 
     try:
         for i in range(len(cameras)):
             rays = camera_rays(cameras.to(dev), i, near, far).flatten()
-            out = render_rays(model, rays, ("rgb", "depth", "opacity"), chunk, black)
+            out = model.render_rays(rays, ("rgb", "depth", "opacity"), chunk, black)
             acc = out["opacity"][:, 0]
             m = acc >= acc_thresh
             a = acc[m].clamp_min(1e-6)
@@ -413,7 +419,7 @@ def camera_scene(c2ws, K, height: int, width: int, images=None, aabb=None, tag_s
 
     tag = None
     if tag_size is not None:
-        from .calibration.calibrate import tag_object_points
+        from .calibration import tag_object_points
 
         tag = tag_object_points(float(tag_size))
     pl = build_scene(c2ws, K, height, width, images=images, tag_corners=tag, frustum_depth=frustum_depth,

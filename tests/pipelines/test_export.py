@@ -23,6 +23,7 @@ from pipeline_fixtures import run_toolkit, tiny_dataset
 from toolkit.cameras import Cameras, orbit_poses
 from toolkit.cli import main
 from toolkit.errors import ToolkitError
+from toolkit.models import Model
 from toolkit.export import (camera_scene, default_level, extract_mesh, extract_points, save_mesh, save_scene,
                             scene_polydata)
 
@@ -48,7 +49,7 @@ def level_radius(level: float) -> float:
     return R - EDGE * math.log(level / (BIG - level))
 
 
-class SphereRayModel(nn.Module):
+class SphereRayModel(Model):
     """The hard sphere rendered by quadrature (midpoints of ``S`` equal intervals): the model contract."""
 
     def __init__(self, samples: int = 256):
@@ -58,7 +59,7 @@ class SphereRayModel(nn.Module):
     def density(self, positions):
         return hard_sphere(positions)
 
-    def forward(self, rays, outputs=("rgb",), background=None):
+    def forward(self, rays, outputs=("rgb",), background=None, generator=None):
         u = (torch.arange(self.samples, dtype=rays.origins.dtype) + 0.5) / self.samples
         t = rays.near + (rays.far - rays.near) * u  # (N, S)
         delta = (rays.far - rays.near) / self.samples
@@ -101,8 +102,8 @@ def test_smooth_sphere_level_set_is_within_a_small_fraction_of_a_voxel(resolutio
     mesh = extract_mesh(smooth_sphere, BOX, resolution)
     h = 2.0 / (resolution - 1)
     assert float(mesh.field_data["voxel"][0]) == pytest.approx(h)
-    assert float(mesh.field_data["level"][0]) == pytest.approx(math.log(2) / h)  # the default level
-    r_true = level_radius(math.log(2) / h)
+    assert float(mesh.field_data["level"][0]) == pytest.approx(default_level(h))  # the default level
+    r_true = level_radius(default_level(h))
     # measured: Chamfer 0.054 h at 32^3, 0.025 h at 64^3, max radial error 0.15 h and 0.08 h
     assert chamfer(mesh, r_true) < 0.1 * h
     assert radial_error(mesh, r_true).max() < 0.25 * h
@@ -130,9 +131,10 @@ def test_explicit_level_moves_the_surface_where_the_formula_says():
     assert level_radius(level) < R - 0.02  # inside the default level's sphere: a real move, not noise
 
 
-def test_default_level_is_half_opacity_over_a_voxel():
+def test_default_level_is_a_tenth_of_opacity_over_a_voxel():
     for h in (0.1, 0.01, 1e-3):
-        assert 1 - math.exp(-default_level(h) * h) == pytest.approx(0.5)
+        assert 1 - math.exp(-default_level(h) * h) == pytest.approx(0.1)
+        assert 1 - math.exp(-default_level(h, 0.5) * h) == pytest.approx(0.5)
 
 
 def test_box_sampling_is_offset_and_cubic():
@@ -140,7 +142,7 @@ def test_box_sampling_is_offset_and_cubic():
     centre = torch.tensor([2.0, -1.0, 0.5])
     mesh = extract_mesh(lambda x: smooth_sphere(x - centre), [1.0, -2.0, -0.2, 3.0, 0.0, 1.2], 48)
     h = 2.0 / 47
-    err = np.abs(np.linalg.norm(mesh.points - centre.numpy(), axis=1) - level_radius(math.log(2) / h))
+    err = np.abs(np.linalg.norm(mesh.points - centre.numpy(), axis=1) - level_radius(default_level(h)))
     assert err.mean() < 0.15 * h
 
 
@@ -186,7 +188,7 @@ def test_keep_drops_the_smaller_piece_and_decimation_keeps_the_shape():
     assert 0 < kept.n_cells < whole.n_cells
     assert np.abs(np.linalg.norm(kept.points - big_c.numpy(), axis=1) - 0.45).max() < h  # only the big one
     assert np.abs(np.linalg.norm(whole.points - small_c.numpy(), axis=1) - 0.15).min() < h  # it had the small one
-    r_big = level_radius(math.log(2) / h)
+    r_big = level_radius(default_level(h))
     dec = extract_mesh(smooth_sphere, BOX, 48, target_faces=500)
     assert 400 <= dec.n_cells <= 550
     assert radial_error(dec, r_big).mean() < h
@@ -337,7 +339,7 @@ def test_cli_mesh_separates_dense_from_empty(tmp_path, trained, capsys):
 
 
 def test_cli_points_one_per_pixel_at_the_rendered_depth(tmp_path, trained, capsys):
-    from toolkit.pipelines.render import model_from_checkpoint, render_rays
+    from toolkit.pipelines.render import model_from_checkpoint
     from toolkit.rays import camera_rays
 
     _, ckpt = trained
@@ -350,7 +352,7 @@ def test_cli_points_one_per_pixel_at_the_rendered_depth(tmp_path, trained, capsy
     cloud = pyvista.read(out)
     assert cloud.n_points == len(cams) * s["height"] * s["width"]  # threshold 0: every training pixel
     rays = camera_rays(cams, 0, s["near"], s["far"]).flatten()
-    r = render_rays(model, rays, ("depth", "opacity"))
+    r = model.render_rays(rays, ("depth", "opacity"))
     expect = rays.origins + (r["depth"] / r["opacity"].clamp_min(1e-6)) * rays.directions
     assert np.allclose(cloud.points[: len(expect)], expect.numpy(), atol=1e-4)
     rc, _, err = _cli(capsys, "export", "points", ckpt, "--out", tmp_path / "few.ply", "--acc-thresh", 0, "--max-points", 50)
