@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from .arguments import ToolkitArgumentParser, one_line
 from .errors import ToolkitError
 
 COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands"]
@@ -19,8 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
         >>> args.command, args.steps, args.model
         ('train', 10, 'vanilla')
     """
-    parser = argparse.ArgumentParser(prog="toolkit", description="Neural fields and NeRF: calibrate, capture, fit, train, render.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser = ToolkitArgumentParser(prog="toolkit", description="Neural fields and NeRF: calibrate, capture, fit, train, render.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ToolkitArgumentParser)
     for name in COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
@@ -33,21 +34,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """Run the ``toolkit`` command; returns its exit status (2 on a user error, printed on one line).
+    """Run the ``toolkit`` command; returns its exit status (2 on a user error, printed on one line:
+    a bad argument as well as a bad file).
 
     Example:
         >>> main(["fit-image", "missing.png", "--out", "x"])   # prints "error: no such image: missing.png"
         2
+        >>> main(["train", "scene.npz", "--out", "runs/x", "--steps", "-1"])   # "error: argument --steps: ..."
+        2
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error, already printed on one line (2)
+        return e.code if isinstance(e.code, int) else 2
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
         return int(args.func(args) or 0)
     except ToolkitError as e:
-        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # always one line
+        print("error: " + one_line(e), file=sys.stderr)  # always one line
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
