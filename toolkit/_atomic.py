@@ -12,12 +12,32 @@ import tempfile
 from pathlib import Path
 
 
+def current_umask() -> int:
+    """The process's umask (read without changing it, from ``/proc`` where there is one).
+
+    Example:
+        >>> 0 <= current_umask() <= 0o777
+        True
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path):
     """Yield a temporary path in ``path``'s folder; on success it is renamed to ``path``.
 
     The folder is created if needed; on an exception the temporary file is removed and ``path``
-    is left as it was.
+    is left as it was. The file gets the permissions a plain ``open(path, "w")`` would give it
+    (``0o666`` less the umask), not ``mkstemp``'s private ``0o600``.
 
     Example:
         >>> import tempfile, os
@@ -26,11 +46,16 @@ def atomic_path(path):
         ...     _ = open(tmp, "w").write("done")
         >>> open(target).read(), os.listdir(os.path.dirname(target))
         ('done', ['x.txt'])
+        >>> oct(os.stat(target).st_mode & 0o777) == oct(0o666 & ~current_umask())
+        True
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o666 & ~current_umask())
+    finally:
+        os.close(fd)
     try:
         yield tmp
         os.replace(tmp, path)

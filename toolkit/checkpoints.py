@@ -8,6 +8,8 @@ interrupted write never leaves a broken checkpoint, and it loads with ``weights_
 
 from __future__ import annotations
 
+import pickle
+import zipfile
 from pathlib import Path
 
 import torch
@@ -52,14 +54,23 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         Traceback (most recent call last):
         ...
         toolkit.errors.ToolkitError: ... is not a toolkit checkpoint
+        >>> _ = open(p, "wb").write(b"garbage"); load_checkpoint(p)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: cannot read checkpoint ...: the file is corrupt or not a PyTorch checkpoint
     """
     path = Path(path)
     if not path.is_file():
         raise ToolkitError(f"no such checkpoint: {path}")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # pickle/zip errors of several kinds
-        raise ToolkitError(f"cannot read checkpoint {path}: {e}") from None
+    except pickle.UnpicklingError as e:
+        if zipfile.is_zipfile(path) and "weights only" in str(e).lower():
+            raise ToolkitError(f"{path} holds pickled Python objects, not only tensors and plain data; the toolkit "
+                               "loads checkpoints with weights_only=True and will not unpickle it") from None
+        raise ToolkitError(f"cannot read checkpoint {path}: the file is corrupt or not a PyTorch checkpoint") from None
+    except Exception:  # zip, pickle and OS errors of several kinds, often with an empty or cryptic reason
+        raise ToolkitError(f"cannot read checkpoint {path}: the file is corrupt or not a PyTorch checkpoint") from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise ToolkitError(f"{path} is not a toolkit checkpoint")
     if data.get("version") != CHECKPOINT_VERSION:
