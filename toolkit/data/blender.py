@@ -18,13 +18,18 @@ import torch
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
+from .images import to_rgb
 
 __all__ = ["load_blender"]
 
+MAX_ANGLE = math.radians(179.0)  # a wider field of view leaves a focal length of a fraction of a pixel
 
-def _read_image(path: Path) -> np.ndarray:
+
+def _read_image(path: Path, root: Path) -> np.ndarray:
     for candidate in (path, path.with_suffix(".png")) if path.suffix == "" else (path,):
         if candidate.exists():
+            if not candidate.resolve().is_relative_to(root):  # a link that points out of the folder
+                raise ToolkitError(f"image {candidate} leads out of the dataset folder {root}")
             try:
                 return iio.imread(candidate)
             except Exception as e:  # imageio raises several types for corrupt files
@@ -43,7 +48,8 @@ def load_blender(folder, background=None, downscale: int = 1, near: float = 2.0,
         max_images: keep at most this many images per split (quick experiments).
 
     Raises:
-        ToolkitError: no transforms file, a missing or corrupt image, bad poses.
+        ToolkitError: no transforms file, a missing or corrupt image, bad poses, an image path that
+            is absolute or leaves ``folder`` (checked before the file is looked at).
 
     Example:
         >>> import json, tempfile, os
@@ -59,12 +65,25 @@ def load_blender(folder, background=None, downscale: int = 1, near: float = 2.0,
     """
     folder = Path(folder)
     bg = np.asarray((1.0, 1.0, 1.0) if background is None else background, dtype=np.float32)
-    if bg.shape != (3,):
-        raise ToolkitError(f"background must be three numbers, got {background}")
+    if bg.shape != (3,) or not ((bg >= 0) & (bg <= 1)).all():
+        raise ToolkitError(f"background must be three numbers in [0, 1], got {background}")
     if not (folder / "transforms_train.json").exists():
         raise ToolkitError(f"{folder} has no transforms_train.json")
     if not isinstance(downscale, int) or downscale < 1:
         raise ToolkitError(f"downscale must be a positive integer, got {downscale}")
+
+    root = folder.resolve()
+
+    def frame_path(f: Path, i: int, fr) -> Path:
+        fp = fr.get("file_path") if isinstance(fr, dict) else None
+        if not isinstance(fp, str) or not fp.strip():
+            raise ToolkitError(f"{f}: frame {i} has no file_path (a relative image path inside the dataset folder)")
+        rel = Path(fp)
+        candidate = (folder / rel).resolve()
+        if rel.is_absolute() or not candidate.is_relative_to(root):
+            raise ToolkitError(f"{f}: frame {i} file_path {fp!r} leaves the dataset folder; "
+                               "image paths must be relative and stay inside it")
+        return folder / rel
 
     def split(name: str) -> Split | None:
         f = folder / f"transforms_{name}.json"
@@ -72,22 +91,38 @@ def load_blender(folder, background=None, downscale: int = 1, near: float = 2.0,
             return None
         try:
             meta = json.loads(f.read_text())
-            frames = meta["frames"][:max_images] if max_images else meta["frames"]
-            angle = float(meta["camera_angle_x"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ToolkitError(f"{f} is not a valid transforms file: {e}") from None
+        if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
+            raise ToolkitError(f"{f}: 'frames' must be a list of frames")
+        try:
+            angle = float(meta["camera_angle_x"])
+        except KeyError:
+            raise ToolkitError(f"{f} has no camera_angle_x") from None
+        except (TypeError, ValueError):
+            raise ToolkitError(f"{f}: camera_angle_x must be a number, got {meta['camera_angle_x']!r}") from None
+        if not (math.isfinite(angle) and 0.0 < angle < MAX_ANGLE):
+            raise ToolkitError(f"{f}: camera_angle_x must be a field of view in radians in (0, {MAX_ANGLE:.4f}), got {angle}")
+        frames = meta["frames"][:max_images] if max_images else meta["frames"]
         images, poses = [], []
-        for fr in frames:
-            img = _read_image(folder / fr["file_path"]).astype(np.float32) / 255.0
-            if img.ndim == 2:
-                img = np.repeat(img[..., None], 3, axis=-1)
-            if img.shape[-1] == 4:
-                img = img[..., :3] * img[..., 3:] + bg * (1.0 - img[..., 3:])
+        for i, fr in enumerate(frames):
+            path = frame_path(f, i, fr)
+            try:
+                pose = np.asarray(fr.get("transform_matrix"), dtype=np.float32)
+            except (TypeError, ValueError):
+                pose = np.zeros(0, np.float32)
+            if pose.shape != (4, 4):
+                raise ToolkitError(f"{f}: frame {i} transform_matrix must be a 4x4 matrix of numbers")
+            img = to_rgb(_read_image(path, root), f"image {path}", background=bg)
+            if img.ndim != 3:
+                raise ToolkitError(f"image {path} must be one image, got shape {img.shape}")
             if downscale > 1:
                 h, w = img.shape[0] // downscale, img.shape[1] // downscale
+                if h < 1 or w < 1:
+                    raise ToolkitError(f"image {path} is smaller than --downscale {downscale}")
                 img = img[: h * downscale, : w * downscale].reshape(h, downscale, w, downscale, 3).mean(axis=(1, 3))
-            images.append(img[..., :3])
-            poses.append(np.asarray(fr["transform_matrix"], dtype=np.float32))
+            images.append(img)
+            poses.append(pose)
         if not images:
             return None
         shapes = {im.shape for im in images}

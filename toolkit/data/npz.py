@@ -9,6 +9,7 @@ Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in C
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,33 +19,92 @@ from .._atomic import atomic_path
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
+from .images import to_rgb
 
-__all__ = ["load_npz", "save_npz", "REQUIRED_KEYS"]
+__all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
 
 REQUIRED_KEYS = ("images_train", "c2ws_train", "focal")
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
-    if images.ndim != 4 or images.shape[-1] not in (3, 4):
-        raise ToolkitError(f"{name} must have shape (N, H, W, 3), got {images.shape}")
-    if images.dtype == np.uint8:
-        out = torch.from_numpy(images.astype(np.float32) / 255.0)
-    else:
-        out = torch.from_numpy(images.astype(np.float32))
-        if not torch.isfinite(out).all():
-            raise ToolkitError(f"{name} holds NaN or inf values")
-        if out.numel() and float(out.max()) > 1.0 + 1e-6:  # float images stored in 0..255
-            out = out / 255.0
-    return out[..., :3].contiguous()
+    if images.ndim not in (3, 4) or (images.ndim == 4 and images.shape[-1] not in (1, 2, 3, 4)):
+        raise ToolkitError(f"{name} must have shape (N, H, W, 3) (or gray (N, H, W), (N, H, W, 1..4)), got {images.shape}")
+    if images.shape[0] == 0:
+        raise ToolkitError(f"{name} holds no images")
+    if images.ndim == 4 and images.shape[-1] == 4:
+        images = images[..., :3]  # alpha is dropped: the npz layout has no background to composite on
+    return torch.from_numpy(to_rgb(images if images.ndim == 4 else images[..., None], name))
+
+
+def _number(path, name: str, value) -> float:
+    a = np.asarray(value)
+    if a.dtype.kind not in "iuf" or a.size != 1 or not np.isfinite(a.astype(np.float64)).all():
+        raise ToolkitError(f"{path}: {name} must be one finite number, got {a.dtype} of shape {a.shape}")
+    return float(a.reshape(-1)[0])
+
+
+def _read_members(path: Path) -> dict:
+    """Every array of the archive, read now, so a corrupt member is reported here with its name."""
+    if not path.is_file():
+        raise ToolkitError(f"no such file: {path}")
+    if not zipfile.is_zipfile(path):
+        raise ToolkitError(f"{path} is not an .npz file (not a zip archive of arrays)")
+    name = None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            out = {}
+            for name in data.files:
+                out[name] = data[name]
+            return out
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise ToolkitError(f"{path}: member {name!r} is an object array (pickled Python objects), "
+                               "which the toolkit does not load; store numbers only") from None
+        raise ToolkitError(f"cannot read {path}: member {name!r}: {e}") from None
+    except (OSError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as e:
+        where = f"member {name!r}" if name else "the archive"
+        raise ToolkitError(f"cannot read {path}: {where} is corrupt ({e})") from None
 
 
 def _cameras(name: str, c2ws: np.ndarray, K: torch.Tensor, height: int, width: int) -> Cameras:
-    if c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4):
-        raise ToolkitError(f"{name} must have shape (N, 4, 4), got {c2ws.shape}")
+    if c2ws.dtype.kind not in "iuf" or c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4):
+        raise ToolkitError(f"{name} must be numbers of shape (N, 4, 4), got {c2ws.dtype} of shape {c2ws.shape}")
     try:
         return Cameras.from_K(K, torch.from_numpy(c2ws.astype(np.float32)), height, width)
     except ValueError as e:
         raise ToolkitError(f"{name}: {e}") from None
+
+
+def check_intrinsics(K, width: int, height: int, name: str = "K") -> np.ndarray:
+    """``K`` as a float32 3x3 matrix, checked: finite, positive focal lengths, last row ``[0, 0, 1]``,
+    principal point inside the ``width`` x ``height`` image.
+
+    Raises:
+        ToolkitError: naming ``name`` and what is wrong.
+
+    Example:
+        >>> check_intrinsics([[50, 0, 4], [0, 50, 4], [0, 0, 1]], 8, 8).dtype
+        dtype('float32')
+        >>> check_intrinsics(np.zeros((3, 3)), 8, 8)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: K: focal lengths fx, fy must be positive, got 0, 0
+    """
+    try:
+        k = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ToolkitError(f"{name} must be a 3x3 matrix of numbers") from None
+    if k.shape != (3, 3):
+        raise ToolkitError(f"{name} must be 3x3, got shape {k.shape}")
+    if not np.isfinite(k).all():
+        raise ToolkitError(f"{name} holds NaN or inf values")
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise ToolkitError(f"{name}: focal lengths fx, fy must be positive, got {k[0, 0]:g}, {k[1, 1]:g}")
+    if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0:
+        raise ToolkitError(f"{name} must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
+    if not (0 < k[0, 2] < width and 0 < k[1, 2] < height):
+        raise ToolkitError(f"{name}: the principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies outside the {width}x{height} image")
+    return k.astype(np.float32)
 
 
 def load_npz(path, near: float | None = None, far: float | None = None) -> SceneDataset:
@@ -68,24 +128,19 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         ((4, 6), 5.0, 1.0, 2, True)
     """
     path = Path(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-        keys = set(data.files)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise ToolkitError(f"cannot read {path} as an .npz file: {e}") from None
+    data = _read_members(path)
+    keys = set(data)
     missing = [k for k in REQUIRED_KEYS if k not in keys]
     if missing:
         raise ToolkitError(f"{path} lacks the keys {missing} (a CS180 dataset has {list(REQUIRED_KEYS)} and the val/test splits)")
     images_train = _images_to_float("images_train", data["images_train"])
     _, H, W, _ = images_train.shape
     if "K" in keys:
-        K = torch.from_numpy(np.asarray(data["K"], dtype=np.float32))
-        if K.shape != (3, 3):
-            raise ToolkitError(f"K must be 3x3, got {tuple(K.shape)}")
+        K = torch.from_numpy(check_intrinsics(data["K"], W, H, f"{path}: K"))
     else:
-        focal = float(np.asarray(data["focal"]).reshape(-1)[0])
-        if not np.isfinite(focal) or focal <= 0:
-            raise ToolkitError(f"focal must be a positive number, got {focal}")
+        focal = _number(path, "focal", data["focal"])
+        if focal <= 0:
+            raise ToolkitError(f"{path}: focal must be a positive number, got {focal}")
         K = intrinsics_from_focal(focal, H, W)
 
     def split(name: str) -> Split | None:
@@ -95,6 +150,8 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
                 raise ToolkitError(f"{path} has {ik} but no {ck}")
             return None
         c2ws = data[ck]
+        if name != "train" and c2ws.ndim >= 1 and c2ws.shape[0] == 0 and (ik not in keys or data[ik].shape[:1] == (0,)):
+            return None  # an empty val/test split is no split
         images = _images_to_float(ik, data[ik]) if ik in keys else None
         if images is not None and images.shape[0] != c2ws.shape[0]:
             raise ToolkitError(f"{path}: {ik} holds {images.shape[0]} images but {ck} holds {c2ws.shape[0]} poses")
@@ -103,15 +160,16 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         return Split(_cameras(ck, c2ws, K, H, W), images)
 
     train = split("train")
-    n = float(np.asarray(data["near"])) if "near" in keys else 2.0
-    f = float(np.asarray(data["far"])) if "far" in keys else 6.0
+    n = _number(path, "near", data["near"]) if "near" in keys else 2.0
+    f = _number(path, "far", data["far"]) if "far" in keys else 6.0
     n = n if near is None else near
     f = f if far is None else far
     if not 0 <= n < f:
         raise ToolkitError(f"need 0 <= near < far, got near={n}, far={f}")
     aabb = None
     if "aabb" in keys:
-        box = np.asarray(data["aabb"], dtype=np.float64).reshape(-1)
+        box = np.asarray(data["aabb"]).reshape(-1)
+        box = box.astype(np.float64) if box.dtype.kind in "iuf" else np.zeros(0)
         if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
             raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
         aabb = tuple(float(v) for v in box)
