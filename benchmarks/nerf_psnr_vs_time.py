@@ -43,7 +43,7 @@ def child(args) -> None:
     rows = []
     for i, mark in enumerate(marks):
         res = train_nerf(ds, {"model": args.model}, run_dir, steps=None, minutes=mark / 60.0, val_every=10 ** 9,
-                         checkpoint_every=10 ** 9, resume=i > 0, seed=0, progress=False, log_every=50)
+                         checkpoint_every=10 ** 9, resume=i > 0, overwrite=i == 0, seed=0, progress=False, log_every=50)
         val, _, _ = validate(res.model, ds, views)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         row = {"model": args.model, "seconds": round(res.seconds, 2), "step": res.step, "val_psnr": round(val, 3),

@@ -73,7 +73,7 @@ results = {}
 for name, cfg in configs.items():
     r = train_nerf(dataset, cfg, out / name, steps=6 if smoke else None, minutes=None if smoke else args.seconds / 60,
                    val_every=3 if smoke else 10, val_views=1, log_every=1 if smoke else 10,
-                   progress=False, lr_decay_steps=3000 if name == "small" else 1500)
+                   progress=False, lr_decay_steps=3000 if name == "small" else 1500, overwrite=True)
     results[name] = r
     print(f"{name}: {r.step} steps in {r.seconds:.1f} s, val PSNR {r.val_psnr}")
 

@@ -70,7 +70,7 @@ if smoke:
     cfg.update(width=32, depth=2, skips=[], num_samples=16, batch_rays=256)
 result = train_nerf(dataset, cfg, out / "train", steps=6 if smoke else None, minutes=None if smoke else args.minutes,
                     val_every=3 if smoke else 25, val_views=1, log_every=1 if smoke else 10, progress=False,
-                    lr_decay_steps=3000)
+                    lr_decay_steps=3000, overwrite=True)
 print(f"{result.step} steps in {result.seconds:.1f} s of training; val PSNR {result.val_psnr}")
 
 # %%

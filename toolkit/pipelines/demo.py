@@ -35,8 +35,10 @@ def demo_config(model: str | None = None) -> dict:
 
 
 def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int = 64, model: str | None = None,
-             orbit_frames: int = 36, progress: bool = True, seed: int = 0) -> dict:
+             orbit_frames: int = 36, progress: bool = True, seed: int = 0, overwrite: bool = False) -> dict:
     """Generate the scene, train, render; returns a dict of what went where and the final val PSNR.
+
+    ``overwrite``: replace the demo run ``out_dir`` already holds (else that is an error).
 
 
     Example:
@@ -52,7 +54,8 @@ def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int 
     dataset = load_dataset(data_path)
     cfg = demo_config(model)
     result = train_nerf(dataset, cfg, out / "train", steps=steps, minutes=minutes, val_every=max(10, steps // 10) if steps else 100,
-                        progress=progress, data_path=str(data_path), seed=seed, lr_decay_steps=steps or 3000)
+                        progress=progress, data_path=str(data_path), seed=seed, lr_decay_steps=steps or 3000,
+                        overwrite=overwrite)
     model_ = result.model.eval()
     poses = scene_orbit(dataset.train.cameras.c2w, orbit_frames)
     from ..cameras import Cameras

@@ -37,6 +37,7 @@ from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config
 from ..plots import image_grid, plot_curves
+from .run_folder import guarded
 
 __all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
 
@@ -146,6 +147,7 @@ def _append_metrics(path: Path, row: dict) -> None:
         csv.DictWriter(fh, fieldnames=METRICS_COLUMNS).writerow(_csv_row(row))
 
 
+@guarded  # the run folder: --resume / --overwrite, a lock, a failed run undone
 def train_nerf(
     dataset: SceneDataset,
     config: dict,
@@ -163,6 +165,7 @@ def train_nerf(
     device: Optional[str] = None,
     data_path: Optional[str] = None,
     lr_decay_steps: Optional[int] = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train ``config``'s model on ``dataset``; stop after ``steps`` or ``minutes``, whichever first.
 
@@ -178,6 +181,8 @@ def train_nerf(
         checkpoint_minutes: also checkpoint when this much wall clock has passed since the last
             one (``None``: steps only), so a slow run killed without warning loses little.
         resume: continue from ``out_dir/checkpoint.pt`` (its config must match ``config``'s model).
+        overwrite: replace the run ``out_dir`` holds (else a folder with a run needs ``resume``; see
+            :mod:`toolkit.pipelines.run_folder`).
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
         lr_decay_steps: steps over which the lr decays to ``lr_final`` (default: the budget,
             ``steps`` and/or ``minutes``, whichever ends first).
