@@ -10,10 +10,11 @@ import json
 import os
 import time
 
-from ..arguments import parse_floats
+from ..arguments import (check_output_file, finite_floats, fraction, int_at_least, nonnegative_float, nonnegative_int,
+                         positive_float, positive_int, positive_ints)
 from ..errors import ToolkitError
 
-__all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for"]
+__all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "check_camera"]
 
 
 
@@ -27,6 +28,32 @@ def report_path_for(out: str) -> str:
     """
     root, ext = os.path.splitext(out)
     return (root if ext.lower() == ".npz" else out) + ".report.json"
+
+
+def check_camera(camera: dict, path) -> dict:
+    """Refuse a camera whose intrinsics cannot be right: ``K`` with NaN/inf, non-positive focal
+    lengths or a principal point outside ``image_size``; ``dist`` with NaN/inf; a non-positive size.
+
+    Example:
+        >>> import numpy as np
+        >>> cam = {"K": np.array([[0.0, 0, 0], [0, 0, 0], [0, 0, 1]]), "dist": np.zeros(5), "image_size": (640, 480)}
+        >>> check_camera(cam, "camera.json")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: camera 'camera.json': K: focal lengths fx, fy must be positive, got 0, 0
+    """
+    import numpy as np
+
+    from ..data.npz import check_intrinsics
+
+    name = f"camera {os.fspath(path)!r}"
+    w, h = camera["image_size"]
+    if not (w > 0 and h > 0):
+        raise ToolkitError(f"{name}: image_size must be two positive integers [W, H], got {[w, h]}")
+    check_intrinsics(camera["K"], w, h, f"{name}: K")
+    if not np.isfinite(np.asarray(camera["dist"], dtype=np.float64)).all():
+        raise ToolkitError(f"{name}: dist holds NaN or inf values")
+    return camera
 
 
 def _parser():
@@ -52,7 +79,9 @@ def calibrate_command(args) -> int:
         toolkit.errors.ToolkitError: photos: no image files given
     """
     from .calibrate import calibrate_photos, load_board, save_camera
+    from .detection import IMAGE_EXTENSIONS
 
+    check_output_file(args.out, (".json",), [*args.photos, args.board], reads=IMAGE_EXTENSIONS)
     if args.tag_size is not None and not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
     board = None
@@ -96,14 +125,20 @@ def capture_command(args) -> int:
     """
     from .calibrate import load_camera
     from .capture import capture_dataset, save_dataset, save_report
+    from .detection import IMAGE_EXTENSIONS
 
+    inputs = [*args.photos, args.camera]
+    check_output_file(args.out, (".npz",), inputs, reads=IMAGE_EXTENSIONS)
+    rpath = args.report or report_path_for(args.out)
+    check_output_file(rpath, (".json",), [*inputs, args.out], name="--report", reads=IMAGE_EXTENSIONS)
     try:
         camera = load_camera(args.camera)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
+    check_camera(camera, args.camera)
     if not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
-    center = parse_floats(args.center, 3, "--center")
+    center = args.center
     t0 = time.perf_counter()
     try:
         data, report = capture_dataset(
@@ -115,7 +150,6 @@ def capture_command(args) -> int:
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
-    rpath = args.report or report_path_for(args.out)
     save_report(rpath, report)
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
@@ -152,10 +186,12 @@ def show_command(args) -> int:
         raise ToolkitError(f"--split must be train, val or test, got {args.split!r}")
     if args.rays < 0 or args.points < 1:
         raise ToolkitError("--rays must be >= 0 and --points >= 1")
-    w, h = (int(v) for v in parse_floats(args.window, 2, "--window"))
+    w, h = args.window
     interactive = args.interactive and has_display()
     if not interactive and not args.out:
         raise ToolkitError("no display (or no --interactive): give --out view.png")
+    if args.out is not None:
+        check_output_file(args.out, (".png",), [args.data, report_path_for(args.data)])
     ds = load_dataset(args.data)
     tag = None
     tag_size = args.tag_size
@@ -194,13 +230,13 @@ def register(subparsers) -> None:
                               description="Detect ArUco tags in every photo, calibrate (cv2.calibrateCamera) and "
                                           "write K, distortion, RMS and per-photo errors to a camera.json.")
     p.add_argument("photos", nargs="+", help="photo files and/or folders")
-    p.add_argument("--tag-size", type=float, help="printed tag side in metres (black square, border included)")
+    p.add_argument("--tag-size", type=positive_float, help="printed tag side in metres (black square, border included)")
     p.add_argument("--out", required=True, help="camera.json to write")
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
     p.add_argument("--board", help="JSON layout of a sheet of tags: {markers_x, markers_y, marker_size, "
                                    "separation, first_id} or {tags: {id: [[x,y,z] x4]}} (much more accurate)")
-    p.add_argument("--max-side", type=int, default=2000, help="detect on a copy downscaled to this longer side")
-    p.add_argument("--min-sharpness", type=float, default=0.1, help="skip photos whose tags are blurrier")
+    p.add_argument("--max-side", type=int_at_least(16), default=2000, help="detect on a copy downscaled to this longer side")
+    p.add_argument("--min-sharpness", type=nonnegative_float, default=0.1, help="skip photos whose tags are blurrier")
     p.add_argument("--separate-tags", action="store_true",
                    help="without --board, the tags are not on one rigid sheet: do not infer their layout")
     p.add_argument("--free-k3", action="store_true", help="also estimate k3 (wide lenses)")
@@ -212,20 +248,20 @@ def register(subparsers) -> None:
                                           "write the npz dataset and a JSON report.")
     p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order")
     p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
-    p.add_argument("--tag-id", type=int, default=0)
-    p.add_argument("--tag-size", type=float, required=True, help="tag side in metres")
-    p.add_argument("--width", type=int, default=200, help="packaged image width (height keeps the aspect)")
+    p.add_argument("--tag-id", type=nonnegative_int, default=0)
+    p.add_argument("--tag-size", type=positive_float, required=True, help="tag side in metres")
+    p.add_argument("--width", type=int_at_least(8), default=200, help="packaged image width (height keeps the aspect)")
     p.add_argument("--out", required=True, help="dataset .npz to write")
     p.add_argument("--report", help="report JSON (default: beside --out, .report.json)")
     p.add_argument("--dictionary", default="DICT_4X4_50")
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--n-test", type=int, default=60, help="poses of the test orbit")
+    p.add_argument("--val-fraction", type=fraction, default=0.1)
+    p.add_argument("--n-test", type=nonnegative_int, default=60, help="poses of the test orbit")
     p.add_argument("--no-crop", action="store_true", help="keep undistortion's black borders")
-    p.add_argument("--center", default="0,0,0", help="x,y,z (tag frame, metres) the test orbit circles")
-    p.add_argument("--object-radius", type=float, help="scene radius for near/far (default 0.75 x camera distance)")
-    p.add_argument("--max-error", type=float, default=2.0, help="skip frames with a larger tag reprojection RMS (px)")
-    p.add_argument("--max-side", type=int, default=2000)
-    p.add_argument("--min-sharpness", type=float, default=0.1)
+    p.add_argument("--center", type=finite_floats(3), default=[0.0, 0.0, 0.0], help="x,y,z (tag frame, metres) the test orbit circles")
+    p.add_argument("--object-radius", type=positive_float, help="scene radius for near/far (default 0.75 x camera distance)")
+    p.add_argument("--max-error", type=positive_float, default=2.0, help="skip frames with a larger tag reprojection RMS (px)")
+    p.add_argument("--max-side", type=int_at_least(16), default=2000)
+    p.add_argument("--min-sharpness", type=nonnegative_float, default=0.1)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=capture_command)
 
@@ -234,11 +270,11 @@ def register(subparsers) -> None:
                                           "and the tag, to a PNG (interactive where a display exists).")
     p.add_argument("data", help="a dataset `toolkit train` accepts (.npz or Blender folder)")
     p.add_argument("--out", help="PNG to write (required without a display)")
-    p.add_argument("--split", default="train")
-    p.add_argument("--rays", type=int, default=48, help="random rays drawn")
-    p.add_argument("--points", type=int, default=12, help="samples drawn along each ray")
-    p.add_argument("--tag-size", type=float, help="draw the tag at the origin (read from the capture report if any)")
+    p.add_argument("--split", default="train", choices=["train", "val", "test"])
+    p.add_argument("--rays", type=nonnegative_int, default=48, help="random rays drawn")
+    p.add_argument("--points", type=positive_int, default=12, help="samples drawn along each ray")
+    p.add_argument("--tag-size", type=positive_float, help="draw the tag at the origin (read from the capture report if any)")
     p.add_argument("--no-images", action="store_true")
-    p.add_argument("--window", default="1200,900", help="width,height of the PNG")
+    p.add_argument("--window", type=positive_ints(2), default=[1200, 900], help="width,height of the PNG")
     p.add_argument("--interactive", action="store_true", help="open a window when a display exists")
     p.set_defaults(func=show_command)

@@ -7,17 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-from ..arguments import parse_floats
+from ..arguments import (check_output_dir, float_at_most, int_at_least, nonnegative_float, nonnegative_int,
+                         positive_float, positive_int, positive_ints, seed_int, unit_float, unit_interval_floats)
 from ..errors import ToolkitError
 
 __all__ = ["register"]
-
-
-def _ints(text: str) -> list:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise ToolkitError(f"expected comma-separated integers, got {text!r}") from None
 
 
 # ---------------------------------------------------------------- fit-image
@@ -32,39 +26,48 @@ FIT_DEFAULTS = {
 def _fit_image(args) -> int:
     from .fit_image import default_image, fit_image, load_image
 
+    check_output_dir(args.out, [args.image])
+    grid = _sweep_grid(args.sweep) if args.sweep else None
     for k, v in FIT_DEFAULTS[args.encoding].items():
         if getattr(args, k) is None:
             setattr(args, k, v)
     image = load_image(args.image) if args.image else default_image()
-    if args.sweep:
-        return _sweep(args, image)
+    if grid:
+        return _sweep(args, image, grid)
     res = fit_image(image, args.out, steps=args.steps, width=args.width, num_layers=args.layers, num_frequencies=args.L,
-                    lr=args.lr, batch=args.batch, log_every=args.log_every, snapshots=_ints(args.snapshots),
+                    lr=args.lr, batch=args.batch, log_every=args.log_every, snapshots=args.snapshots,
                     encoding=args.encoding, seed=args.seed, progress=not args.quiet)
     print(f"PSNR {res.psnr:.2f} dB after {res.history[-1]['step']} steps, {res.seconds:.1f} s of training; wrote {args.out}/"
           "{metrics.csv,psnr.png,final.png,progress.png}")
     return 0
 
 
-def _sweep(args, image) -> int:
+SWEEP_TYPES = {"width": positive_int, "L": nonnegative_int, "layers": int_at_least(2), "lr": positive_float, "batch": positive_int}
+
+
+def _sweep_grid(items) -> dict:
+    """``NAME=V1,V2`` sweep items as ``{name: [values]}``, each value checked like its flag."""
+    grid = {}
+    for item in items:
+        if "=" not in item:
+            raise ToolkitError(f"--sweep takes NAME=V1,V2 items (width, L, layers, lr, batch), got {item!r}")
+        k, v = item.split("=", 1)
+        if k not in SWEEP_TYPES:
+            raise ToolkitError(f"cannot sweep {k!r}; choose from width, L, layers, lr, batch")
+        try:
+            grid[k] = [SWEEP_TYPES[k](x) for x in v.split(",")]
+        except argparse.ArgumentTypeError as e:
+            raise ToolkitError(f"--sweep {k}: {e}") from None
+    return grid
+
+
+def _sweep(args, image, grid) -> int:
     import csv
     import itertools
 
     from ..plots import image_grid
     from .fit_image import fit_image
 
-    grid = {}
-    for item in args.sweep:
-        if "=" not in item:
-            raise ToolkitError(f"--sweep takes NAME=V1,V2 items (width, L, layers, lr, batch), got {item!r}")
-        k, v = item.split("=", 1)
-        if k not in ("width", "L", "layers", "lr", "batch"):
-            raise ToolkitError(f"cannot sweep {k!r}; choose from width, L, layers, lr, batch")
-        conv = float if k == "lr" else int
-        try:
-            grid[k] = [conv(x) for x in v.split(",")]
-        except ValueError:
-            raise ToolkitError(f"bad values for {k}: {v!r}") from None
     keys = list(grid)
     rows, images, labels = [], [], []
     out = Path(args.out)
@@ -99,7 +102,7 @@ def _settings(items) -> dict:
     """``KEY=VALUE`` model settings; values are JSON (``aabb=[-1,-1,-1,1,1,1]``, ``resolution=160``) or plain strings."""
     out = {}
     for item in items:
-        if "=" not in item:
+        if "=" not in item or not item.split("=", 1)[0]:
             raise ToolkitError(f"--set takes KEY=VALUE items, got {item!r}")
         k, v = item.split("=", 1)
         try:
@@ -109,20 +112,88 @@ def _settings(items) -> dict:
     return out
 
 
+# ranges of the model settings (``--set`` and the flags): the rest must have their default's type
+SETTING_RANGES = {
+    **{k: (int, 1, None) for k in ("width", "depth", "num_samples", "num_fine_samples", "batch_rays",
+                                    "occupancy_update_every")},
+    **{k: (int, 1, 512) for k in ("resolution", "occupancy_resolution")},
+    **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
+                                    "warmup_samples")},
+    "sh_degree": (int, 0, 2),
+    **{k: (float, 0.0, None) for k in ("initial_density", "sparsity_weight", "early_stop_eps",
+                                        "occupancy_alpha_threshold")},
+    "occupancy_decay": (float, 0.0, 1.0),
+}
+POSITIVE_SETTINGS = ("lr", "lr_final", "density_scale")
+
+
+def validate_config(cfg: dict) -> dict:
+    """Check a model config's values (from ``--set`` and the flags) before any work.
+
+    Raises:
+        ToolkitError: naming the setting, its value and what was expected.
+
+    Example:
+        >>> from toolkit.models import model_config
+        >>> validate_config(model_config("vanilla", width=16))["width"]
+        16
+        >>> validate_config(model_config("vanilla", batch_rays=0))
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: --set batch_rays must be an integer >= 1, got 0
+    """
+    import math
+
+    from .._checks import check_aabb
+    from ..models import MODEL_PRESETS, build_model
+
+    defaults = MODEL_PRESETS[cfg["model"]][0]
+    for k, v in cfg.items():
+        if k == "model":
+            continue
+        d = defaults.get(k)
+        if k in SETTING_RANGES or k in POSITIVE_SETTINGS:
+            kind, low, high = SETTING_RANGES.get(k, (float, 0.0, None))
+            ok = not isinstance(v, bool) and isinstance(v, int if kind is int else (int, float))
+            ok = ok and math.isfinite(v) and (v > 0 if k in POSITIVE_SETTINGS else v >= low) and (high is None or v <= high)
+            if not ok:
+                what = "a positive number" if k in POSITIVE_SETTINGS else (
+                    f"an integer >= {low}" if kind is int else f"a number >= {low:g}") + (f" and <= {high}" if high is not None else "")
+                raise ToolkitError(f"--set {k} must be {what}, got {v!r}")
+        elif k == "aabb":
+            try:
+                check_aabb(v)
+            except ValueError as e:
+                raise ToolkitError(f"--set {e}") from None
+        elif k == "background":
+            if v is not None and not (isinstance(v, list) and len(v) == 3 and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in v)):
+                raise ToolkitError(f"--set background must be [r, g, b] in [0, 1] or null, got {v!r}")
+        elif k == "skips":
+            if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
+                raise ToolkitError(f"--set skips must be a list of layer indices (integers >= 0), got {v!r}")
+        elif d is not None and not (isinstance(v, type(d)) or (isinstance(d, float) and isinstance(v, int))) \
+                or (isinstance(d, int) and isinstance(v, bool) and not isinstance(d, bool)):
+            raise ToolkitError(f"--set {k} must be {type(d).__name__} like its default {d!r}, got {v!r}")
+    if cfg["model"] != "fast":  # the MLP models are cheap to build: their own checks speak too
+        try:
+            build_model(cfg)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ToolkitError(f"--set: {e}") from None
+    return cfg
+
+
 def _train(args) -> int:
     from ..data import load_dataset
     from ..models import model_config
+    from .run_folder import check_resume_settings
     from .train_nerf import train_nerf
 
+    check_output_dir(args.out, [args.data])
+    if args.resume and args.overwrite:
+        raise ToolkitError("--resume and --overwrite exclude each other: continue the run or replace it")
     if args.steps is None and args.minutes is None:
         args.steps = 5000
-    background = parse_floats(args.background, 3, "--background") if args.background else None
-    dataset = load_dataset(args.data, background=background) if Path(args.data).is_dir() else load_dataset(args.data)
-    if args.near is not None or args.far is not None:
-        dataset.near = args.near if args.near is not None else dataset.near
-        dataset.far = args.far if args.far is not None else dataset.far
-        if not 0 <= dataset.near < dataset.far:
-            raise ToolkitError(f"need 0 <= near < far, got {dataset.near}, {dataset.far}")
     overrides = {k: getattr(args, k) for k in TRAIN_FLAGS if getattr(args, k) is not None}
     overrides.update(_settings(args.set or []))
     if args.no_view_dependence:
@@ -131,9 +202,19 @@ def _train(args) -> int:
         cfg = model_config(args.model, **overrides)
     except ValueError as e:
         raise ToolkitError(str(e)) from None
+    validate_config(cfg)
+    if args.resume:
+        check_resume_settings(Path(args.out) / "checkpoint.pt", overrides)
+    background = args.background
+    dataset = load_dataset(args.data, background=background) if Path(args.data).is_dir() else load_dataset(args.data)
+    if args.near is not None or args.far is not None:
+        dataset.near = args.near if args.near is not None else dataset.near
+        dataset.far = args.far if args.far is not None else dataset.far
+        if not 0 <= dataset.near < dataset.far:
+            raise ToolkitError(f"need 0 <= near < far, got {dataset.near}, {dataset.far}")
     res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
                      val_views=args.val_views, checkpoint_every=args.checkpoint_every,
-                     checkpoint_minutes=args.checkpoint_minutes, resume=args.resume,
+                     checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
                      seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
@@ -142,6 +223,9 @@ def _train(args) -> int:
 
 
 # ---------------------------------------------------------------- render
+MAX_SCALE = 16.0  # --scale: at most 16x the trained resolution (256x the pixels)
+
+
 def _render(args) -> int:
     import torch
 
@@ -149,12 +233,13 @@ def _render(args) -> int:
     from ..data import load_dataset
     from .render import model_from_checkpoint, render_path, scene_orbit
 
-    model, ckpt = model_from_checkpoint(args.checkpoint)
-    scene = ckpt["scene"]
+    check_output_dir(args.out, [args.checkpoint, args.data])
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     bad = set(outputs) - {"rgb", "depth", "opacity"}
     if bad or not outputs:
         raise ToolkitError(f"--outputs takes rgb,depth,opacity, got {args.outputs!r}")
+    model, ckpt = model_from_checkpoint(args.checkpoint)
+    scene = ckpt["scene"]
     H, W = scene["height"], scene["width"]
     if args.poses == "test":
         data = args.data or scene.get("data")
@@ -169,7 +254,7 @@ def _render(args) -> int:
     cams = Cameras.from_K(scene["K"], c2w, H, W)
     if args.scale != 1.0:
         cams = cams.resize(max(1, round(H * args.scale)), max(1, round(W * args.scale)))
-    bg = parse_floats(args.background, 3, "--background") if args.background else scene.get("background")
+    bg = args.background if args.background else scene.get("background")
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
     written = render_path(model, cams, scene["near"], scene["far"], args.out, outputs, background, args.acc_thresh,
                           chunk=args.chunk, progress=not args.quiet, fps=args.fps)
@@ -189,17 +274,24 @@ def _eval(args) -> int:
         data = load_checkpoint(args.checkpoint).get("scene", {}).get("data")
         if not data:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
-    result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk)
+    result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr)
     print(json.dumps(result))
     return 0
 
 
 # ---------------------------------------------------------------- demo
 def _demo(args) -> int:
+    from ..models import MODEL_PRESETS
     from .demo import run_demo
+    from .run_folder import existing_run
 
+    out = check_output_dir(args.out)
+    if args.model not in (None, "fast", "small") and args.model not in MODEL_PRESETS:
+        raise ToolkitError(f"unknown model {args.model!r}; choose from fast, small, {', '.join(sorted(MODEL_PRESETS))}")
+    if existing_run(out / "train") and not args.overwrite:
+        raise ToolkitError(f"--out {out} already holds a demo; replace it with --overwrite or give another --out")
     info = run_demo(args.out, minutes=args.minutes, steps=args.steps, size=args.size, model=args.model,
-                    orbit_frames=args.frames, progress=not args.quiet)
+                    orbit_frames=args.frames, progress=not args.quiet, overwrite=args.overwrite)
     print(f"demo: trained the {info['model']} model for {info['steps']} steps ({info['seconds']} s); "
           f"val PSNR {info['val_psnr']} dB")
     for k in ("data", "metrics", "curves", "validation_renders", "checkpoint", "orbit_gif", "depth_gif"):
@@ -222,17 +314,17 @@ def register(subparsers) -> None:
                               "a photograph shipped with scikit-image. Defaults follow CS180.")
     p.add_argument("image", nargs="?", help="image file (default: scikit-image's astronaut)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--steps", type=int, help="default 2000 (grid: 300)")
-    p.add_argument("--width", type=int, help="default 256 (grid: 32)")
-    p.add_argument("--layers", type=int, help="linear layers including the output layer; default 4 (grid: 2)")
-    p.add_argument("--L", type=int, default=10, help="positional-encoding frequencies")
-    p.add_argument("--lr", type=float, help="default 1e-2 (grid: 3e-2)")
-    p.add_argument("--batch", type=int, help="random pixels a step; default 10000 (grid: 65536)")
+    p.add_argument("--steps", type=positive_int, help="default 2000 (grid: 300)")
+    p.add_argument("--width", type=positive_int, help="default 256 (grid: 32)")
+    p.add_argument("--layers", type=int_at_least(2), help="linear layers including the output layer; default 4 (grid: 2)")
+    p.add_argument("--L", type=nonnegative_int, default=10, help="positional-encoding frequencies")
+    p.add_argument("--lr", type=positive_float, help="default 1e-2 (grid: 3e-2)")
+    p.add_argument("--batch", type=positive_int, help="random pixels a step; default 10000 (grid: 65536)")
     p.add_argument("--encoding", choices=["sinusoidal", "grid"], default="sinusoidal")
-    p.add_argument("--log-every", type=int, default=25)
-    p.add_argument("--snapshots", default="1,100,500,2000", help="steps whose reconstruction is saved")
+    p.add_argument("--log-every", type=positive_int, default=25)
+    p.add_argument("--snapshots", type=positive_ints(), default=[1, 100, 500, 2000], help="steps whose reconstruction is saved")
     p.add_argument("--sweep", nargs="+", metavar="NAME=V1,V2", help="train a grid, e.g. width=128,256 L=4,10")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_fit_image)
 
@@ -242,23 +334,24 @@ def register(subparsers) -> None:
     p.add_argument("data", help="CS180-layout .npz or a folder with transforms_*.json")
     p.add_argument("--out", required=True)
     p.add_argument("--model", default="vanilla", help="vanilla (CS180 reference), hierarchical (coarse+fine) or fast")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--minutes", type=float)
-    p.add_argument("--val-every", type=int, default=250)
-    p.add_argument("--val-views", type=int, help="val images rendered at each validation (default all)")
-    p.add_argument("--checkpoint-every", type=int, help="default: --val-every")
-    p.add_argument("--checkpoint-minutes", type=float, default=5.0,
+    p.add_argument("--steps", type=nonnegative_int)
+    p.add_argument("--minutes", type=positive_float)
+    p.add_argument("--val-every", type=positive_int, default=250)
+    p.add_argument("--val-views", type=positive_int, help="val images rendered at each validation (default all)")
+    p.add_argument("--checkpoint-every", type=positive_int, help="default: --val-every")
+    p.add_argument("--checkpoint-minutes", type=positive_float, default=5.0,
                    help="also checkpoint after this many minutes of wall clock since the last one (default 5)")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--background", help="r,g,b in [0,1] to composite RGBA images on (Blender folders)")
-    p.add_argument("--near", type=float)
-    p.add_argument("--far", type=float)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace the run --out holds (else it is refused)")
+    p.add_argument("--background", type=unit_interval_floats(3), help="r,g,b in [0,1] to composite RGBA images on (Blender folders)")
+    p.add_argument("--near", type=nonnegative_float)
+    p.add_argument("--far", type=positive_float)
     for k in TRAIN_FLAGS:
-        p.add_argument("--" + k.replace("_", "-"), type=float if k.startswith("lr") else int, dest=k)
+        p.add_argument("--" + k.replace("_", "-"), type=positive_float if k.startswith("lr") else positive_int, dest=k)
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any model setting, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
-    p.add_argument("--log-every", type=int, default=10, help="steps between metrics.csv rows")
+    p.add_argument("--log-every", type=positive_int, default=10, help="steps between metrics.csv rows")
     p.add_argument("--no-view-dependence", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
 
@@ -268,13 +361,14 @@ def register(subparsers) -> None:
     p.add_argument("--poses", choices=["test", "orbit"], default="orbit")
     p.add_argument("--data", help="dataset with c2ws_test (default: the one the checkpoint was trained on)")
     p.add_argument("--outputs", default="rgb", help="comma-separated: rgb,depth,opacity")
-    p.add_argument("--background", help="r,g,b in [0,1]")
-    p.add_argument("--acc-thresh", type=float, help="mask depth where opacity is below this (e.g. 0.3)")
-    p.add_argument("--frames", type=int, default=60, help="frames of the orbit")
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--scale", type=float, default=1.0, help="resolution scale (intrinsics scaled exactly)")
-    p.add_argument("--fps", type=int, default=15)
-    p.add_argument("--chunk", type=int, default=8192, help="rays per forward pass (memory)")
+    p.add_argument("--background", type=unit_interval_floats(3), help="r,g,b in [0,1]")
+    p.add_argument("--acc-thresh", type=unit_float, help="mask depth where opacity is below this (e.g. 0.3)")
+    p.add_argument("--frames", type=positive_int, default=60, help="frames of the orbit")
+    p.add_argument("--max-frames", type=positive_int)
+    p.add_argument("--scale", type=float_at_most(MAX_SCALE), default=1.0,
+                   help=f"resolution scale in (0, {MAX_SCALE}] (intrinsics scaled exactly)")
+    p.add_argument("--fps", type=positive_int, default=15)
+    p.add_argument("--chunk", type=positive_int, default=8192, help="rays per forward pass (memory)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_render)
 
@@ -282,15 +376,16 @@ def register(subparsers) -> None:
     p.add_argument("checkpoint")
     p.add_argument("--data", help="dataset (default: the one the checkpoint was trained on)")
     p.add_argument("--split", choices=["val", "test", "train"], default="val")
-    p.add_argument("--chunk", type=int, default=8192)
+    p.add_argument("--chunk", type=positive_int, default=8192)
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("demo", help="the whole NeRF job on a generated scene (no download)")
     p.add_argument("--out", default="demo_out")
-    p.add_argument("--minutes", type=float, default=3.0)
-    p.add_argument("--steps", type=int)
-    p.add_argument("--size", type=int, default=64, help="image size of the generated scene")
+    p.add_argument("--minutes", type=positive_float, default=3.0)
+    p.add_argument("--steps", type=positive_int)
+    p.add_argument("--size", type=int_at_least(4), default=64, help="image size of the generated scene")
     p.add_argument("--model", help="fast (default where available), small, vanilla, hierarchical")
-    p.add_argument("--frames", type=int, default=36)
+    p.add_argument("--frames", type=positive_int, default=36)
+    p.add_argument("--overwrite", action="store_true", help="replace the demo --out already holds")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_demo)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 
 from ..data import SceneDataset, load_dataset
@@ -12,8 +13,11 @@ from .render import model_from_checkpoint
 __all__ = ["evaluate_checkpoint"]
 
 
-def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192) -> dict:
+def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192, notes=None) -> dict:
     """Render every view of ``split`` (``images_<split>`` with ``c2ws_<split>``) and score it.
+
+    ``notes``: a text stream for remarks (e.g. a resolution other than the trained one); default
+    ``sys.stderr``, so standard output carries the JSON report only.
 
     Returns a JSON-able dict: ``split``, ``num_images``, ``psnr`` (mean of per-image PSNR, as
     training's validation reports it), ``ssim``, ``psnr_per_image``, ``seconds_per_frame``.
@@ -35,11 +39,12 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     model, ckpt = model_from_checkpoint(checkpoint, device)
     dataset = data if isinstance(data, SceneDataset) else load_dataset(data)
     sp = dataset.split(split)
-    if sp.images is None:
+    if sp.images is None or len(sp) == 0:
         raise ToolkitError(f"the {split!r} split of {dataset.source} has no images to compare against")
     scene = ckpt["scene"]
     if (sp.cameras.height, sp.cameras.width) != (scene["height"], scene["width"]):
-        print(f"note: evaluating at {sp.cameras.height}x{sp.cameras.width}; the model was trained at {scene['height']}x{scene['width']}")
+        print(f"note: evaluating at {sp.cameras.height}x{sp.cameras.width}; the model was trained at {scene['height']}x{scene['width']}",
+              file=notes or sys.stderr)
     bg = scene.get("background")
     import torch
 

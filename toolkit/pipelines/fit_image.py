@@ -8,6 +8,7 @@ whole image (in eval, outside the training clock).
 from __future__ import annotations
 
 import csv
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from ..data.images import to_rgb
 from ..errors import ToolkitError
 from ..fields import NeuralField2D
 from ..metrics import psnr
@@ -57,26 +59,37 @@ def default_image() -> np.ndarray:
 
 
 def load_image(path) -> np.ndarray:
-    """Read an RGB image as ``(H, W, 3)`` uint8 (EXIF orientation applied; alpha dropped).
+    """Read an image as ``(H, W, 3)`` float32 in ``[0, 1]`` (EXIF orientation applied).
+
+    8- and 16-bit images are scaled by their range; gray is repeated to RGB; alpha is dropped.
 
     Example:
         >>> import tempfile, os
         >>> import imageio.v3 as iio
-        >>> p = os.path.join(tempfile.mkdtemp(), "rgba.png"); iio.imwrite(p, np.full((3, 5, 4), 200, np.uint8))
+        >>> d = tempfile.mkdtemp()
+        >>> p = os.path.join(d, "rgba.png"); iio.imwrite(p, np.full((3, 5, 4), 200, np.uint8))
         >>> load_image(p).shape
         (3, 5, 3)
+        >>> p = os.path.join(d, "gray16.png"); iio.imwrite(p, np.full((2, 2), 32768, np.uint16))
+        >>> round(float(load_image(p).max()), 3)   # 16 bits: half of white, not clipped to 1
+        0.5
     """
     p = Path(path)
     if not p.is_file():
         raise ToolkitError(f"no such image: {p}")
     try:
-        from PIL import Image, ImageOps
+        import imageio.v3 as iio
 
-        with Image.open(p) as im:
-            im = ImageOps.exif_transpose(im).convert("RGB")
-            return np.asarray(im)
+        img = iio.imread(p, rotate=True)
     except Exception as e:
         raise ToolkitError(f"cannot read image {p}: {e}") from None
+    if img.ndim == 4 and img.shape[0] == 1:  # a one-frame animation
+        img = img[0]
+    if img.ndim == 3 and img.shape[-1] == 4:
+        img = img[..., :3]
+    if img.ndim not in (2, 3):
+        raise ToolkitError(f"{p} is not a single still image (shape {img.shape})")
+    return to_rgb(img, f"image {p}")
 
 
 def image_coordinates(height: int, width: int) -> torch.Tensor:
@@ -117,7 +130,7 @@ def fit_image(
     progress: bool = True,
     device: Optional[str] = None,
 ) -> FitResult:
-    """Fit :class:`~toolkit.fields.NeuralField2D` to ``image`` ``(H, W, 3)`` (uint8 or float in ``[0, 1]``).
+    """Fit :class:`~toolkit.fields.NeuralField2D` to ``image`` ``(H, W, 3)`` (uint8, uint16 or float in ``[0, 1]``).
 
     ``encoding="grid"`` uses the multiresolution grid encoding of :mod:`toolkit.encodings`.
     With ``out_dir``, writes ``metrics.csv`` (``step,seconds,psnr``; seconds of training wall clock),
@@ -133,13 +146,16 @@ def fit_image(
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[-1] < 3:
         raise ToolkitError(f"image must be (H, W, 3), got {img.shape}")
-    target = torch.from_numpy(img[..., :3].astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0))
+    target = torch.from_numpy(to_rgb(img[..., :3], "image"))
     H, W, _ = target.shape
-    for name, v in (("steps", steps), ("width", width), ("batch", batch), ("log_every", log_every)):
-        if not isinstance(v, int) or v < 1:
-            raise ToolkitError(f"{name} must be a positive integer, got {v}")
-    if num_frequencies < 0:
-        raise ToolkitError(f"L must be >= 0, got {num_frequencies}")
+    for name, v, low in (("steps", steps, 1), ("width", width, 1), ("num_layers", num_layers, 2), ("batch", batch, 1),
+                         ("log_every", log_every, 1)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ToolkitError(f"{name} must be an integer >= {low}, got {v}")
+    if isinstance(num_frequencies, bool) or not isinstance(num_frequencies, int) or num_frequencies < 0:
+        raise ToolkitError(f"L must be an integer >= 0, got {num_frequencies}")
+    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+        raise ToolkitError(f"lr must be a positive number, got {lr}")
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
     if encoding == "grid":

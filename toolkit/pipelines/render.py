@@ -15,7 +15,9 @@ from ..errors import ToolkitError
 from ..models import build_model
 from ..plots import colorize, to_uint8
 
-__all__ = ["model_from_checkpoint", "scene_orbit", "render_path", "write_video"]
+__all__ = ["model_from_checkpoint", "scene_orbit", "render_path", "write_video", "SCENE_KEYS"]
+
+SCENE_KEYS = ("near", "far", "height", "width", "K", "train_c2ws")  # what a checkpoint's "scene" must hold
 
 
 def model_from_checkpoint(path, device="cpu"):
@@ -28,8 +30,9 @@ def model_from_checkpoint(path, device="cpu"):
         >>> import tempfile, os
         >>> from toolkit.checkpoints import save_checkpoint
         >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4}
+        >>> scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": torch.eye(3), "train_c2ws": torch.eye(4)[None]}
         >>> p = save_checkpoint(os.path.join(tempfile.mkdtemp(), "c.pt"),
-        ...                     {"config": cfg, "model": build_model(cfg).state_dict(), "scene": {"near": 2.0, "far": 6.0}})
+        ...                     {"config": cfg, "model": build_model(cfg).state_dict(), "scene": scene})
         >>> model, ckpt = model_from_checkpoint(p)
         >>> type(model).__name__, model.training, ckpt["scene"]["far"]
         ('RadianceFieldModel', False, 6.0)
@@ -38,6 +41,10 @@ def model_from_checkpoint(path, device="cpu"):
     for key in ("config", "model", "scene"):
         if key not in ckpt:
             raise ToolkitError(f"{path} is not a NeRF training checkpoint (no {key!r})")
+    scene = ckpt["scene"]
+    missing = [k for k in SCENE_KEYS if not isinstance(scene, dict) or k not in scene]
+    if missing:
+        raise ToolkitError(f"{path} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
     try:
         model = build_model(ckpt["config"])
         model.load_state_dict(ckpt["model"])
