@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -60,7 +61,13 @@ class ToolkitArgumentParser(argparse.ArgumentParser):
         'error: argument --steps: must be a positive integer, got -1\\n'
     """
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # a value such as -1e16 or -inf is a (bad) number, not an unknown option
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
     def error(self, message):
+        """Print ``error: <message>`` on one line on stderr and exit with status 2 (see the class example)."""
         self.exit(2, "error: " + one_line(message) + "\n")
 
 

@@ -11,14 +11,13 @@ import json
 import math
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 import torch
 
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
-from .images import to_rgb
+from .images import read_image, to_rgb
 
 __all__ = ["load_blender"]
 
@@ -31,7 +30,7 @@ def _read_image(path: Path, root: Path) -> np.ndarray:
             if not candidate.resolve().is_relative_to(root):  # a link that points out of the folder
                 raise ToolkitError(f"image {candidate} leads out of the dataset folder {root}")
             try:
-                return iio.imread(candidate)
+                return read_image(candidate)
             except Exception as e:  # imageio raises several types for corrupt files
                 raise ToolkitError(f"cannot read image {candidate}: {e}") from None
     raise ToolkitError(f"missing image {path}")

@@ -11,9 +11,41 @@ import numpy as np
 
 from ..errors import ToolkitError
 
-__all__ = ["to_unit_float", "to_rgb"]
+__all__ = ["to_unit_float", "to_rgb", "read_image"]
 
 _SCALES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+
+
+def _png_bit_depth(path) -> int | None:
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    return head[24] if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) == 26 else None
+
+
+def read_image(path, rotate: bool = False) -> np.ndarray:
+    """Read an image file as an array of its own dtype (16-bit PNGs, RGB ones included, stay uint16).
+
+    ``rotate``: apply the EXIF orientation. Errors from the decoders propagate (callers word them).
+
+    Example:
+        >>> import tempfile, os, cv2
+        >>> p = os.path.join(tempfile.mkdtemp(), "rgb16.png")
+        >>> _ = cv2.imwrite(p, np.full((2, 2, 3), 1000, np.uint16))
+        >>> a = read_image(p); a.dtype, a.shape, int(a.max())
+        (dtype('uint16'), (2, 2, 3), 1000)
+    """
+    import imageio.v3 as iio
+
+    if _png_bit_depth(path) == 16:  # Pillow reads 16-bit RGB(A) PNGs as 8-bit: OpenCV keeps the 16 bits
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError("OpenCV cannot decode it")
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[-1] == 4 else cv2.COLOR_BGR2RGB)
+        return img
+    return iio.imread(path, rotate=True) if rotate else iio.imread(path)
 
 
 def to_unit_float(array, name: str) -> np.ndarray:

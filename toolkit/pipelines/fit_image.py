@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..data.images import to_rgb
+from ..data.images import read_image, to_rgb
 from ..errors import ToolkitError
 from ..fields import NeuralField2D
 from ..metrics import psnr
@@ -78,9 +78,7 @@ def load_image(path) -> np.ndarray:
     if not p.is_file():
         raise ToolkitError(f"no such image: {p}")
     try:
-        import imageio.v3 as iio
-
-        img = iio.imread(p, rotate=True)
+        img = read_image(p, rotate=True)
     except Exception as e:
         raise ToolkitError(f"cannot read image {p}: {e}") from None
     if img.ndim == 4 and img.shape[0] == 1:  # a one-frame animation

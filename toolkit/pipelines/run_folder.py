@@ -69,6 +69,15 @@ class RunLock:
         self.fd = None
 
     def acquire(self) -> "RunLock":
+        """Take the lock (writing this process's PID into the lock file) or raise :class:`ToolkitError`.
+
+        Example:
+            >>> import tempfile
+            >>> lock = RunLock(tempfile.mkdtemp()).acquire()
+            >>> int(lock.path.read_text()) == os.getpid()
+            True
+            >>> lock.release()
+        """
         while True:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
@@ -93,6 +102,14 @@ class RunLock:
         return self
 
     def release(self) -> None:
+        """Give the lock back and remove the lock file (a no-op when not held).
+
+        Example:
+            >>> import tempfile
+            >>> lock = RunLock(tempfile.mkdtemp()).acquire(); lock.release()
+            >>> lock.path.exists()
+            False
+        """
         if self.fd is None:
             return
         with contextlib.suppress(FileNotFoundError):
