@@ -92,6 +92,10 @@ def F(tmp_path_factory):
         buf = io.BytesIO()
         np.save(buf, np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
         z.writestr("images_train.npy", buf.getvalue())
+        for key, value in (("c2ws_train", orbit_poses(2, 4.0).numpy()), ("focal", np.float32(5.0))):
+            buf = io.BytesIO()
+            np.save(buf, value)
+            z.writestr(f"{key}.npy", buf.getvalue())
     good = (f / "good.npz").read_bytes()
     with zipfile.ZipFile(f / "good.npz") as z:
         info = z.getinfo("images_train.npy")
@@ -129,6 +133,8 @@ def F(tmp_path_factory):
     save_checkpoint(f / "ckpt" / "no_model.pt", {k: v for k, v in ck.items() if k not in ("model", "format", "version")})
     save_checkpoint(f / "ckpt" / "no_scene_K.pt", dict(ck, scene={k: v for k, v in ck["scene"].items() if k != "K"}))
     iio.imwrite(f / "gray16.png", np.full((4, 4), 40000, np.uint16))
+    (f / "demo_prev" / "train").mkdir(parents=True)
+    (f / "demo_prev" / "train" / "metrics.csv").write_text("step\n")
     return f
 
 
@@ -170,6 +176,7 @@ CASES = [
     ("show-out-is-dataset", ["show", "{F}/good.npz", "--out", "{F}/good.npz"], ["--out", "must end in .png"]),
     ("train-out-is-blender-folder", ["train", "{F}/bl/gray_alpha", "--out", "{F}/bl/gray_alpha", *TINY], ["is one of the inputs"]),
     # 3. a failed run does not destroy the last good one
+    ("train-zero-images", ["train", "{F}/zero_train.npz", "--out", "{T}/o", *TINY], ["images_train holds no images"]),
     ("train-zero-images-into-run", ["train", "{F}/zero_train.npz", "--out", "{F}/run", "--overwrite", *TINY], ["images_train holds no images"]),
     ("train-into-run-without-resume", ["train", "{F}/good.npz", "--out", "{F}/run", "--steps", "1", *TINY], ["already holds a run", "--resume", "--overwrite"]),
     ("train-resume-and-overwrite", ["train", "{F}/good.npz", "--out", "{F}/run", "--resume", "--overwrite", *TINY], ["exclude each other"]),
@@ -225,6 +232,7 @@ CASES = [
     ("fit-image-sweep-bad", ["fit-image", "{F}/gray16.png", "--out", "{T}/f", "--sweep", "width=0,8"], ["--sweep width"]),
     ("demo-size-0", ["demo", "--out", "{T}/d", "--size", "0"], ["argument --size"]),
     ("demo-frames-0", ["demo", "--out", "{T}/d", "--frames", "0"], ["argument --frames"]),
+    ("demo-into-demo", ["demo", "--out", "{F}/demo_prev", "--steps", "1"], ["already holds a demo", "--overwrite"]),
     ("demo-model-unknown", ["demo", "--out", "{T}/d", "--model", "nope"], ["unknown model"]),
     ("show-window-0", ["show", "{F}/good.npz", "--out", "{T}/v.png", "--window", "0,0"], ["argument --window"]),
     ("show-rays-negative", ["show", "{F}/good.npz", "--out", "{T}/v.png", "--rays", "-1"], ["argument --rays"]),

@@ -19,7 +19,7 @@ from .._atomic import atomic_path
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
-from .images import to_rgb
+from .images import to_rgb, to_unit_float
 
 __all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
 
@@ -190,10 +190,16 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         >>> p = save_npz(os.path.join(d, "s.npz"), np.zeros((2, 8, 8, 3), np.uint8), orbit_poses(2, 4.0).numpy(), 10.0)
         >>> load_npz(p).train.images.shape
         torch.Size([2, 8, 8, 3])
+        >>> p = save_npz(p, np.full((2, 8, 8, 3), 65535, np.uint16), orbit_poses(2, 4.0).numpy(), 10.0)
+        >>> float(load_npz(p).train.images.max())   # 16 bits: white, scaled by their range
+        1.0
     """
-    def u8(x):
+    def u8(x):  # integers scaled by their range (uint16 / 65535), floats clipped to [0, 1]
         x = np.asarray(x)
-        return x if x.dtype == np.uint8 else (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+        if x.dtype == np.uint8:
+            return x
+        x = to_unit_float(x, "images") if x.dtype.kind in "ub" else x
+        return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
 
     arrays = {"images_train": u8(images_train), "c2ws_train": np.asarray(c2ws_train, np.float32), "focal": np.float32(focal)}
     if images_val is not None:
