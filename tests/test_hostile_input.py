@@ -109,6 +109,7 @@ def F(tmp_path_factory):
     _blender(f / "bl" / "absolute", [_frame("/etc/passwd")])
     _blender(f / "bl" / "absolute_missing", [_frame("/no/such/file.png")])
     _blender(f / "bl" / "no_file_path", [{"transform_matrix": POSE}])
+    _blender(f / "bl" / "nul_byte", [_frame("./train/r_0.png\u0000.png")])
     _blender(f / "bl" / "frames_dict", {"0": _frame()})
     _blender(f / "bl" / "angle_zero", [_frame()], angle=0.0)
     _blender(f / "bl" / "angle_pi", [_frame()], angle=3.14159)
@@ -259,6 +260,7 @@ CASES = [
     ("blender-angle-pi", ["train", "{F}/bl/angle_pi", "--out", "{T}/o", *TINY], ["camera_angle_x must be a field of view"]),
     ("blender-angle-string", ["train", "{F}/bl/angle_string", "--out", "{T}/o", *TINY], ["camera_angle_x must be a number"]),
     ("blender-no-file-path", ["train", "{F}/bl/no_file_path", "--out", "{T}/o", *TINY], ["frame 0 has no file_path"]),
+    ("blender-nul-byte", ["train", "{F}/bl/nul_byte", "--out", "{T}/o", *TINY], ["frame 0", "leaves the dataset folder"]),
     ("blender-frames-not-list", ["train", "{F}/bl/frames_dict", "--out", "{T}/o", *TINY], ["'frames' must be a list"]),
     ("blender-matrix-string", ["train", "{F}/bl/matrix_string", "--out", "{T}/o", *TINY], ["frame 0 transform_matrix must be a 4x4 matrix"]),
     ("checkpoint-no-model-render", ["render", "{F}/ckpt/no_model.pt", "--out", "{T}/r"], ["not a NeRF training checkpoint", "'model'"]),
@@ -387,6 +389,17 @@ def test_failed_run_leaves_the_folder_as_it_was(F, tmp_path, monkeypatch, capsys
     assert not fresh.parent.exists()  # the folders the run created are gone
 
 
+def test_a_run_killed_before_it_wrote_anything_gives_the_previous_run_back(F, tmp_path, capsys):
+    out = _copy_run(F, tmp_path)
+    before = snapshot(out)
+    (out / ".previous-run").mkdir()  # what a SIGKILL right after --overwrite moved the old run aside leaves
+    for e in ("checkpoint.pt", "metrics.csv", "psnr.png", "val"):
+        os.replace(out / e, out / ".previous-run" / e)
+    rc, _, err = run_cli(["train", F / "good.npz", "--out", out, "--steps", "1", *TINY], capsys)
+    assert rc == 2 and "already holds a run" in err[0]
+    assert snapshot(out) == before
+
+
 def test_second_run_into_the_same_folder_is_told_who_holds_it(F, tmp_path, capsys):
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", MPLBACKEND="Agg")
@@ -465,7 +478,9 @@ def _ok(flag, v) -> bool:
         return 0 <= v <= 1
     if flag == "--scale":
         return 0 < v <= 16
-    if flag in ("--steps", "--seed"):
+    if flag == "--steps":
+        return isinstance(v, int) and v >= 0
+    if flag == "--seed":
         return isinstance(v, int) and 0 <= v < 2 ** 63
     return isinstance(v, int) and v >= 1
 

@@ -78,8 +78,11 @@ def load_blender(folder, background=None, downscale: int = 1, near: float = 2.0,
         if not isinstance(fp, str) or not fp.strip():
             raise ToolkitError(f"{f}: frame {i} has no file_path (a relative image path inside the dataset folder)")
         rel = Path(fp)
-        candidate = (folder / rel).resolve()
-        if rel.is_absolute() or not candidate.is_relative_to(root):
+        try:
+            inside = not rel.is_absolute() and (folder / rel).resolve().is_relative_to(root)
+        except (OSError, ValueError):  # a NUL byte, a link loop
+            inside = False
+        if not inside:
             raise ToolkitError(f"{f}: frame {i} file_path {fp!r} leaves the dataset folder; "
                                "image paths must be relative and stay inside it")
         return folder / rel

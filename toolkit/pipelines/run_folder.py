@@ -6,7 +6,9 @@
   a second run into the same folder is refused and told which process holds it. The kernel
   releases the lock when its process dies, so a lock left by a killed run is simply taken over.
 * A run that fails (an exception) leaves the folder as it was: the previous run's files are moved
-  (``overwrite``) or copied (``resume``) aside first and put back; a folder the run created is removed.
+  (``overwrite``) or copied (``resume``) aside first (into ``.previous-run/``) and put back; a folder
+  the run created is removed. Should the run be killed before it wrote anything, the next run into
+  the folder puts the previous run back first.
 * ``resume`` is refused when the checkpoint cannot be continued: entries missing, or another dataset.
 
 :func:`guarded` applies all of this to :func:`toolkit.pipelines.train_nerf.train_nerf`.
@@ -189,6 +191,10 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
         raise
     backup = out / BACKUP_NAME
     try:
+        if backup.is_dir() and not existing_run(out):  # a killed --overwrite that wrote nothing: the old run comes back
+            for e in os.listdir(backup):
+                os.replace(backup / e, out / e)
+            shutil.rmtree(backup)
         existing = existing_run(out)
         if existing and not (resume or overwrite):
             raise ToolkitError(f"--out {out} already holds a run ({', '.join(existing)}); continue it with --resume "
@@ -197,7 +203,7 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
             raise ToolkitError(f"nothing to resume: {out / 'checkpoint.pt'} does not exist")
         if check is not None:
             check(out)
-        if backup.exists():  # left by a killed run: the run it protected was asked to be replaced
+        if backup.exists():  # left by a killed run that wrote a run of its own: the one it kept was to be replaced
             shutil.rmtree(backup)
         backup.mkdir()
         for e in existing:
