@@ -109,6 +109,8 @@ def F(tmp_path_factory):
     _blender(f / "bl" / "absolute", [_frame("/etc/passwd")])
     _blender(f / "bl" / "absolute_missing", [_frame("/no/such/file.png")])
     _blender(f / "bl" / "no_file_path", [{"transform_matrix": POSE}])
+    _blender(f / "bl" / "symlink", [_frame("./train/link.png")])
+    (f / "bl" / "symlink" / "train" / "link.png").symlink_to(f / "outside_secret.png")
     _blender(f / "bl" / "nul_byte", [_frame("./train/r_0.png\u0000.png")])
     _blender(f / "bl" / "frames_dict", {"0": _frame()})
     _blender(f / "bl" / "angle_zero", [_frame()], angle=0.0)
@@ -260,6 +262,7 @@ CASES = [
     ("blender-angle-pi", ["train", "{F}/bl/angle_pi", "--out", "{T}/o", *TINY], ["camera_angle_x must be a field of view"]),
     ("blender-angle-string", ["train", "{F}/bl/angle_string", "--out", "{T}/o", *TINY], ["camera_angle_x must be a number"]),
     ("blender-no-file-path", ["train", "{F}/bl/no_file_path", "--out", "{T}/o", *TINY], ["frame 0 has no file_path"]),
+    ("blender-symlink-out", ["train", "{F}/bl/symlink", "--out", "{T}/o", *TINY], ["frame 0", "leaves the dataset folder"]),
     ("blender-nul-byte", ["train", "{F}/bl/nul_byte", "--out", "{T}/o", *TINY], ["frame 0", "leaves the dataset folder"]),
     ("blender-frames-not-list", ["train", "{F}/bl/frames_dict", "--out", "{T}/o", *TINY], ["'frames' must be a list"]),
     ("blender-matrix-string", ["train", "{F}/bl/matrix_string", "--out", "{T}/o", *TINY], ["frame 0 transform_matrix must be a 4x4 matrix"]),
