@@ -236,7 +236,7 @@ CASES = [
     ("demo-size-0", ["demo", "--out", "{T}/d", "--size", "0"], ["argument --size"]),
     ("demo-frames-0", ["demo", "--out", "{T}/d", "--frames", "0"], ["argument --frames"]),
     ("demo-into-demo", ["demo", "--out", "{F}/demo_prev", "--steps", "1"], ["already holds a demo", "--overwrite"]),
-    ("demo-model-unknown", ["demo", "--out", "{T}/d", "--model", "nope"], ["unknown model"]),
+    ("demo-model-unknown", ["demo", "--out", "{T}/d", "--model", "nope"], ["unknown model 'nope'; choose from fast, hierarchical, small, vanilla"]),
     ("show-window-0", ["show", "{F}/good.npz", "--out", "{T}/v.png", "--window", "0,0"], ["argument --window"]),
     ("show-rays-negative", ["show", "{F}/good.npz", "--out", "{T}/v.png", "--rays", "-1"], ["argument --rays"]),
     ("capture-val-fraction-1", ["capture", "{F}/photos", "--camera", "{F}/cam_good.json", "--tag-size", "0.06", "--out", "{T}/d.npz", "--val-fraction", "1"], ["argument --val-fraction"]),

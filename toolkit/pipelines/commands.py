@@ -287,7 +287,7 @@ def _demo(args) -> int:
 
     out = check_output_dir(args.out)
     if args.model not in (None, "fast", "small") and args.model not in MODEL_PRESETS:
-        raise ToolkitError(f"unknown model {args.model!r}; choose from fast, small, {', '.join(sorted(MODEL_PRESETS))}")
+        raise ToolkitError(f"unknown model {args.model!r}; choose from {', '.join(sorted(set(MODEL_PRESETS) | {'fast', 'small'}))}")
     if existing_run(out / "train") and not args.overwrite:
         raise ToolkitError(f"--out {out} already holds a demo; replace it with --overwrite or give another --out")
     info = run_demo(args.out, minutes=args.minutes, steps=args.steps, size=args.size, model=args.model,
