@@ -9,6 +9,7 @@ Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in C
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,34 +19,93 @@ from .._atomic import atomic_path
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
+from .images import to_rgb, to_unit_float
 
-__all__ = ["load_npz", "save_npz", "REQUIRED_KEYS"]
+__all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
 
 REQUIRED_KEYS = ("focal",)  # or K; and at least one split: c2ws_<split>, with images_<split> in one of them
 SPLITS = ("train", "val", "test")
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
-    if images.ndim != 4 or images.shape[-1] not in (3, 4):
-        raise ToolkitError(f"{name} must have shape (N, H, W, 3), got {images.shape}")
-    if images.dtype == np.uint8:
-        out = torch.from_numpy(images.astype(np.float32) / 255.0)
-    else:
-        out = torch.from_numpy(images.astype(np.float32))
-        if not torch.isfinite(out).all():
-            raise ToolkitError(f"{name} holds NaN or inf values")
-        if out.numel() and float(out.max()) > 1.0 + 1e-6:  # float images stored in 0..255
-            out = out / 255.0
-    return out[..., :3].contiguous()
+    if images.ndim not in (3, 4) or (images.ndim == 4 and images.shape[-1] not in (1, 2, 3, 4)):
+        raise ToolkitError(f"{name} must have shape (N, H, W, 3) (or gray (N, H, W), (N, H, W, 1..4)), got {images.shape}")
+    if images.shape[0] == 0:
+        raise ToolkitError(f"{name} holds no images")
+    if images.ndim == 4 and images.shape[-1] == 4:
+        images = images[..., :3]  # alpha is dropped: the npz layout has no background to composite on
+    return torch.from_numpy(to_rgb(images if images.ndim == 4 else images[..., None], name))
+
+
+def _number(path, name: str, value) -> float:
+    a = np.asarray(value)
+    if a.dtype.kind not in "iuf" or a.size != 1 or not np.isfinite(a.astype(np.float64)).all():
+        raise ToolkitError(f"{path}: {name} must be one finite number, got {a.dtype} of shape {a.shape}")
+    return float(a.reshape(-1)[0])
+
+
+def _read_members(path: Path) -> dict:
+    """Every array of the archive, read now, so a corrupt member is reported here with its name."""
+    if not path.is_file():
+        raise ToolkitError(f"no such file: {path}")
+    if not zipfile.is_zipfile(path):
+        raise ToolkitError(f"{path} is not an .npz file (not a zip archive of arrays)")
+    name = None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            out = {}
+            for name in data.files:
+                out[name] = data[name]
+            return out
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise ToolkitError(f"{path}: member {name!r} is an object array (pickled Python objects), "
+                               "which the toolkit does not load; store numbers only") from None
+        raise ToolkitError(f"cannot read {path}: member {name!r}: {e}") from None
+    except (OSError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as e:
+        where = f"member {name!r}" if name else "the archive"
+        raise ToolkitError(f"cannot read {path}: {where} is corrupt ({e})") from None
 
 
 def _cameras(name: str, c2ws: np.ndarray, K: torch.Tensor, height: int, width: int) -> Cameras:
-    if c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4):
-        raise ToolkitError(f"{name} must have shape (N, 4, 4), got {c2ws.shape}")
+    if c2ws.dtype.kind not in "iuf" or c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4):
+        raise ToolkitError(f"{name} must be numbers of shape (N, 4, 4), got {c2ws.dtype} of shape {c2ws.shape}")
     try:
         return Cameras.from_K(K, torch.from_numpy(c2ws.astype(np.float32)), height, width)
     except ValueError as e:
         raise ToolkitError(f"{name}: {e}") from None
+
+
+def check_intrinsics(K, width: int, height: int, name: str = "K") -> np.ndarray:
+    """``K`` as a float32 3x3 matrix, checked: finite, positive focal lengths, last row ``[0, 0, 1]``,
+    principal point inside the ``width`` x ``height`` image.
+
+    Raises:
+        ToolkitError: naming ``name`` and what is wrong.
+
+    Example:
+        >>> check_intrinsics([[50, 0, 4], [0, 50, 4], [0, 0, 1]], 8, 8).dtype
+        dtype('float32')
+        >>> check_intrinsics(np.zeros((3, 3)), 8, 8)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: K: focal lengths fx, fy must be positive, got 0, 0
+    """
+    try:
+        k = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ToolkitError(f"{name} must be a 3x3 matrix of numbers") from None
+    if k.shape != (3, 3):
+        raise ToolkitError(f"{name} must be 3x3, got shape {k.shape}")
+    if not np.isfinite(k).all():
+        raise ToolkitError(f"{name} holds NaN or inf values")
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise ToolkitError(f"{name}: focal lengths fx, fy must be positive, got {k[0, 0]:g}, {k[1, 1]:g}")
+    if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0:
+        raise ToolkitError(f"{name} must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
+    if not (0 < k[0, 2] < width and 0 < k[1, 2] < height):
+        raise ToolkitError(f"{name}: the principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies outside the {width}x{height} image")
+    return k.astype(np.float32)
 
 
 def load_npz(path, near: float | None = None, far: float | None = None) -> SceneDataset:
@@ -74,11 +134,8 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         ((4, 6), 5.0, 1.0, 2, True)
     """
     path = Path(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-        keys = set(data.files)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise ToolkitError(f"cannot read {path} as an .npz file: {e}") from None
+    data = _read_members(path)
+    keys = set(data)
     layout = "a CS180 dataset has images_train, c2ws_train, focal, and the val/test splits"
     present = [name for name in SPLITS if f"c2ws_{name}" in keys or f"images_{name}" in keys]
     missing = [f"c2ws_{name}" for name in present if f"c2ws_{name}" not in keys]
@@ -88,23 +145,26 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         missing = ["images_train", "c2ws_train"] + missing
     if missing:
         raise ToolkitError(f"{path} lacks the keys {missing} ({layout})")
+    def empty(name):  # an empty val/test split is no split
+        ck, ik = f"c2ws_{name}", f"images_{name}"
+        return name != "train" and all(k not in keys or (data[k].ndim >= 1 and data[k].shape[0] == 0) for k in (ck, ik))
+
+    present = [name for name in present if not empty(name)]
     images = {name: _images_to_float(f"images_{name}", data[f"images_{name}"]) for name in present if f"images_{name}" in keys}
     if not images:
         raise ToolkitError(f"{path} has poses but no images in any split (images_train, images_val or images_test)")
     _, H, W, _ = next(iter(images.values())).shape
     if "K" in keys:
-        K = torch.from_numpy(np.asarray(data["K"], dtype=np.float32))
-        if K.shape != (3, 3):
-            raise ToolkitError(f"K must be 3x3, got {tuple(K.shape)}")
+        K = torch.from_numpy(check_intrinsics(data["K"], W, H, f"{path}: K"))
     else:
-        focal = float(np.asarray(data["focal"]).reshape(-1)[0])
-        if not np.isfinite(focal) or focal <= 0:
-            raise ToolkitError(f"focal must be a positive number, got {focal}")
+        focal = _number(path, "focal", data["focal"])
+        if focal <= 0:
+            raise ToolkitError(f"{path}: focal must be a positive number, got {focal}")
         K = intrinsics_from_focal(focal, H, W)
 
     def split(name: str) -> Split | None:
         ck, ik = f"c2ws_{name}", f"images_{name}"
-        if ck not in keys:
+        if ck not in keys or name not in present:
             return None
         c2ws = data[ck]
         imgs = images.get(name)
@@ -114,15 +174,16 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
             raise ToolkitError(f"{path}: {ik} are {imgs.shape[1]}x{imgs.shape[2]}, other images are {H}x{W}")
         return Split(_cameras(ck, c2ws, K, H, W), imgs)
 
-    n = float(np.asarray(data["near"])) if "near" in keys else 2.0
-    f = float(np.asarray(data["far"])) if "far" in keys else 6.0
+    n = _number(path, "near", data["near"]) if "near" in keys else 2.0
+    f = _number(path, "far", data["far"]) if "far" in keys else 6.0
     n = n if near is None else near
     f = f if far is None else far
     if not 0 <= n < f:
         raise ToolkitError(f"need 0 <= near < far, got near={n}, far={f}")
     aabb = None
     if "aabb" in keys:
-        box = np.asarray(data["aabb"], dtype=np.float64).reshape(-1)
+        box = np.asarray(data["aabb"]).reshape(-1)
+        box = box.astype(np.float64) if box.dtype.kind in "iuf" else np.zeros(0)
         if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
             raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
         aabb = tuple(float(v) for v in box)
@@ -143,10 +204,16 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         >>> p = save_npz(os.path.join(d, "s.npz"), np.zeros((2, 8, 8, 3), np.uint8), orbit_poses(2, 4.0).numpy(), 10.0)
         >>> load_npz(p).train.images.shape
         torch.Size([2, 8, 8, 3])
+        >>> p = save_npz(p, np.full((2, 8, 8, 3), 65535, np.uint16), orbit_poses(2, 4.0).numpy(), 10.0)
+        >>> float(load_npz(p).train.images.max())   # 16 bits: white, scaled by their range
+        1.0
     """
-    def u8(x):
+    def u8(x):  # integers scaled by their range (uint16 / 65535), floats clipped to [0, 1]
         x = np.asarray(x)
-        return x if x.dtype == np.uint8 else (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+        if x.dtype == np.uint8:
+            return x
+        x = to_unit_float(x, "images") if x.dtype.kind in "ub" else x
+        return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
 
     arrays = {"images_train": u8(images_train), "c2ws_train": np.asarray(c2ws_train, np.float32), "focal": np.float32(focal)}
     if images_val is not None:
