@@ -31,7 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from toolkit.calibration.calibrate import calibrate_photos, grid_board
+from toolkit.calibration import calibrate_photos, grid_board
 from toolkit.calibration.capture import capture_dataset, save_report
 from toolkit.calibration.poses import rotation_error_deg
 from toolkit.calibration.synthetic import DEFAULT_DIST, DEFAULT_K, make_calibration_set, make_object_capture, write_images

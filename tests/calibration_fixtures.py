@@ -59,7 +59,8 @@ def object_set() -> dict:
 @functools.lru_cache(maxsize=None)
 def calibrated_camera() -> dict:
     """camera dict from calibrating :func:`calibration_set` with the board (cached)."""
-    from toolkit.calibration.calibrate import calibrate_photos, load_board
+    from toolkit.calibration.board import load_board
+    from toolkit.calibration.calibrate import calibrate_photos
 
     s = calibration_set()
     return calibrate_photos(s["folder"], board=load_board(s["board"]))

@@ -13,8 +13,9 @@ import torch
 from calibration_fixtures import (BOARD_SPEC, calibrated_camera, calibration_set, link_photos, object_set,
                                   write_bad_photos)
 from toolkit.calibration import synthetic as S
-from toolkit.calibration.calibrate import (calibrate_camera, calibrate_photos, grid_board, load_board, load_camera,
-                                           save_camera, tag_object_points)
+from toolkit.calibration.board import grid_board, load_board, tag_object_points
+from toolkit.calibration.calibrate import calibrate_camera, calibrate_photos
+from toolkit.calibration.camera_io import load_camera, save_camera
 from toolkit.calibration.detection import TagDetection
 from toolkit.errors import ToolkitError
 

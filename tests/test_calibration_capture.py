@@ -13,7 +13,8 @@ import torch
 
 from calibration_fixtures import TAG_SIZE, calibrated_camera, link_photos, object_set, write_bad_photos
 from toolkit.calibration import synthetic as S
-from toolkit.calibration.calibrate import save_camera, tag_object_points
+from toolkit.calibration.board import tag_object_points
+from toolkit.calibration.camera_io import save_camera
 from toolkit.calibration.capture import capture_dataset, coverage, near_far, save_dataset, split_indices
 from toolkit.calibration.detection import detect_tags
 from toolkit.calibration.undistort import crop, resize, undistort, valid_box
@@ -86,11 +87,8 @@ def test_packaged_K_projects_tag_where_it_is_seen():
 def test_rays_through_tag_corners_hit_the_tag(tmp_path):
     """Through the training side's own loader and ray code: rays cast through the tag corners
     detected in the packaged images meet the paper (z = 0) at the tag's corners."""
-    try:
-        from toolkit.data import load_dataset
-        from toolkit.rays import pixel_to_ray
-    except ImportError as exc:
-        pytest.skip(f"toolkit.data / toolkit.rays not importable yet: {exc}")
+    from toolkit.data import load_dataset  # the toolkit's own modules: a broken import fails the test
+    from toolkit.rays import pixel_to_ray
     data, _ = _captured()
     p = tmp_path / "dataset.npz"
     save_dataset(p, data)

@@ -12,8 +12,8 @@ from PIL import Image
 
 from calibration_fixtures import bad_photos, object_set
 from toolkit.calibration import synthetic as S
-from toolkit.calibration.detection import (detect_tags, get_dictionary, identify_dictionary, list_images,
-                                           read_image, sharpness)
+from toolkit.calibration.detection import detect_tags, get_dictionary, identify_dictionary, sharpness
+from toolkit.calibration.photos import list_images, read_image
 
 
 def _gt_corners(o, i, tag_id=0):

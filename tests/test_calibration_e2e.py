@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 
 import numpy as np
-import pytest
 
 from calibration_fixtures import TAG_SIZE, calibration_set, object_set
 
@@ -24,11 +23,8 @@ PSNR_BAR_DB = 19.5
 
 
 def test_calibrate_capture_train(tmp_path, capsys):
-    try:
-        import toolkit.pipelines.commands  # noqa: F401
-        from toolkit.cli import main
-    except ImportError as exc:
-        pytest.skip(f"toolkit.pipelines / toolkit.cli are not importable yet: {exc}")
+    import toolkit.pipelines.commands  # noqa: F401  (the toolkit's own modules: a broken import fails the test)
+    from toolkit.cli import main
     cal = calibration_set()
     obj = object_set()
     cam = tmp_path / "camera.json"

@@ -7,7 +7,7 @@ import pytest
 
 from calibration_fixtures import TAG_SIZE, calibrated_camera, camera_distance, object_set
 from toolkit.calibration import synthetic as S
-from toolkit.calibration.calibrate import tag_object_points
+from toolkit.calibration.board import tag_object_points
 from toolkit.calibration.capture import pose_outliers
 from toolkit.calibration.detection import detect_tags
 from toolkit.calibration.poses import reprojection_errors, rotation_error_deg, solve_tag_pose, w2c_to_c2w

@@ -61,10 +61,6 @@ def test_show_command_on_a_capture(tmp_path):
     from toolkit.calibration.capture import capture_dataset, save_dataset, save_report
     from toolkit.calibration.commands import register, report_path_for
 
-    try:
-        import toolkit.data  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"toolkit.data is not importable yet: {exc}")
     data, report = capture_dataset(object_set()["paths"][:8], calibrated_camera(), tag_size=TAG_SIZE, width=96,
                                    n_test=4, min_frames=1)
     p = tmp_path / "dataset.npz"

@@ -394,3 +394,91 @@ class Cameras:
         """Project world points ``(B, N, 3)`` to pixel coordinates ``(B, N, 2)`` (+0.5 convention)."""
         check_last_dims("points", points, (3,))
         return self.to_pinhole().project(points)
+
+
+# --- OpenCV's pixel convention -------------------------------------------------------------------
+# OpenCV (and kornia's calibration functions) put pixel centres at integer coordinates; the toolkit
+# puts them at +0.5. These four helpers are the one place the half pixel is written.
+
+#: toolkit pixel coordinate minus this is OpenCV's: ``u_cv = u - OPENCV_PIXEL_OFFSET``.
+OPENCV_PIXEL_OFFSET = 0.5
+
+__all__ += ["K_to_opencv", "K_from_opencv", "pixels_to_opencv", "pixels_from_opencv"]
+
+
+def _shift_K(K, delta):
+    if isinstance(K, torch.Tensor):
+        out = K.clone() if K.is_floating_point() else K.double()
+    else:
+        import numpy as np
+
+        out = np.array(K, dtype=np.float64)
+    if tuple(out.shape[-2:]) != (3, 3):
+        raise ValueError(f"K must have shape (..., 3, 3), got {tuple(out.shape)}")
+    out[..., 0, 2] += delta
+    out[..., 1, 2] += delta
+    return out
+
+
+def _shift_uv(uv, delta):
+    if isinstance(uv, torch.Tensor):
+        out = uv if uv.is_floating_point() else uv.double()
+    else:
+        import numpy as np
+
+        out = np.asarray(uv, dtype=np.float64)
+    if out.ndim < 1 or out.shape[-1] != 2:
+        raise ValueError(f"uv must have shape (..., 2), got {tuple(out.shape)}")
+    return out + delta
+
+
+def K_to_opencv(K):
+    """Toolkit intrinsics (pixel centres at +0.5) -> OpenCV's (centres at integers): ``cx, cy - 0.5``.
+
+    Args:
+        K: ``(..., 3, 3)`` numpy array or tensor (a copy is returned, same kind; numpy as float64).
+
+    Example:
+        >>> import numpy as np
+        >>> K_to_opencv(np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]]))[:2, 2].tolist()
+        [49.5, 39.5]
+        >>> K_to_opencv(torch.eye(3).expand(2, 3, 3))[:, 0, 2]
+        tensor([-0.5000, -0.5000])
+    """
+    return _shift_K(K, -OPENCV_PIXEL_OFFSET)
+
+
+def K_from_opencv(K):
+    """OpenCV intrinsics (centres at integers) -> the toolkit's (centres at +0.5): ``cx, cy + 0.5``.
+
+    Args:
+        K: ``(..., 3, 3)`` numpy array or tensor (a copy is returned).
+
+    Example:
+        >>> import numpy as np
+        >>> K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> np.array_equal(K_from_opencv(K_to_opencv(K)), K)
+        True
+    """
+    return _shift_K(K, OPENCV_PIXEL_OFFSET)
+
+
+def pixels_to_opencv(uv):
+    """Toolkit pixel coordinates ``(..., 2)`` -> OpenCV's (``uv - 0.5``); numpy (float64) or tensor.
+
+    Example:
+        >>> pixels_to_opencv(torch.tensor([[0.5, 1.5]]))
+        tensor([[0., 1.]])
+    """
+    return _shift_uv(uv, -OPENCV_PIXEL_OFFSET)
+
+
+def pixels_from_opencv(uv):
+    """OpenCV pixel coordinates ``(..., 2)`` -> the toolkit's (``uv + 0.5``); numpy (float64) or tensor.
+
+    Example:
+        >>> import numpy as np
+        >>> pixels_from_opencv(np.zeros((1, 4, 2)))[0, 0].tolist()
+        [0.5, 0.5]
+    """
+    return _shift_uv(uv, OPENCV_PIXEL_OFFSET)

@@ -65,14 +65,13 @@ def frustum_corners(c2w, K, height: int, width: int, depth: float = 1.0) -> np.n
     c2w = _np(c2w, "c2w", (4, 4)).reshape(-1, 4, 4)
     K = _np(K, "K", (3, 3))
     K = np.broadcast_to(K.reshape(-1, 3, 3), (c2w.shape[0], 3, 3))
-    uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
-    out = np.empty((c2w.shape[0], 4, 3))
-    for i in range(c2w.shape[0]):
-        x = (uv[:, 0] - K[i, 0, 2]) / K[i, 0, 0]
-        y = (uv[:, 1] - K[i, 1, 2]) / K[i, 1, 1]
-        pc = np.stack([x, y, np.ones(4)], -1) * depth
-        out[i] = pc @ c2w[i, :3, :3].T + c2w[i, :3, 3]
-    return out
+    import torch
+
+    from .rays import pixel_to_camera, transform
+
+    uv = torch.tensor([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]], dtype=torch.float64)
+    x_c = pixel_to_camera(torch.tensor(K)[:, None], uv[None], float(depth))  # (N, 4, 3)
+    return transform(torch.from_numpy(c2w)[:, None], x_c).numpy()
 
 
 def build_scene(
@@ -239,6 +238,9 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
     """
     import torch
 
+    from .cameras import pixels_from_opencv
+    from .rays import pixel_to_ray
+
     sp = dataset.split(split)
     cams = sp.cameras
     n = len(cams)
@@ -249,14 +251,9 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
     images = sp.images[idx] if (with_images and sp.images is not None) else None
     g = torch.Generator().manual_seed(seed)
     ci = torch.randint(0, len(idx), (n_rays,), generator=g)
-    uv = torch.stack([torch.randint(0, W, (n_rays,), generator=g), torch.randint(0, H, (n_rays,), generator=g)],
-                     -1).double() + 0.5
-    x = (uv[:, 0] - K[ci, 0, 2]) / K[ci, 0, 0]
-    y = (uv[:, 1] - K[ci, 1, 2]) / K[ci, 1, 1]
-    dc = torch.stack([x, y, torch.ones_like(x)], -1)
-    d = (c2w[ci, :3, :3] @ dc[..., None])[..., 0]
-    d = d / d.norm(dim=-1, keepdim=True)
-    o = c2w[ci, :3, 3]
+    ij = torch.stack([torch.randint(0, W, (n_rays,), generator=g), torch.randint(0, H, (n_rays,), generator=g)], -1)
+    uv = pixels_from_opencv(ij)  # the centres of the drawn pixels
+    o, d = pixel_to_ray(K[ci], c2w[ci], uv)
     t = torch.linspace(float(dataset.near), float(dataset.far), n_points, dtype=torch.float64)
     pts = o[:, None] + t[None, :, None] * d[:, None]
     pcol = None

@@ -1,6 +1,11 @@
 """From photos to a dataset: ArUco detection, camera calibration, tag poses, undistortion and
 packaging into the CS180 npz layout (see ``docs/capture.md``).
 
+Modules, by job: :mod:`.photos` (reading photos, detecting over folders), :mod:`.detection` (tags in
+one image), :mod:`.board` (tag and board geometry), :mod:`.calibrate` (intrinsics), :mod:`.camera_io`
+(camera.json), :mod:`.poses` (a camera's pose from a tag), :mod:`.undistort`, :mod:`.capture`
+(packaging a dataset), :mod:`.synthetic` (ground-truth test captures), :mod:`.commands` (the CLI).
+
 Every step is a function you can call from your own code::
 
     from toolkit.calibration import (read_image, detect_tags, calibrate_photos, save_camera,
@@ -16,20 +21,22 @@ Example:
     (4, 3)
 """
 
-from .calibrate import (CalibrationResult, calibrate_camera, calibrate_photos, detect_in_photos, grid_board,
-                        load_board, load_camera, save_camera, tag_object_points)
+from .board import grid_board, infer_board, load_board, tag_object_points
+from .calibrate import CalibrationResult, calibrate_camera, calibrate_photos
+from .camera_io import load_camera, save_camera
 from .capture import capture_dataset, coverage, near_far, pose_outliers, save_dataset, save_report, split_indices
-from .detection import (TagDetection, detect_tags, get_dictionary, identify_dictionary, list_images, read_image,
-                        refine_corners_edges, sharpness)
+from .detection import TagDetection, detect_tags, get_dictionary, identify_dictionary, refine_corners_edges, sharpness
+from .photos import detect_in_photos, list_images, read_image
 from .poses import TagPose, reprojection_errors, rotation_error_deg, solve_tag_pose, w2c_to_c2w
 from .undistort import crop, resize, undistort, undistort_crop_resize, valid_box
 
 __all__ = [
-    "CalibrationResult", "calibrate_camera", "calibrate_photos", "detect_in_photos", "grid_board", "load_board",
-    "load_camera", "save_camera", "tag_object_points",
+    "grid_board", "infer_board", "load_board", "tag_object_points",
+    "CalibrationResult", "calibrate_camera", "calibrate_photos",
+    "load_camera", "save_camera",
     "capture_dataset", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report", "split_indices",
-    "TagDetection", "detect_tags", "get_dictionary", "identify_dictionary", "list_images", "read_image",
-    "refine_corners_edges", "sharpness",
+    "TagDetection", "detect_tags", "get_dictionary", "identify_dictionary", "refine_corners_edges", "sharpness",
+    "detect_in_photos", "list_images", "read_image",
     "TagPose", "reprojection_errors", "rotation_error_deg", "solve_tag_pose", "w2c_to_c2w",
     "crop", "resize", "undistort", "undistort_crop_resize", "valid_box",
 ]

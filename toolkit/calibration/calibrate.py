@@ -1,4 +1,4 @@
-"""Camera calibration from photos of ArUco tags (``cv2.calibrateCamera``) and camera.json I/O.
+"""Camera calibration from photos of ArUco tags (``cv2.calibrateCamera``).
 
 Pixel convention: the toolkit's (centres at +0.5) everywhere in this module's inputs and outputs;
 :func:`calibrate_camera` converts to OpenCV's integer-centre convention right before
@@ -9,8 +9,6 @@ applied).
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -18,99 +16,13 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .detection import TagDetection, detect_tags, identify_dictionary, list_images, read_image, sharpness
+from ..cameras import K_from_opencv, pixels_to_opencv
+from .board import grid_board, infer_board, tag_object_points
+from .camera_io import CAMERA_FORMAT
+from .detection import TagDetection, get_dictionary
+from .photos import _common_size, detect_in_photos, list_images
 
-__all__ = [
-    "tag_object_points",
-    "grid_board",
-    "load_board",
-    "CalibrationResult",
-    "calibrate_camera",
-    "calibrate_photos",
-    "save_camera",
-    "load_camera",
-    "detect_in_photos",
-    "infer_board",
-]
-
-CAMERA_FORMAT = "toolkit-camera-v1"
-
-
-def tag_object_points(tag_size: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The ``(4, 3)`` corners of a square tag of side ``tag_size`` in its own frame (x right, y up,
-    z out of the paper), in ArUco order TL, TR, BR, BL: the order ``SOLVEPNP_IPPE_SQUARE`` expects.
-
-    Example:
-        >>> tag_object_points(2.0)
-        array([[-1.,  1.,  0.],
-               [ 1.,  1.,  0.],
-               [ 1., -1.,  0.],
-               [-1., -1.,  0.]])
-    """
-    if not (isinstance(tag_size, (int, float)) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
-    h = tag_size / 2.0
-    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]]) + np.asarray(center, dtype=np.float64)
-
-
-def grid_board(markers_x: int, markers_y: int, marker_size: float, separation: float, first_id: int = 0) -> dict:
-    """Corners of a grid of tags (ids row-major from the top-left), centred at the origin.
-
-    Returns:
-        ``{tag_id: (4, 3) corners}`` in metres, ArUco corner order; the sheet is in ``z = 0``.
-
-    Example:
-        >>> b = grid_board(2, 1, 0.04, 0.01)
-        >>> sorted(b), b[0][0].round(3).tolist()
-        ([0, 1], [-0.045, 0.02, 0.0])
-    """
-    for name, v in (("markers_x", markers_x), ("markers_y", markers_y)):
-        if not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    if not marker_size > 0 or not separation >= 0:
-        raise ValueError(f"marker_size must be > 0 and separation >= 0, got {marker_size!r}, {separation!r}")
-    pitch = marker_size + separation
-    wx, wy = markers_x * pitch + separation, markers_y * pitch + separation
-    out, tid = {}, first_id
-    for r in range(markers_y):
-        for c in range(markers_x):
-            cx = -wx / 2 + separation + c * pitch + marker_size / 2
-            cy = wy / 2 - separation - r * pitch - marker_size / 2
-            out[tid] = tag_object_points(marker_size, (cx, cy, 0.0))
-            tid += 1
-    return out
-
-
-def load_board(path: str | os.PathLike) -> dict:
-    """Read a board layout JSON: either a grid
-    ``{"markers_x": 5, "markers_y": 4, "marker_size": 0.04, "separation": 0.012, "first_id": 0}``
-    (the layout of :func:`grid_board`) or explicit corners ``{"tags": {"7": [[x, y, z], x4], ...}}``.
-
-    Example:
-        >>> import tempfile
-        >>> p = os.path.join(tempfile.mkdtemp(), "b.json")
-        >>> _ = open(p, "w").write('{"markers_x": 2, "markers_y": 2, "marker_size": 0.04, "separation": 0.01}')
-        >>> sorted(load_board(p))
-        [0, 1, 2, 3]
-    """
-    try:
-        with open(path) as f:
-            spec = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"board {os.fspath(path)!r} could not be read as JSON: {exc}") from None
-    if "tags" in spec:
-        out = {}
-        for k, v in spec["tags"].items():
-            c = np.asarray(v, dtype=np.float64)
-            if c.shape != (4, 3):
-                raise ValueError(f"board {os.fspath(path)!r}: tag {k} needs 4 corners of 3 coordinates, got {c.shape}")
-            out[int(k)] = c
-        return out
-    try:
-        return grid_board(int(spec["markers_x"]), int(spec["markers_y"]), float(spec["marker_size"]),
-                          float(spec.get("separation", 0.0)), int(spec.get("first_id", 0)))
-    except KeyError as exc:
-        raise ValueError(f"board {os.fspath(path)!r} lacks the key {exc}; see toolkit.calibration.load_board") from None
+__all__ = ["CalibrationResult", "calibrate_camera", "calibrate_photos"]
 
 
 @dataclass
@@ -150,13 +62,13 @@ def _views(detections, tag_size, board):
             if not used:
                 continue
             obj.append(np.concatenate([board[d.tag_id] for d in used]).astype(np.float32))
-            img.append(np.concatenate([d.corners for d in used]).astype(np.float32) - 0.5)  # -> OpenCV centres
+            img.append(pixels_to_opencv(np.concatenate([d.corners for d in used])).astype(np.float32))
             owner.append(i)
             tags.append([d.tag_id for d in used])
         else:
             for d in dets:
                 obj.append(tag_object_points(tag_size).astype(np.float32))
-                img.append(d.corners.astype(np.float32) - 0.5)  # -> OpenCV centres
+                img.append(pixels_to_opencv(d.corners).astype(np.float32))
                 owner.append(i)
                 tags.append([d.tag_id])
     return obj, img, owner, tags
@@ -248,133 +160,9 @@ def calibrate_camera(
         sq[ow] += e2.sum(); cnt[ow] += len(e2)
     with np.errstate(invalid="ignore", divide="ignore"):
         view_errors = np.sqrt(sq / cnt)
-    K = np.asarray(Kc, dtype=np.float64).copy()
-    K[0, 2] += 0.5  # OpenCV integer-centre -> toolkit +0.5 convention
-    K[1, 2] += 0.5
+    K = K_from_opencv(Kc)
     return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:5], (width, height), float(rms),
                              [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped)
-
-
-def infer_board(detections: Sequence[Sequence[TagDetection]], K, dist, tag_size: float, min_photos: int = 2) -> dict:
-    """Infer the layout of tags printed on one rigid flat sheet from photos that show several of them.
-
-    Each tag's pose is solved in each photo (with a first calibration ``K``, ``dist``); the corners
-    of every tag are expressed in the frame of the most often seen (reference) tag, the median over
-    the photos is taken and flattened onto the reference's plane ``z = 0``. Tags seen together with
-    the reference in fewer than ``min_photos`` photos are left out.
-
-    Returns:
-        ``{tag_id: (4, 3) corners}`` (the reference tag centred at the origin), usable as ``board``.
-
-    Example:
-        >>> from toolkit.calibration.synthetic import project_points, random_poses
-        >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
-        >>> true = grid_board(2, 1, 0.04, 0.01)
-        >>> dets = [[TagDetection(t, project_points(c, K, np.zeros(5), p)) for t, c in true.items()]
-        ...         for p in random_poses(3, seed=2)]
-        >>> b = infer_board(dets, K, np.zeros(5), 0.04)
-        >>> np.allclose(b[1] - b[0], true[1] - true[0], atol=1e-6)
-        True
-    """
-    from collections import Counter
-
-    from .poses import solve_tag_pose
-
-    counts = Counter(d.tag_id for dets in detections for d in dets)
-    if not counts:
-        raise ValueError("detections: no tag detected in any photo")
-    ref = counts.most_common(1)[0][0]
-    obj = tag_object_points(tag_size)
-    objh = np.c_[obj, np.ones(4)]
-    acc: dict = {}
-    for dets in detections:
-        by = {d.tag_id: d for d in dets}
-        if ref not in by or len(by) < 2:
-            continue
-        T_ref = solve_tag_pose(by[ref].corners, K, dist, tag_size).w2c
-        inv_ref = np.linalg.inv(T_ref)
-        for t, d in by.items():
-            if t != ref:
-                T_t = solve_tag_pose(d.corners, K, dist, tag_size).w2c
-                acc.setdefault(t, []).append((inv_ref @ T_t @ objh.T).T[:, :3])
-    board = {ref: obj}
-    for t, cs in acc.items():
-        if len(cs) >= min_photos:
-            c = np.median(np.stack(cs), axis=0)
-            c[:, 2] = 0.0
-            board[t] = c
-    return board
-
-
-def detect_in_photos(paths, dictionary="DICT_4X4_50", max_side=2000, min_sharpness=0.1, tag_ids=None,
-                     progress=False, keep_images=False):
-    """Read and detect every photo. Returns ``(records, skipped)``.
-
-    ``records``: list of dicts ``{"file", "path", "size": (W, H), "detections": [TagDetection],
-    "sharpness", "image"}`` (``image`` only with ``keep_images``, else None: phone photos are big) for photos with at least one tag (of ``tag_ids``, if given) that is sharp enough;
-    ``skipped``: ``[{"file", "reason"}]`` for the others (unreadable, no tag, another dictionary,
-    blurry). Never raises for a bad photo.
-
-    Example:
-        >>> records, skipped = detect_in_photos([])
-        >>> records, skipped
-        ([], [])
-    """
-    from tqdm import tqdm
-
-    records, skipped = [], []
-    it = tqdm(paths, desc="detect", unit="photo", disable=not progress)
-    for p in it:
-        name = os.path.basename(p)
-        try:
-            image = read_image(p)
-        except ValueError as exc:
-            skipped.append({"file": name, "reason": f"unreadable: {exc}"})
-            continue
-        dets = detect_tags(image, dictionary, max_side=max_side)
-        if tag_ids is not None:
-            dets = [d for d in dets if d.tag_id in tag_ids]
-        if not dets:
-            other = identify_dictionary(image, exclude=dictionary) if dictionary is not None else None
-            if other is not None:
-                reason = f"no {dictionary} tag found, but the photo has {other} tags (use --dictionary {other})"
-            elif tag_ids is not None:
-                reason = f"tag {sorted(tag_ids)[0] if len(tag_ids) == 1 else sorted(tag_ids)} not detected " \
-                         f"(not in view, occluded, too blurry or too small)"
-            else:
-                reason = f"no {dictionary} tag detected (no tag in view, too blurry, too small or too dark)"
-            skipped.append({"file": name, "reason": reason})
-            continue
-        scores = [sharpness(image, d.corners) for d in dets]
-        score = float(np.median(scores))
-        if score < min_sharpness:
-            skipped.append({"file": name, "reason": f"blurry: tag sharpness {score:.3f} < {min_sharpness} "
-                                                    f"(corners would be inaccurate)"})
-            continue
-        records.append({"file": name, "path": p, "size": (image.shape[1], image.shape[0]), "detections": dets,
-                        "sharpness": score, "image": image if keep_images else None})
-    return records, skipped
-
-
-def _common_size(records, skipped):
-    sizes = {}
-    for r in records:
-        sizes[r["size"]] = sizes.get(r["size"], 0) + 1
-    if not sizes:
-        return None, records
-    size = max(sizes, key=sizes.get)
-    keep = []
-    for r in records:
-        if r["size"] == size:
-            keep.append(r)
-        elif r["size"] == (size[1], size[0]):
-            skipped.append({"file": r["file"], "reason": f"rotated relative to the other photos ({r['size'][0]}x"
-                                                         f"{r['size'][1]} vs {size[0]}x{size[1]}); one camera.json "
-                                                         "holds one orientation"})
-        else:
-            skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
-                                                         f"the others' {size[0]}x{size[1]}"})
-    return size, keep
 
 
 def calibrate_photos(
@@ -411,8 +199,6 @@ def calibrate_photos(
         ...
         ValueError: photos: no image files given
     """
-    from .detection import get_dictionary
-
     paths = list_images(photos)
     if not paths:
         raise ValueError("photos: no image files given")
@@ -482,49 +268,3 @@ def calibrate_photos(
     }
 
 
-def save_camera(path: str | os.PathLike, camera: dict) -> None:
-    """Write a camera dict (from :func:`calibrate_photos`, or with at least ``K``, ``dist``, ``image_size``) as JSON.
-
-    Example:
-        >>> import tempfile
-        >>> p = os.path.join(tempfile.mkdtemp(), "camera.json")
-        >>> save_camera(p, {"K": np.eye(3), "dist": np.zeros(5), "image_size": [4, 3]})
-        >>> load_camera(p)["image_size"]
-        (4, 3)
-    """
-    for k in ("K", "dist", "image_size"):
-        if k not in camera:
-            raise ValueError(f"camera must have the key {k!r}")
-    out = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in camera.items()}
-    out.setdefault("format", CAMERA_FORMAT)
-    with open(path, "w") as f:
-        json.dump(out, f, indent=2)
-
-
-def load_camera(path: str | os.PathLike) -> dict:
-    """Read a camera.json. Returns a dict with ``K`` ``(3, 3)`` float64 (toolkit convention),
-    ``dist`` ``(n,)`` float64, ``image_size`` ``(W, H)``, plus the file's other fields.
-
-    Example:
-        >>> load_camera("/nonexistent.json")
-        Traceback (most recent call last):
-        ...
-        ValueError: camera '/nonexistent.json' could not be read: No such file or directory
-    """
-    try:
-        with open(path) as f:
-            cam = json.load(f)
-    except OSError as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} could not be read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} is not valid JSON: {exc}") from None
-    try:
-        K = np.asarray(cam["K"], dtype=np.float64)
-        dist = np.asarray(cam["dist"], dtype=np.float64).reshape(-1)
-        size = tuple(int(v) for v in cam["image_size"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} lacks a valid K, dist or image_size ({exc})") from None
-    if K.shape != (3, 3) or dist.shape[0] not in (4, 5, 8, 12, 14) or len(size) != 2:
-        raise ValueError(f"camera {os.fspath(path)!r}: K must be 3x3, dist 4/5/8/12/14 numbers, image_size [W, H]")
-    cam.update(K=K, dist=dist, image_size=size)
-    return cam

@@ -20,8 +20,9 @@ import time
 import numpy as np
 
 from .._atomic import atomic_path
-from .calibrate import _common_size, detect_in_photos, load_camera
-from .detection import get_dictionary, list_images, read_image
+from .camera_io import load_camera
+from .detection import get_dictionary
+from .photos import _common_size, detect_in_photos, list_images, read_image
 from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_tag_pose
 from .undistort import crop, resize, undistort, valid_box
 

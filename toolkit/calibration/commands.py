@@ -51,7 +51,9 @@ def calibrate_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: photos: no image files given
     """
-    from .calibrate import calibrate_photos, load_board, save_camera
+    from .board import load_board
+    from .calibrate import calibrate_photos
+    from .camera_io import save_camera
 
     if args.tag_size is not None and not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
@@ -94,7 +96,7 @@ def capture_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: camera '/nonexistent.json' could not be read: No such file or directory
     """
-    from .calibrate import load_camera
+    from .camera_io import load_camera
     from .capture import capture_dataset, save_dataset, save_report
 
     try:
@@ -167,7 +169,7 @@ def show_command(args) -> int:
         except (OSError, KeyError, ValueError, TypeError):
             tag_size = None
     if tag_size:
-        from .calibrate import tag_object_points
+        from .board import tag_object_points
 
         tag = tag_object_points(float(tag_size))
     pl = dataset_scene(ds, split=args.split, n_rays=args.rays, n_points=args.points, tag_corners=tag,

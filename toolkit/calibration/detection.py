@@ -1,9 +1,9 @@
-"""ArUco tag detection and EXIF-aware photo reading.
+"""ArUco tag detection in one image (reading photos and detecting over folders: :mod:`.photos`).
 
 Pixel convention (the toolkit's, used by every function here): pixel ``(i, j)`` covers
 ``[i, i+1] x [j, j+1]``, so its centre is at ``(i + 0.5, j + 0.5)`` and continuous coordinates
 start at the image corner. OpenCV's detector reports corners with pixel centres at integer
-coordinates; :func:`detect_tags` adds ``0.5`` to them (the one place detection converts), and
+coordinates; :func:`detect_tags` converts them (:func:`toolkit.cameras.pixels_from_opencv`), and
 that is also what makes corners found on a downscaled copy map back to full resolution by a
 plain division by the scale.
 """
@@ -17,18 +17,17 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from ..cameras import pixels_from_opencv, pixels_to_opencv
+
 __all__ = [
     "TagDetection",
     "get_dictionary",
-    "read_image",
-    "list_images",
     "detect_tags",
     "sharpness",
     "identify_dictionary",
     "refine_corners_edges",
 ]
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 #: Dictionaries tried, when the requested one finds nothing, to say which one the photo uses.
 COMMON_DICTIONARIES = (
     "DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_7X7_50", "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_36h11",
@@ -84,72 +83,6 @@ def get_dictionary(name: str | int):
         known = ", ".join(sorted(n for n in candidates.values() if "APRILTAG" not in n or n.endswith("h11")))
         raise ValueError(f"dictionary {name!r} is not an OpenCV ArUco dictionary (known: {known})")
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, candidates[key.upper()]))
-
-
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read a photo as ``(H, W, 3)`` uint8 RGB with its EXIF orientation applied.
-
-    Phone JPEGs are often stored sideways with an EXIF ``Orientation`` tag; this returns the
-    image the way it is meant to be viewed (what every later step, and K, refers to).
-    16-bit images are scaled to 8 bits, grey images are repeated to three channels, alpha is dropped.
-
-    Example:
-        >>> import tempfile, imageio.v3 as iio
-        >>> p = os.path.join(tempfile.mkdtemp(), "a.png")
-        >>> iio.imwrite(p, np.zeros((4, 6, 3), np.uint8))
-        >>> read_image(p).shape
-        (4, 6, 3)
-    """
-    from PIL import Image, ImageOps
-
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"path {path!r} is not a file")
-    try:
-        with Image.open(path) as im:
-            im = ImageOps.exif_transpose(im)
-            arr = np.asarray(im)
-            mode = im.mode
-    except Exception as exc:  # PIL raises many types on corrupt files
-        raise ValueError(f"path {path!r} could not be read as an image: {exc}") from None
-    if arr.dtype == np.uint16 or mode.startswith("I;16"):
-        arr = (arr.astype(np.float64) / 257.0).round().astype(np.uint8)
-    elif arr.dtype == bool:
-        arr = arr.astype(np.uint8) * 255
-    elif arr.dtype != np.uint8:
-        arr = np.clip(arr, 0, 255).astype(np.uint8)
-    if arr.ndim == 2:
-        arr = np.repeat(arr[..., None], 3, axis=2)
-    if arr.shape[2] == 4:
-        arr = arr[..., :3]
-    if arr.shape[2] == 2:
-        arr = np.repeat(arr[..., :1], 3, axis=2)
-    return np.ascontiguousarray(arr)
-
-
-def list_images(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[str]:
-    """The image files named by ``paths``: files, folders (their images, sorted) or a mix.
-
-    Example:
-        >>> import tempfile
-        >>> d = tempfile.mkdtemp(); open(os.path.join(d, "b.jpg"), "w").close(); open(os.path.join(d, "a.txt"), "w").close()
-        >>> [os.path.basename(p) for p in list_images(d)]
-        ['b.jpg']
-    """
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    out: list[str] = []
-    for p in paths:
-        p = os.fspath(p)
-        if os.path.isdir(p):
-            out.extend(
-                os.path.join(p, n) for n in sorted(os.listdir(p)) if n.lower().endswith(IMAGE_EXTENSIONS)
-            )
-        elif os.path.isfile(p):
-            out.append(p)
-        else:
-            raise ValueError(f"photos: {p!r} is neither a file nor a folder")
-    return out
 
 
 def _to_gray(image: np.ndarray) -> np.ndarray:
@@ -218,17 +151,17 @@ def detect_tags(
     ids = ids.reshape(-1)
     out = []
     for c, i in zip(corners, ids):
-        c = c.reshape(4, 2).astype(np.float64) + 0.5  # OpenCV integer-centre -> toolkit +0.5 convention
+        c = pixels_from_opencv(c.reshape(4, 2))
         c[:, 0] /= sx
         c[:, 1] /= sy
         out.append(TagDetection(int(i), c))
     if scale != 1.0:
         # refine on the full-resolution image (cornerSubPix works in OpenCV's integer-centre convention)
-        pts = np.concatenate([d.corners for d in out]).astype(np.float32) - 0.5
+        pts = pixels_to_opencv(np.concatenate([d.corners for d in out])).astype(np.float32)
         win = max(3, int(round(2.5 / scale)))
         cv2.cornerSubPix(gray, pts, (win, win), (-1, -1),
                          (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.01))
-        pts = pts.astype(np.float64) + 0.5
+        pts = pixels_from_opencv(pts)
         for k, d in enumerate(out):
             d.corners = pts[4 * k:4 * k + 4]
     if refine == "edges":
@@ -340,7 +273,8 @@ def refine_corners_edges(image: np.ndarray, corners: np.ndarray, samples: int = 
             base = a[None] + t[:, None] * (b - a)[None]
             pts = base[:, None, :] + s[None, :, None] * nrm[None, None, :]
             # toolkit -> OpenCV centres for remap
-            prof = cv2.remap(gray, (pts[..., 0] - 0.5).astype(np.float32), (pts[..., 1] - 0.5).astype(np.float32),
+            pcv = pixels_to_opencv(pts).astype(np.float32)
+            prof = cv2.remap(gray, pcv[..., 0], pcv[..., 1],
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             g = np.abs(np.gradient(prof, axis=1))
             g = np.maximum(g - 0.2 * g.max(axis=1, keepdims=True), 0)

@@ -9,7 +9,8 @@ with kornia.
 World frame: the tag's own frame (origin at its centre, x right and y up along the printed
 tag, z out of the paper). c2w matrices use OpenCV camera axes (x right, y down, z forward), the
 convention of the toolkit's datasets. Corners are in the toolkit pixel convention (centres at
-+0.5); they are shifted by -0.5 (and K's cx, cy too) only for the OpenCV calls.
++0.5); they (and K) are converted to OpenCV's convention (:func:`toolkit.cameras.pixels_to_opencv`,
+:func:`~toolkit.cameras.K_to_opencv`) only for the OpenCV calls.
 """
 
 from __future__ import annotations
@@ -20,17 +21,11 @@ import cv2
 import numpy as np
 import torch
 
-from .calibrate import tag_object_points
+from ..cameras import K_to_opencv, pixels_from_opencv, pixels_to_opencv
+from .board import tag_object_points
 
 __all__ = ["TagPose", "solve_tag_pose", "w2c_to_c2w", "rotation_error_deg", "reprojection_errors", "pose_outliers",
            "correct_flips"]
-
-
-def _cv_K(K: np.ndarray) -> np.ndarray:
-    Kc = np.asarray(K, dtype=np.float64).copy()
-    Kc[0, 2] -= 0.5  # toolkit (+0.5 centres) -> OpenCV (integer centres)
-    Kc[1, 2] -= 0.5
-    return Kc
 
 
 def _rt_to_w2c(rvec, tvec) -> np.ndarray:
@@ -76,8 +71,8 @@ def reprojection_errors(object_points, corners, K, dist, w2c) -> np.ndarray:
         raise ValueError(f"object_points and corners must have the same length, got {obj.shape[0]} and {img.shape[0]}")
     w2c = np.asarray(w2c, dtype=np.float64)
     rvec, _ = cv2.Rodrigues(w2c[:3, :3])
-    proj, _ = cv2.projectPoints(obj, rvec, w2c[:3, 3], _cv_K(K), np.asarray(dist, dtype=np.float64))
-    return np.linalg.norm(proj.reshape(-1, 2) + 0.5 - img, axis=1)
+    proj, _ = cv2.projectPoints(obj, rvec, w2c[:3, 3], K_to_opencv(K), np.asarray(dist, dtype=np.float64))
+    return np.linalg.norm(pixels_from_opencv(proj.reshape(-1, 2)) - img, axis=1)
 
 
 @dataclass
@@ -115,8 +110,8 @@ def _refine(obj, corners, K, dist, w2c):
     """``cv2.solvePnPRefineLM`` from the start ``w2c`` (toolkit-convention corners)."""
     rvec, _ = cv2.Rodrigues(np.asarray(w2c, dtype=np.float64)[:3, :3])
     tvec = np.asarray(w2c, dtype=np.float64)[:3, 3].reshape(3, 1).copy()
-    img = (np.asarray(corners, dtype=np.float64) - 0.5).reshape(-1, 1, 2)  # toolkit -> OpenCV pixel centres
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, _cv_K(K), np.asarray(dist, dtype=np.float64), rvec, tvec,
+    img = pixels_to_opencv(corners).reshape(-1, 1, 2)
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K_to_opencv(K), np.asarray(dist, dtype=np.float64), rvec, tvec,
                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12))
     return _rt_to_w2c(rvec, tvec)
 
@@ -155,8 +150,8 @@ def solve_tag_pose(corners, K, dist, tag_size: float, refine: bool = True) -> Ta
     if not (isinstance(tag_size, (int, float)) and tag_size > 0):
         raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
     obj = tag_object_points(float(tag_size))
-    img = (corners - 0.5).reshape(4, 1, 2)  # toolkit -> OpenCV pixel centres
-    Kc = _cv_K(K)
+    img = pixels_to_opencv(corners).reshape(4, 1, 2)
+    Kc = K_to_opencv(K)
     n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, Kc, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     if n == 0:
         raise ValueError("corners: IPPE found no pose (degenerate tag corners)")

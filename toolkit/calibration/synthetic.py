@@ -12,7 +12,7 @@ World frame: the sheet lies in ``z = 0`` with ``+z`` up, the tag frame of each t
 world frame shifted to the tag centre (x right, y up along the printed tag, z out of the paper),
 which is the frame ``SOLVEPNP_IPPE_SQUARE`` uses. Intrinsics ``K`` use the toolkit pixel
 convention (pixel centres at +0.5); they are shifted by -0.5 only where kornia's
-integer-centre functions are called (:func:`_k_to_cv`).
+integer-centre functions are called (:func:`toolkit.cameras.K_to_opencv`).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..cameras import K_to_opencv, pixels_from_opencv
 from .detection import get_dictionary
 
 __all__ = [
@@ -50,14 +51,6 @@ DEFAULT_K = np.array([[560.0, 0.0, 327.3], [0.0, 556.0, 236.8], [0.0, 0.0, 1.0]]
 #: Ground-truth OpenCV distortion (k1, k2, p1, p2, k3) of the synthetic camera.
 DEFAULT_DIST = np.array([-0.12, 0.05, 0.0008, -0.0005, 0.0])
 DEFAULT_SIZE = (640, 480)  # (width, height)
-
-
-def _k_to_cv(K: torch.Tensor) -> torch.Tensor:
-    """Toolkit K (centres at +0.5) -> OpenCV/kornia K (centres at integers): cx, cy minus 0.5."""
-    K = K.clone()
-    K[..., 0, 2] -= 0.5
-    K[..., 1, 2] -= 0.5
-    return K
 
 
 @dataclass
@@ -137,7 +130,7 @@ class TagSheet:
     def grid(cls, markers_x=5, markers_y=4, tag_size=0.04, separation=0.012, dictionary="DICT_4X4_50",
              first_id=0, px_per_m=5000):
         """A white sheet with a ``markers_x`` x ``markers_y`` grid of tags (ids row-major from the top-left),
-        the layout of :func:`toolkit.calibration.calibrate.grid_board`, centred at the origin."""
+        the layout of :func:`toolkit.calibration.board.grid_board`, centred at the origin."""
         pitch = tag_size + separation
         wx, wy = markers_x * pitch + separation, markers_y * pitch + separation
         ext = (-wx / 2 - 0.02, wx / 2 + 0.02, -wy / 2 - 0.02, wy / 2 + 0.02)
@@ -196,10 +189,10 @@ def _camera_dirs(K, dist, height, width, num_iters):
     from kornia.geometry.calibration import undistort_points
 
     if bool((d_t != 0).any()):
-        xy = undistort_points(pts[None], _k_to_cv(K_t)[None], d_t[None], new_K=torch.eye(3, dtype=torch.float64)[None],
+        xy = undistort_points(pts[None], K_to_opencv(K_t)[None], d_t[None], new_K=torch.eye(3, dtype=torch.float64)[None],
                               num_iters=num_iters)[0]
     else:
-        Kc = _k_to_cv(K_t)
+        Kc = K_to_opencv(K_t)
         xy = torch.stack([(pts[:, 0] - Kc[0, 2]) / Kc[0, 0], (pts[:, 1] - Kc[1, 2]) / Kc[1, 1]], -1)
     return torch.cat([xy, torch.ones_like(xy[:, :1])], -1)
 
@@ -339,10 +332,8 @@ def project_points(points, K, dist, c2w) -> np.ndarray:
     c2w = np.asarray(c2w, dtype=np.float64)
     w2c = np.linalg.inv(c2w)
     rvec, _ = cv2.Rodrigues(w2c[:3, :3])
-    Kc = np.asarray(K, dtype=np.float64).copy()
-    Kc[:2, 2] -= 0.5
-    uv, _ = cv2.projectPoints(points, rvec, w2c[:3, 3], Kc, np.asarray(dist, dtype=np.float64))
-    return uv.reshape(-1, 2) + 0.5
+    uv, _ = cv2.projectPoints(points, rvec, w2c[:3, 3], K_to_opencv(K), np.asarray(dist, dtype=np.float64))
+    return pixels_from_opencv(uv.reshape(-1, 2))
 
 
 def calibration_scene(dictionary="DICT_4X4_50") -> SyntheticScene:

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..cameras import K_to_opencv, pixels_from_opencv, pixels_to_opencv
+
 __all__ = ["undistort", "valid_box", "crop", "resize", "undistort_crop_resize"]
 
 
@@ -74,9 +76,7 @@ def undistort(image, K, dist):
     t, was_np, dtype = _as_float_chw(image)
     if not np.any(dist):
         return image.copy() if was_np else image.clone()
-    Kc = torch.as_tensor(K, dtype=t.dtype).clone()
-    Kc[0, 2] -= 0.5  # toolkit -> kornia/OpenCV integer pixel centres
-    Kc[1, 2] -= 0.5
+    Kc = K_to_opencv(torch.as_tensor(K, dtype=t.dtype))
     lead = t.shape[:-3]
     flat = t.reshape(-1, *t.shape[-3:])
     B = flat.shape[0]
@@ -115,11 +115,9 @@ def valid_box(K, dist, width: int, height: int, samples: int = 64) -> tuple:
     bottom = np.stack([s * width, np.full_like(s, height)], -1)
     left = np.stack([np.zeros_like(s), s * height], -1)
     right = np.stack([np.full_like(s, width), s * height], -1)
-    pts = torch.from_numpy(np.concatenate([top, bottom, left, right]) - 0.5)[None]  # -> integer centres
-    Kc = torch.from_numpy(K.copy())
-    Kc[0, 2] -= 0.5
-    Kc[1, 2] -= 0.5
-    und = undistort_points(pts, Kc[None], torch.from_numpy(dist)[None], num_iters=30)[0].numpy() + 0.5
+    pts = torch.from_numpy(pixels_to_opencv(np.concatenate([top, bottom, left, right])))[None]
+    Kc = torch.from_numpy(K_to_opencv(K))
+    und = pixels_from_opencv(undistort_points(pts, Kc[None], torch.from_numpy(dist)[None], num_iters=30)[0].numpy())
     n = samples
     y0 = und[:n, 1].max()
     y1 = und[n:2 * n, 1].min()

@@ -1,0 +1,64 @@
+"""camera.json: the intrinsics, distortion and calibration report written by ``toolkit calibrate``.
+
+K is stored in the toolkit convention (pixel centres at +0.5) at the photos' full resolution
+(EXIF orientation applied).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+__all__ = ["CAMERA_FORMAT", "save_camera", "load_camera"]
+
+CAMERA_FORMAT = "toolkit-camera-v1"
+
+
+def save_camera(path: str | os.PathLike, camera: dict) -> None:
+    """Write a camera dict (from :func:`calibrate_photos`, or with at least ``K``, ``dist``, ``image_size``) as JSON.
+
+    Example:
+        >>> import tempfile
+        >>> p = os.path.join(tempfile.mkdtemp(), "camera.json")
+        >>> save_camera(p, {"K": np.eye(3), "dist": np.zeros(5), "image_size": [4, 3]})
+        >>> load_camera(p)["image_size"]
+        (4, 3)
+    """
+    for k in ("K", "dist", "image_size"):
+        if k not in camera:
+            raise ValueError(f"camera must have the key {k!r}")
+    out = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in camera.items()}
+    out.setdefault("format", CAMERA_FORMAT)
+    with open(path, "w") as f:
+        json.dump(out, f, indent=2)
+
+
+def load_camera(path: str | os.PathLike) -> dict:
+    """Read a camera.json. Returns a dict with ``K`` ``(3, 3)`` float64 (toolkit convention),
+    ``dist`` ``(n,)`` float64, ``image_size`` ``(W, H)``, plus the file's other fields.
+
+    Example:
+        >>> load_camera("/nonexistent.json")
+        Traceback (most recent call last):
+        ...
+        ValueError: camera '/nonexistent.json' could not be read: No such file or directory
+    """
+    try:
+        with open(path) as f:
+            cam = json.load(f)
+    except OSError as exc:
+        raise ValueError(f"camera {os.fspath(path)!r} could not be read: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"camera {os.fspath(path)!r} is not valid JSON: {exc}") from None
+    try:
+        K = np.asarray(cam["K"], dtype=np.float64)
+        dist = np.asarray(cam["dist"], dtype=np.float64).reshape(-1)
+        size = tuple(int(v) for v in cam["image_size"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"camera {os.fspath(path)!r} lacks a valid K, dist or image_size ({exc})") from None
+    if K.shape != (3, 3) or dist.shape[0] not in (4, 5, 8, 12, 14) or len(size) != 2:
+        raise ValueError(f"camera {os.fspath(path)!r}: K must be 3x3, dist 4/5/8/12/14 numbers, image_size [W, H]")
+    cam.update(K=K, dist=dist, image_size=size)
+    return cam

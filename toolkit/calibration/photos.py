@@ -1,0 +1,174 @@
+"""Photos: reading them upright (EXIF), listing folders, and detecting tags over a set of photos
+(the per-image detector is :func:`toolkit.calibration.detection.detect_tags`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+
+from .detection import detect_tags, identify_dictionary, sharpness
+
+__all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "detect_in_photos"]
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a photo as ``(H, W, 3)`` uint8 RGB with its EXIF orientation applied.
+
+    Phone JPEGs are often stored sideways with an EXIF ``Orientation`` tag; this returns the
+    image the way it is meant to be viewed (what every later step, and K, refers to).
+    16-bit images are scaled to 8 bits, grey images are repeated to three channels, alpha is dropped.
+
+    Example:
+        >>> import tempfile, imageio.v3 as iio
+        >>> p = os.path.join(tempfile.mkdtemp(), "a.png")
+        >>> iio.imwrite(p, np.zeros((4, 6, 3), np.uint8))
+        >>> read_image(p).shape
+        (4, 6, 3)
+    """
+    from PIL import Image, ImageOps
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"path {path!r} is not a file")
+    try:
+        with Image.open(path) as im:
+            im = ImageOps.exif_transpose(im)
+            arr = np.asarray(im)
+            mode = im.mode
+    except Exception as exc:  # PIL raises many types on corrupt files
+        raise ValueError(f"path {path!r} could not be read as an image: {exc}") from None
+    if arr.dtype == np.uint16 or mode.startswith("I;16"):
+        arr = (arr.astype(np.float64) / 257.0).round().astype(np.uint8)
+    elif arr.dtype == bool:
+        arr = arr.astype(np.uint8) * 255
+    elif arr.dtype != np.uint8:
+        arr = np.clip(arr, 0, 255).astype(np.uint8)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.shape[2] == 4:
+        arr = arr[..., :3]
+    if arr.shape[2] == 2:
+        arr = np.repeat(arr[..., :1], 3, axis=2)
+    return np.ascontiguousarray(arr)
+
+
+def list_images(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[str]:
+    """The image files named by ``paths``: files, folders (their images, sorted) or a mix.
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp(); open(os.path.join(d, "b.jpg"), "w").close(); open(os.path.join(d, "a.txt"), "w").close()
+        >>> [os.path.basename(p) for p in list_images(d)]
+        ['b.jpg']
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    out: list[str] = []
+    for p in paths:
+        p = os.fspath(p)
+        if os.path.isdir(p):
+            out.extend(
+                os.path.join(p, n) for n in sorted(os.listdir(p)) if n.lower().endswith(IMAGE_EXTENSIONS)
+            )
+        elif os.path.isfile(p):
+            out.append(p)
+        else:
+            raise ValueError(f"photos: {p!r} is neither a file nor a folder")
+    return out
+
+
+def detect_in_photos(paths, dictionary="DICT_4X4_50", max_side=2000, min_sharpness=0.1, tag_ids=None,
+                     progress=False, keep_images=False):
+    """Read and detect every photo. Returns ``(records, skipped)``.
+
+    ``records``: list of dicts ``{"file", "path", "size": (W, H), "detections": [TagDetection],
+    "sharpness", "image"}`` (``image`` only with ``keep_images``, else None: phone photos are big) for photos with at least one tag (of ``tag_ids``, if given) that is sharp enough;
+    ``skipped``: ``[{"file", "reason"}]`` for the others (unreadable, no tag, another dictionary,
+    blurry). Never raises for a bad photo.
+
+    Example:
+        >>> records, skipped = detect_in_photos([])
+        >>> records, skipped
+        ([], [])
+    """
+    from tqdm import tqdm
+
+    records, skipped = [], []
+    it = tqdm(paths, desc="detect", unit="photo", disable=not progress)
+    for p in it:
+        name = os.path.basename(p)
+        try:
+            image = read_image(p)
+        except ValueError as exc:
+            skipped.append({"file": name, "reason": f"unreadable: {exc}"})
+            continue
+        dets = detect_tags(image, dictionary, max_side=max_side)
+        if tag_ids is not None:
+            dets = [d for d in dets if d.tag_id in tag_ids]
+        if not dets:
+            other = identify_dictionary(image, exclude=dictionary) if dictionary is not None else None
+            if other is not None:
+                reason = f"no {dictionary} tag found, but the photo has {other} tags (use --dictionary {other})"
+            elif tag_ids is not None:
+                reason = f"tag {sorted(tag_ids)[0] if len(tag_ids) == 1 else sorted(tag_ids)} not detected " \
+                         f"(not in view, occluded, too blurry or too small)"
+            else:
+                reason = f"no {dictionary} tag detected (no tag in view, too blurry, too small or too dark)"
+            skipped.append({"file": name, "reason": reason})
+            continue
+        scores = [sharpness(image, d.corners) for d in dets]
+        score = float(np.median(scores))
+        if score < min_sharpness:
+            skipped.append({"file": name, "reason": f"blurry: tag sharpness {score:.3f} < {min_sharpness} "
+                                                    f"(corners would be inaccurate)"})
+            continue
+        records.append({"file": name, "path": p, "size": (image.shape[1], image.shape[0]), "detections": dets,
+                        "sharpness": score, "image": image if keep_images else None})
+    return records, skipped
+
+
+def _common_size(records, skipped):
+    sizes = {}
+    for r in records:
+        sizes[r["size"]] = sizes.get(r["size"], 0) + 1
+    if not sizes:
+        return None, records
+    size = max(sizes, key=sizes.get)
+    keep = []
+    for r in records:
+        if r["size"] == size:
+            keep.append(r)
+        elif r["size"] == (size[1], size[0]):
+            skipped.append({"file": r["file"], "reason": f"rotated relative to the other photos ({r['size'][0]}x"
+                                                         f"{r['size'][1]} vs {size[0]}x{size[1]}); one camera.json "
+                                                         "holds one orientation"})
+        else:
+            skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
+                                                         f"the others' {size[0]}x{size[1]}"})
+    return size, keep
+
+
+def _common_size(records, skipped):
+    sizes = {}
+    for r in records:
+        sizes[r["size"]] = sizes.get(r["size"], 0) + 1
+    if not sizes:
+        return None, records
+    size = max(sizes, key=sizes.get)
+    keep = []
+    for r in records:
+        if r["size"] == size:
+            keep.append(r)
+        elif r["size"] == (size[1], size[0]):
+            skipped.append({"file": r["file"], "reason": f"rotated relative to the other photos ({r['size'][0]}x"
+                                                         f"{r['size'][1]} vs {size[0]}x{size[1]}); one camera.json "
+                                                         "holds one orientation"})
+        else:
+            skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
+                                                         f"the others' {size[0]}x{size[1]}"})
+    return size, keep
