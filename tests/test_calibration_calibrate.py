@@ -64,7 +64,9 @@ def test_calibration_without_board_infers_the_layout():
     # the inferred layout matches the printed one up to the choice of reference tag
     true = grid_board(5, 4, 0.04, 0.012)
     inf = {int(k): np.array(v) for k, v in cam["inferred_board"].items()}
-    ref = next(k for k, v in inf.items() if np.allclose(v, tag_object_points(0.04)))
+    # (re-measured by triangulation: the reference tag is no longer exactly the canonical square)
+    ref = min(inf, key=lambda k: np.abs(inf[k] - tag_object_points(0.04)).max())
+    assert np.abs(inf[ref] - tag_object_points(0.04)).max() < 1e-4
     for k, v in inf.items():  # the reference tag's frame is the sheet's, shifted to the tag's centre
         assert np.abs(v - (true[k] - true[ref].mean(0))).max() < 1e-3, k
 

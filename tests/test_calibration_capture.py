@@ -47,7 +47,7 @@ def test_npz_layout(tmp_path):
     save_dataset(p, data)
     with np.load(p) as z:
         assert set(z.files) == {"images_train", "c2ws_train", "images_val", "c2ws_val", "c2ws_test", "focal", "K",
-                                "near", "far"}
+                                "near", "far", "aabb"}
     json.dumps(report)  # JSON-ready
 
 

@@ -92,6 +92,7 @@ def build_scene(
     off_screen: bool | None = None,
     show_axes: bool = True,
     ground_plane: bool = False,
+    aabb=None,
 ):
     """A ``pyvista.Plotter`` with camera frustums, optional images, rays, points and a tag.
 
@@ -105,6 +106,7 @@ def build_scene(
         frustum_depth: frustum length (default: 15 % of the cameras' spread, or 1 for one camera).
         colors: frustum colour name or ``(N, 3)`` floats (default: by index along a colormap).
         ground_plane: draw the plane ``z = 0`` (a capture's table) under the cameras, translucent.
+        aabb: optional scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]``, drawn as a wireframe.
 
     Returns:
         the plotter (``off_screen`` when no display); call ``.show()`` or :func:`save_scene_png`.
@@ -186,6 +188,12 @@ def build_scene(
         half = max(1.2 * float(np.abs(centres[:, :2]).max()), depth)
         pl.add_mesh(pv.Plane(center=(0, 0, 0), direction=(0, 0, 1), i_size=2 * half, j_size=2 * half),
                     color="lightgrey", opacity=0.35)
+    if aabb is not None:
+        box = np.asarray(aabb, dtype=np.float64).reshape(-1)
+        if box.shape != (6,) or not np.all(box[3:] > box[:3]):
+            raise ValueError(f"aabb must be [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
+        pl.add_mesh(pv.Box(bounds=(box[0], box[3], box[1], box[4], box[2], box[5])), style="wireframe",
+                    color="darkorange", line_width=3)
     if show_axes:
         pl.add_axes()
     pl.view_isometric()  # an oblique view from above (z up), the usual way to look at a capture
@@ -227,7 +235,8 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
                   with_images: bool = True, tag_corners=None, seed: int = 0, **kwargs):
     """A :func:`build_scene` of a loaded dataset (``toolkit.data.load_dataset``): its cameras, their
     images, ``n_rays`` random rays through the split's pixels with ``n_points`` samples each
-    between near and far (coloured by the pixel they come from), and optionally a tag.
+    between near and far (coloured by the pixel they come from), the dataset's scene box
+    (``dataset.aabb``) when it has one, and optionally a tag.
 
     Example:
         >>> import torch
@@ -262,4 +271,5 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
         pcol = col[:, None].expand(-1, n_points, 3).reshape(-1, 3).numpy()
     return build_scene(c2w.numpy(), K.numpy(), H, W, images=images, ray_origins=o.numpy(), ray_dirs=d.numpy(),
                        ray_length=float(dataset.far), points=pts.reshape(-1, 3).numpy(), point_colors=pcol,
-                       tag_corners=tag_corners, ground_plane=tag_corners is not None, **kwargs)
+                       tag_corners=tag_corners, ground_plane=tag_corners is not None,
+                       aabb=getattr(dataset, "aabb", None), **kwargs)

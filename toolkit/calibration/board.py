@@ -19,7 +19,7 @@ import numpy as np
 from ..cameras import K_to_opencv, pixels_to_opencv
 from .detection import TagDetection
 
-__all__ = ["tag_object_points", "grid_board", "load_board", "infer_board"]
+__all__ = ["tag_object_points", "grid_board", "load_board", "infer_board", "refine_board"]
 
 
 def tag_object_points(tag_size: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -162,3 +162,56 @@ def infer_board(detections: Sequence[Sequence[TagDetection]], K, dist, tag_size:
             c[:, 2] = 0.0
             board[t] = c
     return board
+
+
+def refine_board(detections: Sequence[Sequence[TagDetection]], board: dict, K, dist, w2cs) -> dict:
+    """Re-measure a board's tag corners from calibrated photos: triangulate every corner (linear,
+    from all the photos that see its tag) given each photo's pose ``w2cs[i]`` (world = board frame).
+
+    A printed sheet is rarely perfectly flat and an inferred layout carries the first calibration's
+    errors; the triangulated corners follow the real sheet. The result is not planar in general
+    (calibrate with it from a first estimate of K, see ``calibrate_camera(init=...)``).
+
+    Args:
+        detections: per photo, its tags; board: ``{tag_id: (4, 3)}``; K, dist: the camera (toolkit
+            convention); w2cs: per photo ``(4, 4)`` world-to-camera, or None for photos not used.
+
+    Returns:
+        ``{tag_id: (4, 3)}`` for the tags seen in at least two posed photos (others keep their corners).
+
+    Example:
+        >>> from toolkit.calibration.synthetic import project_points, random_poses
+        >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+        >>> true = grid_board(2, 1, 0.04, 0.01)
+        >>> c2ws = random_poses(4, seed=2)
+        >>> dets = [[TagDetection(t, project_points(c, K, np.zeros(5), p)) for t, c in true.items()] for p in c2ws]
+        >>> guess = {t: c + [0.002, 0, 0.001] for t, c in true.items()}
+        >>> b = refine_board(dets, guess, K, np.zeros(5), [np.linalg.inv(p) for p in c2ws])
+        >>> float(np.abs(b[1] - true[1]).max()) < 1e-6
+        True
+    """
+    Kc = K_to_opencv(K)
+    dist = np.asarray(dist, dtype=np.float64).reshape(-1)
+    rows: dict = {}
+    for dets, w2c in zip(detections, w2cs):
+        if w2c is None:
+            continue
+        P = np.asarray(w2c, dtype=np.float64)[:3]
+        for d in dets:
+            if d.tag_id not in board:
+                continue
+            xy = cv2.undistortPoints(pixels_to_opencv(d.corners).reshape(-1, 1, 2), Kc, dist).reshape(4, 2)
+            for c in range(4):
+                rows.setdefault((d.tag_id, c), []).append(np.stack([xy[c, 0] * P[2] - P[0], xy[c, 1] * P[2] - P[1]]))
+    out = {}
+    for t, corners in board.items():
+        if any(len(rows.get((t, c), [])) < 2 for c in range(4)):
+            out[t] = np.asarray(corners, dtype=np.float64)
+            continue
+        pts = []
+        for c in range(4):
+            _, _, vt = np.linalg.svd(np.concatenate(rows[(t, c)]))
+            X = vt[-1]
+            pts.append(X[:3] / X[3])
+        out[t] = np.array(pts)
+    return out

@@ -16,13 +16,15 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from ..cameras import K_from_opencv, pixels_to_opencv
-from .board import grid_board, infer_board, tag_object_points
+from ..cameras import K_from_opencv, K_to_opencv, pixels_to_opencv
+from .board import grid_board, infer_board, refine_board, tag_object_points
 from .camera_io import CAMERA_FORMAT
 from .detection import TagDetection, get_dictionary
 from .photos import _common_size, detect_in_photos, list_images
+from .undistort import distortion_validity
 
-__all__ = ["CalibrationResult", "calibrate_camera", "calibrate_photos"]
+__all__ = ["MODELS", "CalibrationResult", "calibrate_camera", "held_out_error", "compare_models", "choose_model",
+           "calibrate_photos"]
 
 
 @dataclass
@@ -31,11 +33,13 @@ class CalibrationResult:
 
     Attributes:
         K: ``(3, 3)`` toolkit-convention intrinsics at ``image_size``.
-        dist: ``(5,)`` OpenCV distortion ``(k1, k2, p1, p2, k3)``.
+        dist: ``(5,)`` OpenCV distortion ``(k1, k2, p1, p2, k3)`` (``(8,)`` for the rational model).
         image_size: ``(width, height)``.
         rms: reprojection RMS over all used corners, pixels.
         view_errors: RMS per view (one per photo with a board; one per photo over its tags otherwise).
         rvecs, tvecs: per-view extrinsics from OpenCV (w2c axis-angle and translation).
+        dropped_tags: tags rejected as outliers; model: the distortion model (:data:`MODELS`);
+        view_owner: the photo index of each view.
 
     Example:
         >>> r = CalibrationResult(np.eye(3), np.zeros(5), (4, 3), 0.1, [0.1])
@@ -51,6 +55,18 @@ class CalibrationResult:
     rvecs: list = field(default_factory=list, repr=False)
     tvecs: list = field(default_factory=list, repr=False)
     dropped_tags: list = field(default_factory=list)
+    model: str = "k1k2"
+    view_owner: list = field(default_factory=list, repr=False)
+
+
+#: OpenCV flags of each distortion model a calibration can fit (k3 of the 5-term model fixed at 0
+#: unless named; ``rational`` adds k3..k6: ``r (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6)``).
+MODELS = {
+    "k1": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3,
+    "k1k2": cv2.CALIB_FIX_K3,
+    "k1k2k3": 0,
+    "rational": cv2.CALIB_RATIONAL_MODEL,
+}
 
 
 def _views(detections, tag_size, board):
@@ -81,6 +97,8 @@ def calibrate_camera(
     board: dict | None = None,
     fix_k3: bool = True,
     reject_outliers: bool = True,
+    model: str | None = None,
+    init: tuple | None = None,
 ) -> CalibrationResult:
     """Run ``cv2.calibrateCamera`` on tag corners.
 
@@ -94,6 +112,11 @@ def calibrate_camera(
         detections: per photo, its :class:`TagDetection` list (toolkit pixel convention).
         image_size: ``(width, height)`` of the photos.
         fix_k3: keep ``k3 = 0`` (recommended unless the lens is very wide).
+        model: a distortion model of :data:`MODELS` (``"k1"``, ``"k1k2"``, ``"k1k2k3"``, ``"rational"``);
+            overrides ``fix_k3``. Default: ``"k1k2"`` (``"k1k2k3"`` with ``fix_k3=False``).
+        init: ``(K, dist)`` starting intrinsics (toolkit convention; only K is used, the distortion
+            starts at 0); needed for a non-flat board
+            (one is computed from the board flattened onto ``z = 0`` otherwise).
 
     Returns:
         :class:`CalibrationResult`; ``view_errors[i]`` is photo ``i``'s RMS (NaN if it had no tag).
@@ -122,11 +145,25 @@ def calibrate_camera(
             f"detections: only {len(obj)} usable target views; calibration needs at least {min_views} "
             f"({'photos showing the board' if board is not None else 'tag detections'})")
     width, height = int(image_size[0]), int(image_size[1])
-    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    model = model if model is not None else ("k1k2" if fix_k3 else "k1k2k3")
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    flags = MODELS[model]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     dropped = []
+    planar = board is None or all(np.allclose(np.asarray(c)[:, 2], 0.0) for c in board.values())
+    if init is None and not planar:
+        flat = {k: np.c_[np.asarray(c)[:, :2], np.zeros(4)] for k, c in board.items()}
+        r0 = calibrate_camera(detections, image_size, board=flat, model=model, reject_outliers=False)
+        init = (r0.K, r0.dist)
+    if init is not None:
+        K0 = K_to_opencv(init[0])
+        d0 = np.zeros(8 if model == "rational" else 5)  # K only: a fixed coefficient would keep its start value
+        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
 
     def run(obj, img):
+        if init is not None:
+            return cv2.calibrateCamera(obj, img, (width, height), K0.copy(), d0.copy(), flags=flags, criteria=crit)
         return cv2.calibrateCamera(obj, img, (width, height), None, None, flags=flags, criteria=crit)
 
     rms, Kc, dist, rvecs, tvecs = run(obj, img)
@@ -161,8 +198,130 @@ def calibrate_camera(
     with np.errstate(invalid="ignore", divide="ignore"):
         view_errors = np.sqrt(sq / cnt)
     K = K_from_opencv(Kc)
-    return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:5], (width, height), float(rms),
-                             [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped)
+    n_coef = 8 if model == "rational" else 5
+    return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:n_coef], (width, height), float(rms),
+                             [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped, model,
+                             list(owner))
+
+
+def held_out_error(detections, image_size, tag_size=None, board=None, model="k1k2", folds: int = 5,
+                   init=None) -> float:
+    """Reprojection RMS (pixels) on photos left out of the calibration, ``folds``-fold over the photos.
+
+    Photo ``i`` is held out in fold ``i % folds``: the camera is calibrated on the other photos, then
+    each held-out view's pose alone is fitted (``cv2.solvePnP`` + LM, intrinsics fixed) and its
+    corners' errors are pooled. A model that bends to the calibration photos' noise, or extrapolates
+    wildly, scores worse here than its training RMS suggests.
+
+    Args:
+        detections: per photo, its :class:`TagDetection` list; image_size ``(W, H)``; ``tag_size`` /
+        ``board`` and ``model`` as for :func:`calibrate_camera`.
+
+    Returns:
+        the pooled RMS over every held-out corner, pixels.
+
+    Example:
+        >>> from toolkit.calibration.synthetic import project_points, random_poses
+        >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+        >>> board = grid_board(3, 3, 0.04, 0.01)
+        >>> dets = [[TagDetection(t, project_points(c, K, np.zeros(5), p)) for t, c in board.items()]
+        ...         for p in random_poses(8, seed=2)]
+        >>> held_out_error(dets, (320, 240), board=board, folds=4) < 1e-3
+        True
+    """
+    detections = [list(d) for d in detections]
+    if not isinstance(folds, int) or folds < 2:
+        raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
+    used = [i for i, d in enumerate(detections) if d]
+    sq, cnt = 0.0, 0
+    for f in range(folds):
+        test = [i for k, i in enumerate(used) if k % folds == f]
+        if not test:
+            continue
+        train = [d if i not in test else [] for i, d in enumerate(detections)]
+        res = calibrate_camera(train, image_size, tag_size=tag_size, board=board, model=model, init=init)
+        Kc = K_to_opencv(res.K)
+        obj, img, _, _ = _views([detections[i] for i in test], tag_size, board)
+        for o, p in zip(obj, img):
+            ok, rvec, tvec = cv2.solvePnP(o, p, Kc, res.dist, flags=cv2.SOLVEPNP_IPPE if len(o) == 4 else
+                                          cv2.SOLVEPNP_ITERATIVE)
+            if not ok:
+                continue
+            rvec, tvec = cv2.solvePnPRefineLM(o, p, Kc, res.dist, rvec, tvec)
+            proj, _ = cv2.projectPoints(o, rvec, tvec, Kc, res.dist)
+            e2 = ((proj.reshape(-1, 2) - p.reshape(-1, 2)) ** 2).sum(1)
+            sq += float(e2.sum())
+            cnt += len(e2)
+    if cnt == 0:
+        raise ValueError("detections: no held-out view could be posed")
+    return float(np.sqrt(sq / cnt))
+
+
+def compare_models(detections, image_size, tag_size=None, board=None, models=("k1", "k1k2", "rational"),
+                   folds: int = 5, init=None) -> list:
+    """Fit each distortion model of ``models`` and describe it: training RMS, held-out error
+    (:func:`held_out_error`), intrinsics, and where the model holds (:func:`distortion_validity`).
+
+    Returns:
+        one dict per model: ``model``, ``rms_px``, ``held_out_px``, ``K`` (3x3 list), ``dist``,
+        ``valid_radius``, ``valid_radius_px``, ``covers_frame``, and ``result`` (the
+        :class:`CalibrationResult`, not JSON).
+
+    Example:
+        >>> from toolkit.calibration.synthetic import project_points, random_poses
+        >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+        >>> board = grid_board(3, 3, 0.04, 0.01)
+        >>> dets = [[TagDetection(t, project_points(c, K, np.array([-0.1, 0, 0, 0, 0]), p)) for t, c in board.items()]
+        ...         for p in random_poses(8, seed=2)]
+        >>> [(c["model"], c["held_out_px"] < 0.01) for c in compare_models(dets, (320, 240), board=board, models=("k1",))]
+        [('k1', True)]
+    """
+    out = []
+    W, H = int(image_size[0]), int(image_size[1])
+    for m in models:
+        res = calibrate_camera(detections, image_size, tag_size=tag_size, board=board, model=m, init=init)
+        val = distortion_validity(res.K, res.dist, W, H)
+        try:
+            ho = held_out_error(detections, image_size, tag_size, board, m, folds, init)
+        except ValueError:
+            ho = float("nan")
+        out.append({"model": m, "rms_px": round(res.rms, 4), "held_out_px": round(ho, 4),
+                    "K": np.round(res.K, 3).tolist(), "dist": np.round(res.dist, 6).tolist(),
+                    "valid_radius": round(val["valid_radius"], 4), "valid_radius_px": round(val["valid_radius_px"], 1),
+                    "covers_frame": val["covers_frame"], "result": res})
+    return out
+
+
+def choose_model(candidates: list, simpler_within: float = 0.02) -> tuple:
+    """Pick among :func:`compare_models` candidates: those one-to-one over the whole frame first,
+    then the lowest held-out error; a simpler model (earlier in the list) within ``simpler_within``
+    (relative) of the best held-out error is preferred. Returns ``(candidate, reason)``.
+
+    Example:
+        >>> c = [{"model": "k1", "held_out_px": 1.35, "covers_frame": True},
+        ...      {"model": "k1k2", "held_out_px": 1.30, "covers_frame": False}]
+        >>> choose_model(c)[0]["model"]
+        'k1'
+    """
+    if not candidates:
+        raise ValueError("candidates: nothing to choose from")
+    ok = [c for c in candidates if c["covers_frame"] and np.isfinite(c["held_out_px"])]
+    folding = [c["model"] for c in candidates if not c["covers_frame"]]
+    if not ok:
+        best = max(candidates, key=lambda c: c.get("valid_radius", 0.0))
+        return best, (f"every model folds inside the frame; {best['model']} holds the farthest out "
+                      f"(to {best.get('valid_radius_px', float('nan')):.0f} px from the principal point); "
+                      "photograph the sheet in the image corners too")
+    top = min(c["held_out_px"] for c in ok)
+    pick = next(c for c in ok if c["held_out_px"] <= top * (1 + simpler_within))
+    why = f"{pick['model']}: lowest held-out error ({pick['held_out_px']:.3f} px) among the models one-to-one " \
+          f"over the whole frame"
+    if pick["held_out_px"] > top:
+        why = f"{pick['model']}: the simplest model one-to-one over the whole frame within " \
+              f"{100 * simpler_within:.0f} % of the lowest held-out error ({top:.3f} px)"
+    if folding:
+        why += f"; rejected because they fold inside the frame: {', '.join(folding)}"
+    return pick, why
 
 
 def calibrate_photos(
@@ -175,6 +334,9 @@ def calibrate_photos(
     fix_k3: bool = True,
     progress: bool = False,
     infer_layout: bool = True,
+    model: str = "auto",
+    refine_layout: bool = True,
+    folds: int = 5,
 ) -> dict:
     """Calibrate from photo files or folders: detect, calibrate, and describe the result.
 
@@ -183,12 +345,24 @@ def calibrate_photos(
     its layout is inferred (:func:`infer_board`) and the calibration is run again with it (kept
     only if its RMS stays below ``max(1 px, 3 x`` the per-tag RMS)). On the synthetic set this
     takes the principal-point error from about 8 px to about 0.5 px. Pass ``infer_layout=False``
-    for tags that are not on one sheet.
+    for tags that are not on one sheet. An inferred layout is then re-measured (:func:`refine_board`:
+    every corner triangulated from the posed photos, a bent sheet's real shape) and kept when that
+    lowers the RMS by more than 20 %.
+
+    The fitted distortion is checked to be one-to-one over the whole frame
+    (:func:`~toolkit.calibration.undistort.distortion_validity`). When it folds back inside the frame
+    (``model="auto"``), a warning is recorded and the models ``k1``, ``k1k2`` and ``rational`` are
+    refitted and compared by ``folds``-fold held-out error over the photos (:func:`compare_models`,
+    :func:`choose_model`). ``model`` names one of :data:`MODELS` to fit only that one.
 
     Returns:
         the camera.json content (see :func:`save_camera`): ``K`` (3x3, toolkit convention, full
-        resolution), ``dist``, ``image_size`` ``[W, H]``, ``rms_px``, ``photos`` (per photo: file,
-        tags, rms_px), ``skipped`` (file, reason), ``dictionary``, timings.
+        resolution), ``dist``, ``image_size`` ``[W, H]``, ``rms_px``, ``distortion_model``,
+        ``valid_radius`` (normalized undistorted radius up to which the model is one-to-one),
+        ``valid_radius_px`` (the same limit in photo pixels from the principal point),
+        ``covers_frame``, ``model_selection`` (when the first fit folded: every candidate's RMS,
+        held-out error, intrinsics and validity, the chosen one and why), ``warnings``, ``photos``
+        (per photo: file, tags, rms_px), ``skipped`` (file, reason), ``dictionary``, timings.
 
     Raises:
         ValueError: no photo, or no usable photo (with the reasons).
@@ -199,6 +373,9 @@ def calibrate_photos(
         ...
         ValueError: photos: no image files given
     """
+    if model != "auto" and model not in MODELS:
+        raise ValueError(f"model must be 'auto' or one of {', '.join(MODELS)}, got {model!r}")
+    first_model = model if model != "auto" else ("k1k2" if fix_k3 else "k1k2k3")
     paths = list_images(photos)
     if not paths:
         raise ValueError("photos: no image files given")
@@ -221,7 +398,7 @@ def calibrate_photos(
                          f"{min_needed}" + (f" (skipped: {why})" if why else ""))
     dets = [r["detections"] for r in records]
     try:
-        res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3)
+        res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3, model=first_model)
     except ValueError as exc:
         raise ValueError(f"photos: {exc}") from None
     target = "board" if board is not None else "per-tag"
@@ -234,12 +411,60 @@ def calibrate_photos(
                 cand = infer_board(dets, K_i, d_i, float(tag_size))
                 if len(cand) < 2:
                     break
-                res2 = calibrate_camera(dets, size, board=cand, fix_k3=fix_k3)
+                res2 = calibrate_camera(dets, size, board=cand, model=first_model)
                 K_i, d_i = res2.K, res2.dist
             if res2 is not None and res2.rms < max(1.0, 3.0 * res.rms) and len(cand) >= 2:
                 res, target, inferred = res2, "inferred-board", cand
         except ValueError:
             pass
+    used_board = board if board is not None else inferred
+    init, refined = None, False
+    if inferred is not None and refine_layout:
+        # the sheet's real shape: triangulate every corner from the posed photos, recalibrate, repeat
+        cur, best = inferred, res
+        for _ in range(3):
+            w2cs = [None] * len(dets)
+            for rv, tv, ow in zip(best.rvecs, best.tvecs, best.view_owner):
+                w2cs[ow] = np.eye(4)
+                w2cs[ow][:3, :3] = cv2.Rodrigues(rv)[0]
+                w2cs[ow][:3, 3] = np.asarray(tv).reshape(3)
+            cur = refine_board(dets, cur, best.K, best.dist, w2cs)
+            try:
+                r3 = calibrate_camera(dets, size, board=cur, model=first_model, init=(best.K, best.dist))
+            except (ValueError, cv2.error):
+                break
+            if not r3.rms < best.rms:
+                break
+            best, used_board = r3, cur
+        if best.rms < 0.8 * res.rms:  # only when the layout was a real error source
+            res, inferred, refined, init = best, used_board, True, (best.K, best.dist)
+        else:
+            used_board = inferred
+    W, H = int(size[0]), int(size[1])
+    validity = distortion_validity(res.K, res.dist, W, H)
+    warnings, selection = [], None
+    if not validity["covers_frame"]:
+        warnings.append(
+            f"the fitted distortion ({res.model}: k1 {res.dist[0]:.3f}, k2 {res.dist[1]:.3f}) folds back inside the frame: "
+            f"it is one-to-one only up to {validity['valid_radius_px']:.0f} px from the principal point, the farthest "
+            f"corner is {validity['frame_radius_px']:.0f} px away (the photos do not constrain the image's outer "
+            "part: photograph the sheet in the corners of the frame too)"
+            + ("; refitting other models, chosen by held-out error" if model == "auto" else ""))
+        if model == "auto":
+            try:
+                cands = compare_models(dets, size, tag_size if used_board is None else None, used_board,
+                                       ("k1", "k1k2", "rational"), folds=folds, init=init)
+            except (ValueError, cv2.error) as exc:
+                warnings.append(f"model comparison failed ({exc}); keeping {res.model}")
+            else:
+                pick, why = choose_model(cands)
+                res = pick["result"]
+                validity = distortion_validity(res.K, res.dist, W, H)
+                selection = {"chosen": pick["model"], "reason": why, "folds": folds,
+                             "candidates": [{k: v for k, v in c.items() if k != "result"} for c in cands]}
+                if not validity["covers_frame"]:
+                    warnings.append(f"the chosen model {pick['model']} still folds inside the frame; the modelled "
+                                    f"area ends {validity['valid_radius_px']:.0f} px from the principal point")
     t2 = time.perf_counter()
     per_photo = []
     for r, e in zip(records, res.view_errors):
@@ -256,6 +481,13 @@ def calibrate_photos(
         "dist": res.dist.tolist(),
         "image_size": [int(size[0]), int(size[1])],
         "rms_px": round(res.rms, 4),
+        "distortion_model": res.model,
+        "valid_radius": round(validity["valid_radius"], 5),
+        "valid_radius_px": round(validity["valid_radius_px"], 1),
+        "frame_radius_px": round(validity["frame_radius_px"], 1),
+        "covers_frame": validity["covers_frame"],
+        **({"model_selection": selection} if selection else {}),
+        "warnings": warnings,
         "dictionary": dictionary if isinstance(dictionary, str) else str(dictionary),
         "tag_size": tag_size,
         "board": board is not None,
@@ -263,7 +495,8 @@ def calibrate_photos(
         "photos": per_photo,
         "dropped_tags": dropped,
         "skipped": skipped,
-        **({"inferred_board": {str(k): np.round(v, 6).tolist() for k, v in inferred.items()}} if inferred else {}),
+        **({"inferred_board": {str(k): np.round(v, 6).tolist() for k, v in inferred.items()},
+            "layout_refined": refined} if inferred else {}),
         "timing_s_per_photo": {"detect": round((t1 - t0) / n, 4), "calibrate": round((t2 - t1) / n, 4)},
     }
 

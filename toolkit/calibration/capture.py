@@ -1,14 +1,15 @@
 """Turn photos of an object beside an ArUco tag into a CS180-layout NeRF dataset plus a report.
 
 Per photo: detect the tag, solve its pose (IPPE_SQUARE + LM), invert to camera-to-world (OpenCV
-axes, world = the tag's frame: origin at its centre, z out of the paper), undistort with kornia,
-crop to the valid area (principal point shifted), resize to the requested width (K scaled).
-Then split train/val, add a test orbit, and estimate near/far and the angular coverage.
+axes, world = the tag's frame: origin at its centre, z out of the paper), downscale to about twice
+the packaged width, undistort by the forward map into a new pinhole K (``alpha`` 0: no black
+pixel), resize to the requested width (K scaled). Then split train/val, add a test orbit, find the
+scene box (:func:`scene_box`) with near/far that fit it, and the angular coverage.
 
 The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
-``far`` (float32 scalars).
+``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import json
 import os
 import time
 
+import cv2
 import numpy as np
 
 from .._atomic import atomic_path
@@ -24,9 +26,9 @@ from .camera_io import load_camera
 from .detection import get_dictionary
 from .photos import _common_size, detect_in_photos, list_images, read_image
 from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_tag_pose
-from .undistort import crop, resize, undistort, valid_box
+from .undistort import distortion_validity, resize, undistort, undistort_camera
 
-__all__ = ["capture_dataset", "save_dataset", "save_report", "coverage", "near_far", "split_indices",
+__all__ = ["capture_dataset", "save_dataset", "save_report", "coverage", "near_far", "scene_box", "split_indices",
            "pose_outliers"]  # pose_outliers lives in .poses, re-exported here
 
 GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -109,6 +111,90 @@ def near_far(positions, center=(0.0, 0.0, 0.0), object_radius: float | None = No
     return round(near, 6), round(float(d.max()) + r, 6)
 
 
+def _point_nearest_axes(c2ws) -> np.ndarray:
+    """Least-squares point nearest every camera's optical axis (the point the photos are aimed at)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for T in c2ws:
+        d = T[:3, 2] / np.linalg.norm(T[:3, 2])
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ T[:3, 3]
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def scene_box(c2ws, K, width: int, height: int, min_views: int = 3, view_fraction: float = 0.8,
+              ground_z: float | None = 0.0, resolution: int = 48) -> dict:
+    """The scene box of a capture: the region most cameras see, around the point they aim at.
+
+    The point nearest all optical axes (least squares) is the centre of a search cube whose half
+    side is the median camera distance to it; its ``resolution^3`` grid points are projected into
+    every camera, and the box is the bounding box of the points in front of and inside the image of
+    at least ``max(min_views, view_fraction x N)`` cameras (their common view: the object), cut at
+    ``ground_z`` (the tag's plane; the box reaches 2 % of its size below it so the surface the
+    object stands on is inside). Works in any unit: everything scales with the cameras' distances.
+
+    Args:
+        c2ws: ``(N, 4, 4)`` camera-to-world (OpenCV axes); K: ``(3, 3)`` toolkit intrinsics of the
+            ``width`` x ``height`` images (undistorted).
+        ground_z: height of the plane the object stands on (world z up), or None for no floor.
+
+    Returns:
+        dict: ``aabb`` ``[xmin, ymin, zmin, xmax, ymax, zmax]``, ``center_of_view`` (the point nearest
+        the axes), ``near``, ``far`` (the smallest distance from a camera to the box, 0.9 x, and the
+        largest to a box corner), ``min_views`` (the visibility count required), ``method``.
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+        >>> b = scene_box(orbit_poses(12, 4.0, 30.0).double().numpy(), K, 100, 100, ground_z=None)
+        >>> box = np.array(b["aabb"]); bool((box[:3] < 0).all() and (box[3:] > 0).all() and (box[3:] < 2.5).all())
+        True
+    """
+    c2ws = np.asarray(c2ws, dtype=np.float64)
+    if c2ws.ndim != 3 or c2ws.shape[1:] != (4, 4) or len(c2ws) < 1:
+        raise ValueError(f"c2ws must have shape (N, 4, 4) with N >= 1, got {c2ws.shape}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+    n = len(c2ws)
+    need = int(min(n, max(min_views, int(np.ceil(view_fraction * n)))))
+    centre = _point_nearest_axes(c2ws) if n >= 2 else c2ws[0, :3, 3] + c2ws[0, :3, 2]
+    dist = np.linalg.norm(c2ws[:, :3, 3] - centre, axis=1)
+    half = float(np.median(dist))
+    g = np.linspace(-half, half, resolution)
+    pts = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + centre
+    if ground_z is not None:
+        pts = pts[pts[:, 2] >= ground_z]
+    count = np.zeros(len(pts), dtype=np.int32)
+    for T in c2ws:
+        R, t = T[:3, :3], T[:3, 3]
+        pc = (pts - t) @ R  # world -> camera (R^T (x - t))
+        z = pc[:, 2]
+        front = z > 0.05 * float(np.min(dist))
+        u = K[0, 0] * pc[:, 0] / np.where(front, z, 1) + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / np.where(front, z, 1) + K[1, 2]
+        count += front & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+    sel = pts[count >= need]
+    if len(sel) == 0:
+        raise ValueError(f"c2ws: no point is seen by {need} of the {n} cameras (are they looking at one place?)")
+    cell = g[1] - g[0]
+    lo, hi = sel.min(0) - cell, sel.max(0) + cell
+    if ground_z is not None:
+        lo[2] = ground_z - 0.02 * float(np.max(hi - lo))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cams = c2ws[:, :3, 3]
+    to_box = np.linalg.norm(np.maximum(np.maximum(lo - cams, cams - hi), 0.0), axis=1)
+    far = float(np.linalg.norm(cams[:, None] - corners[None], axis=-1).max())
+    near = max(0.9 * float(to_box.min()), 0.01 * far)
+    return {"aabb": [round(float(v), 6) for v in np.concatenate([lo, hi])],
+            "center_of_view": [round(float(v), 6) for v in centre], "near": round(near, 6), "far": round(far, 6),
+            "min_views": need,
+            "method": f"bounding box of the points seen by at least {need} of the {n} cameras (in front, inside the "
+                      f"image) in a cube of half side {half:.4g} (the median camera distance) around the point "
+                      "nearest all optical axes" + ("" if ground_z is None else f", above the tag's plane z = {ground_z:g}")}
+
+
 def _orbit(n, radius, elevation_deg, target):
     from toolkit.cameras import orbit_poses
 
@@ -134,6 +220,10 @@ def capture_dataset(
     min_frames: int = 20,
     fix_flips: bool = True,
     progress: bool = False,
+    alpha: float | None = None,
+    undistort_images: bool = True,
+    max_error_frac: float = 0.015,
+    view_fraction: float = 0.8,
 ) -> tuple:
     """Build a CS180-layout dataset from object photos (see the module docstring for the keys).
 
@@ -145,10 +235,18 @@ def capture_dataset(
         tag_size: the tag's side in metres; tag_id: which tag defines the world frame.
         width: packaged image width (height keeps the aspect ratio); ``None`` keeps the crop's size.
         val_fraction: share of frames for validation; n_test: number of test-orbit poses.
-        crop_valid: crop the undistorted images to the area without black borders.
+        crop_valid: keep only valid pixels (``alpha = 0``); False is ``alpha = 1``.
+        alpha: the undistorted view, 0 (default: zoomed so that every pixel has a source in the photo,
+            no black pixel) to 1 (every photo pixel where the distortion model holds is kept, black
+            corners), as ``cv2.getOptimalNewCameraMatrix`` (:func:`~toolkit.calibration.undistort.undistort_camera`).
+        undistort_images: False packages the photos as they are (resized; K scaled), lens distortion included.
         center: the point (tag frame, metres) the test orbit circles and coverage is measured around.
         object_radius: scene radius for near/far (default: see :func:`near_far`).
-        max_error_px: skip frames whose tag reprojection RMS exceeds this (misdetections).
+        max_error_px, max_error_frac: skip frames whose tag reprojection RMS exceeds
+            ``max(max_error_px x s, max_error_frac x the tag's side in pixels)``, ``s = min(1, longer
+            photo side / 1000)`` (misdetections; a calibration's residual model error grows with the
+            tag's size in the image, so the bar does too).
+        view_fraction: share of the cameras that must see a point of the scene box (:func:`scene_box`).
         min_frames: fewer usable frames than this triggers a warning.
         fix_flips: replace a frame's pose by IPPE's mirrored solution when that one agrees with the
             neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`).
@@ -209,6 +307,7 @@ def capture_dataset(
     # poses
     t0 = time.perf_counter()
     frames = []
+    floor_px = max_error_px * (min(1.0, max(size) / 1000.0) if size is not None else 1.0)
     for r in records:
         det = r["detections"][0]
         try:
@@ -216,9 +315,12 @@ def capture_dataset(
         except ValueError as exc:
             skipped.append({"file": r["file"], "reason": f"pose failed: {exc}"})
             continue
-        if pose.error_px > max_error_px:
+        bar = max(floor_px, max_error_frac * det.side_px())
+        if pose.error_px > bar:
             skipped.append({"file": r["file"], "reason": f"tag reprojection error {pose.error_px:.2f} px > "
-                                                         f"{max_error_px} px (misdetected or blurred corners)"})
+                                                         f"{bar:.2f} px (max({floor_px:.2f} px, {max_error_frac:g} x "
+                                                         f"the tag's {det.side_px():.0f} px side): misdetected, "
+                                                         "blurred or bent tag)"})
             continue
         if pose.c2w[2, 3] <= 0:
             skipped.append({"file": r["file"], "reason": "camera below the tag's plane (flipped pose)"})
@@ -235,23 +337,50 @@ def capture_dataset(
     flipped = []
     if fix_flips:
         new_poses, idx = correct_flips([f["pose"] for f in frames], [f["record"]["detections"][0].corners for f in frames],
-                                       K_cam, dist, float(tag_size), max_error_px)
+                                       K_cam, dist, float(tag_size),
+                                       max(floor_px, max_error_frac * float(np.median([f["tag_side_px"] for f in frames]))))
         for i in idx:
             frames[i]["pose"] = new_poses[i]
             frames[i]["flip_corrected"] = True
             flipped.append(frames[i]["record"]["file"])
 
-    # images: undistort (kornia), crop, resize
+    # images: downscale to about twice the packaged width (area filter), undistort there (forward map),
+    # resize to the packaged width; K follows each step exactly
     t0 = time.perf_counter()
     W0, H0 = frames[0]["record"]["size"]
-    box = valid_box(K_cam, dist, W0, H0) if crop_valid else (0, 0, W0, H0)
-    images, K_out = [], None
+    alpha = (0.0 if crop_valid else 1.0) if alpha is None else float(alpha)
+    work = 1.0 if width is None else min(1.0, 2.0 * width / W0)
+    Ww, Hw = max(8, int(round(W0 * work))), max(8, int(round(H0 * work)))
+    K_work = K_cam.copy()
+    K_work[0] *= Ww / W0
+    K_work[1] *= Hw / H0
+    validity = distortion_validity(K_cam, dist, W0, H0) if np.any(dist) else None
+    if validity is not None and not validity["covers_frame"]:
+        warnings_pre = [f"the camera's distortion model folds {validity['valid_radius_px']:.0f} px from the principal "
+                        f"point, inside the photo (corners at {validity['frame_radius_px']:.0f} px): pixels beyond are "
+                        "not used; recalibrate with photos that show the sheet in the frame's corners"]
+    else:
+        warnings_pre = []
+    ucam = None
+    if undistort_images and np.any(dist):
+        ucam = undistort_camera(K_work, dist, Ww, Hw, alpha=alpha)
+        K_img = ucam["K"]
+    else:
+        K_img = K_work
+        if not undistort_images and np.any(dist):
+            warnings_pre.append("--no-undistort: the images keep the lens distortion, which the dataset's pinhole K "
+                                "does not model")
+    images, K_out = [], K_img
     for f in frames:
-        img = undistort(read_image(f["record"]["path"]), K_cam, dist)
-        img, K1 = crop(img, K_cam, box)
+        img = read_image(f["record"]["path"])
+        if (Ww, Hw) != (W0, H0):
+            img = cv2.resize(img, (Ww, Hw), interpolation=cv2.INTER_AREA)
+        if ucam is not None:
+            img = undistort(img, K_work, dist, camera=ucam)
+        K1 = K_img
         if width is not None:
-            height = max(1, int(round(img.shape[0] * width / img.shape[1])))
-            img, K1 = resize(img, K1, width, height)
+            height = max(1, int(round(Hw * width / Ww)))
+            img, K1 = resize(img, K_img, width, height)
         images.append(img)
         K_out = K1
     t_images = time.perf_counter() - t0
@@ -261,12 +390,17 @@ def capture_dataset(
     n = len(frames)
     train_idx, val_idx = split_indices(n, val_fraction)
     cov = coverage(positions, center)
-    near, far = near_far(positions, center, object_radius)
+    H_out, W_out = images[0].shape[:2]
+    box = scene_box(c2ws, K_out, W_out, H_out, view_fraction=view_fraction, ground_z=0.0)
+    if object_radius is not None:
+        near, far = near_far(positions, center, object_radius)
+    else:
+        near, far = box["near"], box["far"]
     d = np.linalg.norm(positions - center, axis=1)
     el_med = float(np.median(cov["elevation_deg"]))
     c2ws_test = _orbit(n_test, float(np.median(d)), el_med, center) if n_test > 0 else np.zeros((0, 4, 4))
 
-    warnings = []
+    warnings = list(warnings_pre)
     if n < min_frames:
         warnings.append(f"too few frames: {n} usable (aim for {min_frames}-60+, evenly around the object)")
     if cov["azimuth_spread_deg"] < 180:
@@ -328,6 +462,7 @@ def capture_dataset(
         "K": K_out.astype(np.float32),
         "near": np.float32(near),
         "far": np.float32(far),
+        "aabb": np.asarray(box["aabb"], dtype=np.float32),
     }
     n_photos = len(paths)
     report = {
@@ -340,7 +475,17 @@ def capture_dataset(
         },
         "tag": {"id": tag_id, "size_m": tag_size, "dictionary": dictionary},
         "camera": {"K_photo": K_cam.tolist(), "dist": dist.tolist(), "photo_size": [W0, H0]},
-        "crop_box": [int(v) for v in box],
+        "undistortion": {
+            "undistorted": ucam is not None,
+            "alpha": alpha if ucam is not None else None,
+            "work_size": [Ww, Hw],
+            "K_work": np.round(K_img, 4).tolist(),
+            "valid_fraction": round(ucam["valid_fraction"], 4) if ucam is not None else 1.0,
+            "model_valid_radius_px": round(validity["valid_radius_px"], 1) if validity is not None else None,
+            "model_covers_frame": validity["covers_frame"] if validity is not None else True,
+        },
+        "scene_box": box,
+        "max_error_rule": {"floor_px": round(floor_px, 3), "fraction_of_tag_side": max_error_frac},
         "image_size": [W, H],
         "K": K_out.tolist(),
         "focal": float(K_out[0, 0]),

@@ -69,7 +69,7 @@ def calibrate_command(args) -> int:
     try:
         cam = calibrate_photos(args.photos, tag_size=args.tag_size, dictionary=args.dictionary, board=board,
                                max_side=args.max_side, min_sharpness=args.min_sharpness, fix_k3=not args.free_k3,
-                               progress=not args.quiet, infer_layout=not args.separate_tags)
+                               progress=not args.quiet, infer_layout=not args.separate_tags, model=args.model)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_camera(args.out, cam)
@@ -79,6 +79,18 @@ def calibrate_command(args) -> int:
           f"RMS={cam['rms_px']:.3f} px -> {args.out}")
     for s in cam["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
+    for w in cam.get("warnings", []):
+        print(f"  warning: {w}")
+    sel = cam.get("model_selection")
+    if sel:
+        print("  model      RMS px  held-out px    fx       fy       cx       cy     one-to-one over the frame")
+        for c in sel["candidates"]:
+            K = c["K"]
+            print(f"  {c['model']:<9} {c['rms_px']:7.3f} {c['held_out_px']:10.3f}  {K[0][0]:8.1f} {K[1][1]:8.1f} "
+                  f"{K[0][2]:8.1f} {K[1][2]:8.1f}   {'yes' if c['covers_frame'] else 'no (to %.0f px)' % c['valid_radius_px']}")
+        print(f"  chosen: {sel['reason']}")
+    print(f"  distortion model {cam['distortion_model']} {[round(v, 4) for v in cam['dist']]}, valid up to "
+          f"{cam['valid_radius_px']:.0f} px from the principal point (frame corners at {cam['frame_radius_px']:.0f} px)")
     if cam["rms_px"] > 1.0:
         print("  warning: RMS above 1 px: check for blurry photos or a wrong --tag-size/--board")
     return 0
@@ -105,6 +117,10 @@ def capture_command(args) -> int:
         raise ToolkitError(str(exc)) from None
     if not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
+    if args.alpha is not None and not 0.0 <= args.alpha <= 1.0:
+        raise ToolkitError(f"--alpha must lie in [0, 1], got {args.alpha}")
+    if not 0.0 < args.view_fraction <= 1.0:
+        raise ToolkitError(f"--view-fraction must lie in (0, 1], got {args.view_fraction}")
     center = parse_floats(args.center, 3, "--center")
     t0 = time.perf_counter()
     try:
@@ -113,7 +129,8 @@ def capture_command(args) -> int:
             dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
             crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
             max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
-            progress=not args.quiet)
+            progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
+            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
@@ -125,6 +142,8 @@ def capture_command(args) -> int:
           f"{report['image_size'][1]}, focal {report['focal']:.2f}, near {report['near']:.3f} far {report['far']:.3f}, "
           f"azimuth spread {cov['azimuth_spread_deg']:.0f} deg, elevation {cov['elevation_min_deg']:.0f}.."
           f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
+    b = report["scene_box"]["aabb"]
+    print(f"  scene box [{', '.join(f'{v:.3f}' for v in b)}] ({report['scene_box']['method']})")
     for s in report["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in report["warnings"]:
@@ -206,6 +225,9 @@ def register(subparsers) -> None:
     p.add_argument("--separate-tags", action="store_true",
                    help="without --board, the tags are not on one rigid sheet: do not infer their layout")
     p.add_argument("--free-k3", action="store_true", help="also estimate k3 (wide lenses)")
+    p.add_argument("--model", default="auto", choices=["auto", "k1", "k1k2", "k1k2k3", "rational"],
+                   help="distortion model; auto: k1k2 (k1k2k3 with --free-k3), refitted and chosen by held-out "
+                        "error among k1, k1k2, rational when it folds inside the frame")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=calibrate_command)
 
@@ -222,10 +244,19 @@ def register(subparsers) -> None:
     p.add_argument("--dictionary", default="DICT_4X4_50")
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--n-test", type=int, default=60, help="poses of the test orbit")
-    p.add_argument("--no-crop", action="store_true", help="keep undistortion's black borders")
+    p.add_argument("--alpha", type=float, default=None,
+                   help="undistorted view: 0 (default) only pixels with a source in the photo (no black pixel), "
+                        "1 every photo pixel where the distortion model holds (black corners)")
+    p.add_argument("--no-crop", action="store_true", help="same as --alpha 1 (keep undistortion's black borders)")
+    p.add_argument("--no-undistort", action="store_true", help="package the photos with their lens distortion")
     p.add_argument("--center", default="0,0,0", help="x,y,z (tag frame, metres) the test orbit circles")
     p.add_argument("--object-radius", type=float, help="scene radius for near/far (default 0.75 x camera distance)")
-    p.add_argument("--max-error", type=float, default=2.0, help="skip frames with a larger tag reprojection RMS (px)")
+    p.add_argument("--max-error", type=float, default=2.0,
+                   help="tag reprojection RMS floor (px, for photos of 1000+ px; scaled down for smaller ones)")
+    p.add_argument("--max-error-frac", type=float, default=0.015,
+                   help="skip frames whose tag reprojection RMS exceeds max(floor, this x the tag's side in px)")
+    p.add_argument("--view-fraction", type=float, default=0.8,
+                   help="share of the cameras that must see a point of the scene box")
     p.add_argument("--max-side", type=int, default=2000)
     p.add_argument("--min-sharpness", type=float, default=0.1)
     p.add_argument("--quiet", action="store_true")
