@@ -29,6 +29,7 @@ import torch.nn.functional as F
 
 from ..cameras import K_to_opencv, pixels_from_opencv
 from .detection import get_dictionary
+from .undistort import _within_valid, distortion_validity
 
 __all__ = [
     "Sphere",
@@ -189,8 +190,17 @@ def _camera_dirs(K, dist, height, width, num_iters):
     from kornia.geometry.calibration import undistort_points
 
     if bool((d_t != 0).any()):
-        xy = undistort_points(pts[None], K_to_opencv(K_t)[None], d_t[None], new_K=torch.eye(3, dtype=torch.float64)[None],
-                              num_iters=num_iters)[0]
+        from kornia.geometry.calibration import distort_points
+
+        eye = torch.eye(3, dtype=torch.float64)[None]
+        xy = undistort_points(pts[None], K_to_opencv(K_t)[None], d_t[None], new_K=eye, num_iters=num_iters)[0]
+        # a model that folds (see undistort.distortion_validity) has no ray for the pixels past the
+        # fold: those see nothing (NaN directions render as background)
+        back = distort_points(xy[None], K_to_opencv(K_t)[None], d_t[None], new_K=eye)[0]
+        val = distortion_validity(K_t.numpy(), d_t.numpy(), width, height)
+        bad = ~torch.isfinite(back).all(-1) | ((back - pts).norm(dim=-1) > 0.05)
+        bad |= torch.from_numpy(~_within_valid(xy.numpy(), val["radius_per_dir"]))
+        xy = torch.where(bad[:, None], torch.full_like(xy, float("nan")), xy)
     else:
         Kc = K_to_opencv(K_t)
         xy = torch.stack([(pts[:, 0] - Kc[0, 2]) / Kc[0, 0], (pts[:, 1] - Kc[1, 2]) / Kc[1, 1]], -1)
