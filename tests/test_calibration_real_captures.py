@@ -290,3 +290,33 @@ def test_small_photos_calibrate_and_capture(tmp_path):
     assert report["n_frames"] == 24 and report["max_error_rule"]["floor_px"] == pytest.approx(0.64)
     c2w = np.array([f["c2w_opencv"] for f in report["frames"]])
     assert rotation_error_deg(c2w, o["c2w"]).max() < 1.5
+
+
+def test_capture_command_options(tmp_path, capsys):
+    """--alpha outside [0, 1] is one clear error; --alpha / --no-undistort reach the report; the
+    command prints the scene box."""
+    import argparse
+
+    from toolkit.calibration.camera_io import save_camera
+    from toolkit.calibration.commands import register
+    from toolkit.errors import ToolkitError
+
+    o = object_set()
+    cam = tmp_path / "camera.json"
+    save_camera(cam, calibrated_camera())
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    base = ["capture", *o["paths"][:6], "--camera", str(cam), "--tag-size", str(TAG_SIZE), "--width", "64",
+            "--n-test", "2", "--quiet"]
+    args = parser.parse_args(base + ["--out", str(tmp_path / "a.npz"), "--alpha", "2"])
+    with pytest.raises(ToolkitError, match="--alpha must lie in"):
+        args.func(args)
+    for extra, name in ((["--alpha", "1"], "b"), (["--no-undistort"], "c")):
+        args = parser.parse_args(base + ["--out", str(tmp_path / f"{name}.npz")] + extra)
+        assert args.func(args) == 0
+    assert "scene box [" in capsys.readouterr().out
+    import json
+
+    rb = json.loads((tmp_path / "b.report.json").read_text())["undistortion"]
+    rc = json.loads((tmp_path / "c.report.json").read_text())["undistortion"]
+    assert rb["alpha"] == 1.0 and rb["valid_fraction"] < 1.0 and rc["undistorted"] is False

@@ -17,7 +17,8 @@ CAMERA_FORMAT = "toolkit-camera-v1"
 
 
 def save_camera(path: str | os.PathLike, camera: dict) -> None:
-    """Write a camera dict (from :func:`calibrate_photos`, or with at least ``K``, ``dist``, ``image_size``) as JSON.
+    """Write a camera dict (from :func:`~toolkit.calibration.calibrate.calibrate_photos`, or with at least ``K``,
+    ``dist``, ``image_size``) as JSON, creating the folder if needed.
 
     Example:
         >>> import tempfile
@@ -31,6 +32,7 @@ def save_camera(path: str | os.PathLike, camera: dict) -> None:
             raise ValueError(f"camera must have the key {k!r}")
     out = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in camera.items()}
     out.setdefault("format", CAMERA_FORMAT)
+    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
     with open(path, "w") as f:
         json.dump(out, f, indent=2)
 
