@@ -1,6 +1,7 @@
 """The real capture_mouse photos (iPhone 13 Pro, ``../shared/data/capture_mouse``; skipped when
-absent): calibration at half size from every second photo of the sheet, then the capture of every
-second object photo. About 15 s on one core.
+absent): calibration at half size (756 x 1008) from every second photo of the sheet, then the
+capture of every second object photo; and the same at thumbnail size (302 x 403). About 20 s on one
+core.
 
 Ground truth for the focal length comes from the photos' own EXIF: a 35 mm-equivalent focal length
 ``f35`` (mm) gives ``f_px = f35 / 43.27 x the image diagonal in pixels`` (43.27 mm: the diagonal of
@@ -27,20 +28,19 @@ def _exif_focal_px(path, width, height):
     return None if not f35 else float(f35) / 43.27 * float(np.hypot(width, height))
 
 
-@pytest.fixture(scope="module")
-def half_size_capture(tmp_path_factory):
+def _run(tmp_path_factory, scale):
     if not (ROOT / "calibration").is_dir() or not (ROOT / "object").is_dir():
         pytest.skip(f"real data {ROOT} not found (set TOOLKIT_DATA to the folder holding capture_mouse/)")
     import cv2
 
     from toolkit.calibration import calibrate_photos, capture_dataset, list_images, read_image
 
-    d = tmp_path_factory.mktemp("capture_mouse")
+    d = tmp_path_factory.mktemp(f"capture_mouse_{scale}")
     for sub in ("calibration", "object"):
         (d / sub).mkdir()
         for p in list_images(str(ROOT / sub))[::2]:
             im = read_image(p)  # upright (EXIF orientation 6)
-            im = cv2.resize(im, (im.shape[1] // 2, im.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            im = cv2.resize(im, (round(im.shape[1] * scale), round(im.shape[0] * scale)), interpolation=cv2.INTER_AREA)
             cv2.imwrite(str(d / sub / os.path.basename(p)), cv2.cvtColor(im, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_JPEG_QUALITY, 95])
     cam = calibrate_photos(str(d / "calibration"), tag_size=0.06)
@@ -48,6 +48,16 @@ def half_size_capture(tmp_path_factory):
     first = list_images(str(ROOT / "calibration"))[0]
     return {"camera": cam, "data": data, "report": report, "n_object": len(list_images(str(d / "object"))),
             "exif_focal_px": _exif_focal_px(first, *cam["image_size"])}
+
+
+@pytest.fixture(scope="module")
+def half_size_capture(tmp_path_factory):
+    return _run(tmp_path_factory, 0.5)
+
+
+@pytest.fixture(scope="module")
+def thumbnail_capture(tmp_path_factory):
+    return _run(tmp_path_factory, 0.2)
 
 
 def test_real_calibration_folds_then_holds(half_size_capture):
@@ -83,3 +93,18 @@ def test_real_capture_poses_most_frames_with_a_box_around_the_tag(half_size_capt
     assert (box[3:] - box[:3]).max() < 0.6
     c = np.array([f["c2w_opencv"] for f in r["frames"]])[:, :3, 3]
     assert (c[:, 2] > 0).all() and 0 < float(data["near"]) < float(data["far"])  # cameras above the floor
+
+
+def test_real_thumbnails_give_the_same_camera_and_poses(thumbnail_capture, half_size_capture):
+    """302 x 403 thumbnails (tags of 20-40 px): every sheet photo is used, the focal length in
+    full-resolution pixels agrees with the half-size calibration within 3 %, and as many frames
+    are posed."""
+    cam, half = thumbnail_capture["camera"], half_size_capture["camera"]
+    assert cam["image_size"] == [302, 403] and len(cam["photos"]) == 23 and cam["covers_frame"]
+    f = thumbnail_capture["exif_focal_px"]
+    K = np.array(cam["K"])
+    assert abs(K[0, 0] / f - 1) < 0.04
+    assert abs(K[0, 0] / 0.2 / (np.array(half["K"])[0, 0] / 0.5) - 1) < 0.03
+    r = thumbnail_capture["report"]
+    assert r["n_frames"] >= half_size_capture["report"]["n_frames"] - 1
+    assert r["max_error_rule"]["floor_px"] < 1.0  # the pixel floor scales with the photo
