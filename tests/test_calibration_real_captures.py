@@ -17,7 +17,7 @@ import torch
 
 from calibration_fixtures import TAG_SIZE, calibrated_camera, calibration_set, object_set
 from toolkit.calibration import synthetic as S
-from toolkit.calibration.calibrate import calibrate_camera, choose_model, compare_models
+from toolkit.calibration.calibrate import choose_model, compare_models
 from toolkit.calibration.capture import capture_dataset, scene_box
 from toolkit.calibration.poses import rotation_error_deg
 from toolkit.calibration.undistort import distortion_validity, undistort, undistort_camera

@@ -10,9 +10,7 @@ plain division by the scale.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import cv2
 import numpy as np
