@@ -224,6 +224,7 @@ def capture_dataset(
     undistort_images: bool = True,
     max_error_frac: float = 0.015,
     view_fraction: float = 0.8,
+    oversample: float = 8.0,
 ) -> tuple:
     """Build a CS180-layout dataset from object photos (see the module docstring for the keys).
 
@@ -247,6 +248,8 @@ def capture_dataset(
             photo side / 1000)`` (misdetections; a calibration's residual model error grows with the
             tag's size in the image, so the bar does too).
         view_fraction: share of the cameras that must see a point of the scene box (:func:`scene_box`).
+        oversample: the photos are area-downscaled to ``oversample x width`` (never up) before the
+            undistortion, which then resamples far fewer pixels.
         min_frames: fewer usable frames than this triggers a warning.
         fix_flips: replace a frame's pose by IPPE's mirrored solution when that one agrees with the
             neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`).
@@ -349,7 +352,9 @@ def capture_dataset(
     t0 = time.perf_counter()
     W0, H0 = frames[0]["record"]["size"]
     alpha = (0.0 if crop_valid else 1.0) if alpha is None else float(alpha)
-    work = 1.0 if width is None else min(1.0, 2.0 * width / W0)
+    if not oversample >= 1.0:
+        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+    work = 1.0 if width is None else min(1.0, oversample * width / W0)
     Ww, Hw = max(8, int(round(W0 * work))), max(8, int(round(H0 * work)))
     K_work = K_cam.copy()
     K_work[0] *= Ww / W0

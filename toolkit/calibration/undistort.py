@@ -301,7 +301,8 @@ def undistort_camera(K, dist, width: int, height: int, alpha: float = 0.0, out_s
 
 def undistort(image, K, dist, new_K=None, camera=None):
     """Remove lens distortion: resample ``image`` as seen by a pinhole camera (forward map, kornia
-    ``distort_points`` + ``remap``; no iteration, so a folding model cannot make it diverge).
+    ``distort_points``, then ``cv2.remap`` for numpy images or kornia ``remap`` for tensors, both
+    bilinear; no iteration, so a folding model cannot make it diverge).
 
     Args:
         image: ``(H, W, C)`` numpy (uint8 or float) or ``(..., C, H, W)`` tensor.
@@ -336,6 +337,15 @@ def undistort(image, K, dist, new_K=None, camera=None):
         mp, valid = camera["map"], camera["valid"]
     mcv = pixels_to_opencv(mp)
     mcv[~valid] = -10.0  # outside: zeros
+    if was_np:  # numpy photos: OpenCV's remap (same bilinear sampling, several times faster on uint8)
+        import cv2
+
+        m32 = mcv.astype(np.float32)
+        out = cv2.remap(np.ascontiguousarray(image), m32[..., 0], m32[..., 1], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out = out.reshape(image.shape[:2] + image.shape[2:])
+        out[~valid] = 0
+        return out
     mx = torch.from_numpy(mcv[..., 0]).to(t.dtype)
     my = torch.from_numpy(mcv[..., 1]).to(t.dtype)
     lead = t.shape[:-3]
@@ -432,8 +442,9 @@ def crop(image, K, box):
 
 
 def resize(image, K, width: int, height: int):
-    """Resize to ``width`` x ``height`` (antialiased bilinear, kornia) and scale K's rows by the
-    same factors (exact in the +0.5 pixel convention).
+    """Resize to ``width`` x ``height`` and scale K's rows by the same factors (exact in the +0.5
+    pixel convention). uint8 photos that shrink are averaged over pixel areas (``cv2.INTER_AREA``);
+    anything else is resampled antialiased bilinear (kornia).
 
     Returns:
         ``(resized image, K (3, 3))``.
@@ -448,6 +459,16 @@ def resize(image, K, width: int, height: int):
     K = _check_K(K).copy()
     if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
         raise ValueError(f"width and height must be positive integers, got {width!r}, {height!r}")
+    if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3:
+        h, w = image.shape[:2]
+        if width <= w and height <= h:  # shrinking a photo: OpenCV's pixel-area average (fast, no aliasing)
+            import cv2
+
+            out = image if (h, w) == (height, width) else cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+            K[0] *= width / w
+            K[1] *= height / h
+            K[2] = [0.0, 0.0, 1.0]
+            return out.reshape(height, width, image.shape[2]), K
     t, was_np, dtype = _as_float_chw(image)
     h, w = t.shape[-2:]
     if (h, w) != (height, width):
