@@ -4,10 +4,10 @@ The object capture is 24 photos (640 x 480, known K, distortion and poses) of tw
 6 cm tag on a dark table (black background beyond it); it is packaged at 80 x 60 and a tiny vanilla
 NeRF (width 64, depth 4, 32 samples, 512 rays a step, Adam 2e-3 -> 2e-4) is trained for 300 steps.
 
-Measured (seed 0, 2 shared CPU cores, with the forward-map undistortion at alpha 0 and near/far
-fitted to the scene box): predicting the training images' mean colour scores 17.0 dB on the 2 val
-frames; the trained field scores 19.2 dB at step 150 and 19.9 dB at step 300 (before those two
-changes: 17.5 dB, and 20.7 dB at step 300). Bar: the final val PSNR is at least
+Measured (seed 0, 2 shared CPU cores, forward-map undistortion at alpha 0, near/far fitted to the
+scene box): predicting the training images' mean colour scores 17.5 dB on the 2 val frames; the
+trained field scores 19.7 dB at step 150 and 20.4 dB at step 300 (undistorting at only twice the
+packaged width instead: 19.9 dB at step 300). Bar: the final val PSNR is at least
 PSNR_BAR_DB = 19.5 dB, at least 2 dB above the mean-colour baseline, and at least 0.5 dB above the
 first validation (at step 150: the PSNR rises).
 """

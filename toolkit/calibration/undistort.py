@@ -442,9 +442,8 @@ def crop(image, K, box):
 
 
 def resize(image, K, width: int, height: int):
-    """Resize to ``width`` x ``height`` and scale K's rows by the same factors (exact in the +0.5
-    pixel convention). uint8 photos that shrink are averaged over pixel areas (``cv2.INTER_AREA``);
-    anything else is resampled antialiased bilinear (kornia).
+    """Resize to ``width`` x ``height`` (antialiased bilinear, kornia) and scale K's rows by the
+    same factors (exact in the +0.5 pixel convention).
 
     Returns:
         ``(resized image, K (3, 3))``.
@@ -459,16 +458,6 @@ def resize(image, K, width: int, height: int):
     K = _check_K(K).copy()
     if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
         raise ValueError(f"width and height must be positive integers, got {width!r}, {height!r}")
-    if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3:
-        h, w = image.shape[:2]
-        if width <= w and height <= h:  # shrinking a photo: OpenCV's pixel-area average (fast, no aliasing)
-            import cv2
-
-            out = image if (h, w) == (height, width) else cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-            K[0] *= width / w
-            K[1] *= height / h
-            K[2] = [0.0, 0.0, 1.0]
-            return out.reshape(height, width, image.shape[2]), K
     t, was_np, dtype = _as_float_chw(image)
     h, w = t.shape[-2:]
     if (h, w) != (height, width):
