@@ -65,14 +65,13 @@ def frustum_corners(c2w, K, height: int, width: int, depth: float = 1.0) -> np.n
     c2w = _np(c2w, "c2w", (4, 4)).reshape(-1, 4, 4)
     K = _np(K, "K", (3, 3))
     K = np.broadcast_to(K.reshape(-1, 3, 3), (c2w.shape[0], 3, 3))
-    uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
-    out = np.empty((c2w.shape[0], 4, 3))
-    for i in range(c2w.shape[0]):
-        x = (uv[:, 0] - K[i, 0, 2]) / K[i, 0, 0]
-        y = (uv[:, 1] - K[i, 1, 2]) / K[i, 1, 1]
-        pc = np.stack([x, y, np.ones(4)], -1) * depth
-        out[i] = pc @ c2w[i, :3, :3].T + c2w[i, :3, 3]
-    return out
+    import torch
+
+    from .rays import pixel_to_camera, transform
+
+    uv = torch.tensor([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]], dtype=torch.float64)
+    x_c = pixel_to_camera(torch.tensor(K)[:, None], uv[None], float(depth))  # (N, 4, 3)
+    return transform(torch.from_numpy(c2w)[:, None], x_c).numpy()
 
 
 def build_scene(
@@ -93,6 +92,7 @@ def build_scene(
     off_screen: bool | None = None,
     show_axes: bool = True,
     ground_plane: bool = False,
+    aabb=None,
 ):
     """A ``pyvista.Plotter`` with camera frustums, optional images, rays, points and a tag.
 
@@ -106,6 +106,7 @@ def build_scene(
         frustum_depth: frustum length (default: 15 % of the cameras' spread, or 1 for one camera).
         colors: frustum colour name or ``(N, 3)`` floats (default: by index along a colormap).
         ground_plane: draw the plane ``z = 0`` (a capture's table) under the cameras, translucent.
+        aabb: optional scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]``, drawn as a wireframe.
 
     Returns:
         the plotter (``off_screen`` when no display); call ``.show()`` or :func:`save_scene_png`.
@@ -187,6 +188,12 @@ def build_scene(
         half = max(1.2 * float(np.abs(centres[:, :2]).max()), depth)
         pl.add_mesh(pv.Plane(center=(0, 0, 0), direction=(0, 0, 1), i_size=2 * half, j_size=2 * half),
                     color="lightgrey", opacity=0.35)
+    if aabb is not None:
+        box = np.asarray(aabb, dtype=np.float64).reshape(-1)
+        if box.shape != (6,) or not np.all(box[3:] > box[:3]):
+            raise ValueError(f"aabb must be [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
+        pl.add_mesh(pv.Box(bounds=(box[0], box[3], box[1], box[4], box[2], box[5])), style="wireframe",
+                    color="darkorange", line_width=3)
     if show_axes:
         pl.add_axes()
     pl.view_isometric()  # an oblique view from above (z up), the usual way to look at a capture
@@ -228,7 +235,8 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
                   with_images: bool = True, tag_corners=None, seed: int = 0, **kwargs):
     """A :func:`build_scene` of a loaded dataset (``toolkit.data.load_dataset``): its cameras, their
     images, ``n_rays`` random rays through the split's pixels with ``n_points`` samples each
-    between near and far (coloured by the pixel they come from), and optionally a tag.
+    between near and far (coloured by the pixel they come from), the dataset's scene box
+    (``dataset.aabb``) when it has one, and optionally a tag.
 
     Example:
         >>> import torch
@@ -238,6 +246,9 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
         >>> pl = dataset_scene(ds, n_rays=4, off_screen=True, window_size=(64, 48)); pl.close()
     """
     import torch
+
+    from .cameras import pixels_from_opencv
+    from .rays import pixel_to_ray
 
     sp = dataset.split(split)
     cams = sp.cameras
@@ -249,14 +260,9 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
     images = sp.images[idx] if (with_images and sp.images is not None) else None
     g = torch.Generator().manual_seed(seed)
     ci = torch.randint(0, len(idx), (n_rays,), generator=g)
-    uv = torch.stack([torch.randint(0, W, (n_rays,), generator=g), torch.randint(0, H, (n_rays,), generator=g)],
-                     -1).double() + 0.5
-    x = (uv[:, 0] - K[ci, 0, 2]) / K[ci, 0, 0]
-    y = (uv[:, 1] - K[ci, 1, 2]) / K[ci, 1, 1]
-    dc = torch.stack([x, y, torch.ones_like(x)], -1)
-    d = (c2w[ci, :3, :3] @ dc[..., None])[..., 0]
-    d = d / d.norm(dim=-1, keepdim=True)
-    o = c2w[ci, :3, 3]
+    ij = torch.stack([torch.randint(0, W, (n_rays,), generator=g), torch.randint(0, H, (n_rays,), generator=g)], -1)
+    uv = pixels_from_opencv(ij)  # the centres of the drawn pixels
+    o, d = pixel_to_ray(K[ci], c2w[ci], uv)
     t = torch.linspace(float(dataset.near), float(dataset.far), n_points, dtype=torch.float64)
     pts = o[:, None] + t[None, :, None] * d[:, None]
     pcol = None
@@ -265,4 +271,5 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
         pcol = col[:, None].expand(-1, n_points, 3).reshape(-1, 3).numpy()
     return build_scene(c2w.numpy(), K.numpy(), H, W, images=images, ray_origins=o.numpy(), ray_dirs=d.numpy(),
                        ray_length=float(dataset.far), points=pts.reshape(-1, 3).numpy(), point_colors=pcol,
-                       tag_corners=tag_corners, ground_plane=tag_corners is not None, **kwargs)
+                       tag_corners=tag_corners, ground_plane=tag_corners is not None,
+                       aabb=getattr(dataset, "aabb", None), **kwargs)

@@ -1,4 +1,4 @@
-"""Camera calibration from photos of ArUco tags (``cv2.calibrateCamera``) and camera.json I/O.
+"""Camera calibration from photos of ArUco tags (``cv2.calibrateCamera``).
 
 Pixel convention: the toolkit's (centres at +0.5) everywhere in this module's inputs and outputs;
 :func:`calibrate_camera` converts to OpenCV's integer-centre convention right before
@@ -9,8 +9,6 @@ applied).
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -18,99 +16,15 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .detection import TagDetection, detect_tags, identify_dictionary, list_images, read_image, sharpness
+from ..cameras import K_from_opencv, K_to_opencv, pixels_to_opencv
+from .board import grid_board, infer_board, refine_board, tag_object_points
+from .camera_io import CAMERA_FORMAT
+from .detection import TagDetection, get_dictionary
+from .photos import _common_size, detect_in_photos, list_images
+from .undistort import distortion_validity
 
-__all__ = [
-    "tag_object_points",
-    "grid_board",
-    "load_board",
-    "CalibrationResult",
-    "calibrate_camera",
-    "calibrate_photos",
-    "save_camera",
-    "load_camera",
-    "detect_in_photos",
-    "infer_board",
-]
-
-CAMERA_FORMAT = "toolkit-camera-v1"
-
-
-def tag_object_points(tag_size: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The ``(4, 3)`` corners of a square tag of side ``tag_size`` in its own frame (x right, y up,
-    z out of the paper), in ArUco order TL, TR, BR, BL: the order ``SOLVEPNP_IPPE_SQUARE`` expects.
-
-    Example:
-        >>> tag_object_points(2.0)
-        array([[-1.,  1.,  0.],
-               [ 1.,  1.,  0.],
-               [ 1., -1.,  0.],
-               [-1., -1.,  0.]])
-    """
-    if not (isinstance(tag_size, (int, float)) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
-    h = tag_size / 2.0
-    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]]) + np.asarray(center, dtype=np.float64)
-
-
-def grid_board(markers_x: int, markers_y: int, marker_size: float, separation: float, first_id: int = 0) -> dict:
-    """Corners of a grid of tags (ids row-major from the top-left), centred at the origin.
-
-    Returns:
-        ``{tag_id: (4, 3) corners}`` in metres, ArUco corner order; the sheet is in ``z = 0``.
-
-    Example:
-        >>> b = grid_board(2, 1, 0.04, 0.01)
-        >>> sorted(b), b[0][0].round(3).tolist()
-        ([0, 1], [-0.045, 0.02, 0.0])
-    """
-    for name, v in (("markers_x", markers_x), ("markers_y", markers_y)):
-        if not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    if not marker_size > 0 or not separation >= 0:
-        raise ValueError(f"marker_size must be > 0 and separation >= 0, got {marker_size!r}, {separation!r}")
-    pitch = marker_size + separation
-    wx, wy = markers_x * pitch + separation, markers_y * pitch + separation
-    out, tid = {}, first_id
-    for r in range(markers_y):
-        for c in range(markers_x):
-            cx = -wx / 2 + separation + c * pitch + marker_size / 2
-            cy = wy / 2 - separation - r * pitch - marker_size / 2
-            out[tid] = tag_object_points(marker_size, (cx, cy, 0.0))
-            tid += 1
-    return out
-
-
-def load_board(path: str | os.PathLike) -> dict:
-    """Read a board layout JSON: either a grid
-    ``{"markers_x": 5, "markers_y": 4, "marker_size": 0.04, "separation": 0.012, "first_id": 0}``
-    (the layout of :func:`grid_board`) or explicit corners ``{"tags": {"7": [[x, y, z], x4], ...}}``.
-
-    Example:
-        >>> import tempfile
-        >>> p = os.path.join(tempfile.mkdtemp(), "b.json")
-        >>> _ = open(p, "w").write('{"markers_x": 2, "markers_y": 2, "marker_size": 0.04, "separation": 0.01}')
-        >>> sorted(load_board(p))
-        [0, 1, 2, 3]
-    """
-    try:
-        with open(path) as f:
-            spec = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"board {os.fspath(path)!r} could not be read as JSON: {exc}") from None
-    if "tags" in spec:
-        out = {}
-        for k, v in spec["tags"].items():
-            c = np.asarray(v, dtype=np.float64)
-            if c.shape != (4, 3):
-                raise ValueError(f"board {os.fspath(path)!r}: tag {k} needs 4 corners of 3 coordinates, got {c.shape}")
-            out[int(k)] = c
-        return out
-    try:
-        return grid_board(int(spec["markers_x"]), int(spec["markers_y"]), float(spec["marker_size"]),
-                          float(spec.get("separation", 0.0)), int(spec.get("first_id", 0)))
-    except KeyError as exc:
-        raise ValueError(f"board {os.fspath(path)!r} lacks the key {exc}; see toolkit.calibration.load_board") from None
+__all__ = ["MODELS", "CalibrationResult", "calibrate_camera", "held_out_error", "compare_models", "choose_model",
+           "calibrate_photos"]
 
 
 @dataclass
@@ -119,11 +33,13 @@ class CalibrationResult:
 
     Attributes:
         K: ``(3, 3)`` toolkit-convention intrinsics at ``image_size``.
-        dist: ``(5,)`` OpenCV distortion ``(k1, k2, p1, p2, k3)``.
+        dist: ``(5,)`` OpenCV distortion ``(k1, k2, p1, p2, k3)`` (``(8,)`` for the rational model).
         image_size: ``(width, height)``.
         rms: reprojection RMS over all used corners, pixels.
         view_errors: RMS per view (one per photo with a board; one per photo over its tags otherwise).
         rvecs, tvecs: per-view extrinsics from OpenCV (w2c axis-angle and translation).
+        dropped_tags: tags rejected as outliers; model: the distortion model (:data:`MODELS`);
+        view_owner: the photo index of each view.
 
     Example:
         >>> r = CalibrationResult(np.eye(3), np.zeros(5), (4, 3), 0.1, [0.1])
@@ -139,6 +55,18 @@ class CalibrationResult:
     rvecs: list = field(default_factory=list, repr=False)
     tvecs: list = field(default_factory=list, repr=False)
     dropped_tags: list = field(default_factory=list)
+    model: str = "k1k2"
+    view_owner: list = field(default_factory=list, repr=False)
+
+
+#: OpenCV flags of each distortion model a calibration can fit (k3 of the 5-term model fixed at 0
+#: unless named; ``rational`` adds k3..k6: ``r (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6)``).
+MODELS = {
+    "k1": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3,
+    "k1k2": cv2.CALIB_FIX_K3,
+    "k1k2k3": 0,
+    "rational": cv2.CALIB_RATIONAL_MODEL,
+}
 
 
 def _views(detections, tag_size, board):
@@ -150,13 +78,13 @@ def _views(detections, tag_size, board):
             if not used:
                 continue
             obj.append(np.concatenate([board[d.tag_id] for d in used]).astype(np.float32))
-            img.append(np.concatenate([d.corners for d in used]).astype(np.float32) - 0.5)  # -> OpenCV centres
+            img.append(pixels_to_opencv(np.concatenate([d.corners for d in used])).astype(np.float32))
             owner.append(i)
             tags.append([d.tag_id for d in used])
         else:
             for d in dets:
                 obj.append(tag_object_points(tag_size).astype(np.float32))
-                img.append(d.corners.astype(np.float32) - 0.5)  # -> OpenCV centres
+                img.append(pixels_to_opencv(d.corners).astype(np.float32))
                 owner.append(i)
                 tags.append([d.tag_id])
     return obj, img, owner, tags
@@ -169,6 +97,8 @@ def calibrate_camera(
     board: dict | None = None,
     fix_k3: bool = True,
     reject_outliers: bool = True,
+    model: str | None = None,
+    init: tuple | None = None,
 ) -> CalibrationResult:
     """Run ``cv2.calibrateCamera`` on tag corners.
 
@@ -182,6 +112,11 @@ def calibrate_camera(
         detections: per photo, its :class:`TagDetection` list (toolkit pixel convention).
         image_size: ``(width, height)`` of the photos.
         fix_k3: keep ``k3 = 0`` (recommended unless the lens is very wide).
+        model: a distortion model of :data:`MODELS` (``"k1"``, ``"k1k2"``, ``"k1k2k3"``, ``"rational"``);
+            overrides ``fix_k3``. Default: ``"k1k2"`` (``"k1k2k3"`` with ``fix_k3=False``).
+        init: ``(K, dist)`` starting intrinsics (toolkit convention; only K is used, the distortion
+            starts at 0); needed for a non-flat board
+            (one is computed from the board flattened onto ``z = 0`` otherwise).
 
     Returns:
         :class:`CalibrationResult`; ``view_errors[i]`` is photo ``i``'s RMS (NaN if it had no tag).
@@ -210,11 +145,25 @@ def calibrate_camera(
             f"detections: only {len(obj)} usable target views; calibration needs at least {min_views} "
             f"({'photos showing the board' if board is not None else 'tag detections'})")
     width, height = int(image_size[0]), int(image_size[1])
-    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    model = model if model is not None else ("k1k2" if fix_k3 else "k1k2k3")
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    flags = MODELS[model]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     dropped = []
+    planar = board is None or all(np.allclose(np.asarray(c)[:, 2], 0.0) for c in board.values())
+    if init is None and not planar:
+        flat = {k: np.c_[np.asarray(c)[:, :2], np.zeros(4)] for k, c in board.items()}
+        r0 = calibrate_camera(detections, image_size, board=flat, model=model, reject_outliers=False)
+        init = (r0.K, r0.dist)
+    if init is not None:
+        K0 = K_to_opencv(init[0])
+        d0 = np.zeros(8 if model == "rational" else 5)  # K only: a fixed coefficient would keep its start value
+        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
 
     def run(obj, img):
+        if init is not None:
+            return cv2.calibrateCamera(obj, img, (width, height), K0.copy(), d0.copy(), flags=flags, criteria=crit)
         return cv2.calibrateCamera(obj, img, (width, height), None, None, flags=flags, criteria=crit)
 
     rms, Kc, dist, rvecs, tvecs = run(obj, img)
@@ -248,133 +197,131 @@ def calibrate_camera(
         sq[ow] += e2.sum(); cnt[ow] += len(e2)
     with np.errstate(invalid="ignore", divide="ignore"):
         view_errors = np.sqrt(sq / cnt)
-    K = np.asarray(Kc, dtype=np.float64).copy()
-    K[0, 2] += 0.5  # OpenCV integer-centre -> toolkit +0.5 convention
-    K[1, 2] += 0.5
-    return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:5], (width, height), float(rms),
-                             [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped)
+    K = K_from_opencv(Kc)
+    n_coef = 8 if model == "rational" else 5
+    return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:n_coef], (width, height), float(rms),
+                             [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped, model,
+                             list(owner))
 
 
-def infer_board(detections: Sequence[Sequence[TagDetection]], K, dist, tag_size: float, min_photos: int = 2) -> dict:
-    """Infer the layout of tags printed on one rigid flat sheet from photos that show several of them.
+def held_out_error(detections, image_size, tag_size=None, board=None, model="k1k2", folds: int = 5,
+                   init=None) -> float:
+    """Reprojection RMS (pixels) on photos left out of the calibration, ``folds``-fold over the photos.
 
-    Each tag's pose is solved in each photo (with a first calibration ``K``, ``dist``); the corners
-    of every tag are expressed in the frame of the most often seen (reference) tag, the median over
-    the photos is taken and flattened onto the reference's plane ``z = 0``. Tags seen together with
-    the reference in fewer than ``min_photos`` photos are left out.
+    Photo ``i`` is held out in fold ``i % folds``: the camera is calibrated on the other photos, then
+    each held-out view's pose alone is fitted (``cv2.solvePnP`` + LM, intrinsics fixed) and its
+    corners' errors are pooled. A model that bends to the calibration photos' noise, or extrapolates
+    wildly, scores worse here than its training RMS suggests.
+
+    Args:
+        detections: per photo, its :class:`TagDetection` list; image_size ``(W, H)``; ``tag_size`` /
+        ``board`` and ``model`` as for :func:`calibrate_camera`.
 
     Returns:
-        ``{tag_id: (4, 3) corners}`` (the reference tag centred at the origin), usable as ``board``.
+        the pooled RMS over every held-out corner, pixels.
 
     Example:
         >>> from toolkit.calibration.synthetic import project_points, random_poses
         >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
-        >>> true = grid_board(2, 1, 0.04, 0.01)
-        >>> dets = [[TagDetection(t, project_points(c, K, np.zeros(5), p)) for t, c in true.items()]
-        ...         for p in random_poses(3, seed=2)]
-        >>> b = infer_board(dets, K, np.zeros(5), 0.04)
-        >>> np.allclose(b[1] - b[0], true[1] - true[0], atol=1e-6)
+        >>> board = grid_board(3, 3, 0.04, 0.01)
+        >>> dets = [[TagDetection(t, project_points(c, K, np.zeros(5), p)) for t, c in board.items()]
+        ...         for p in random_poses(8, seed=2)]
+        >>> held_out_error(dets, (320, 240), board=board, folds=4) < 1e-3
         True
     """
-    from collections import Counter
-
-    from .poses import solve_tag_pose
-
-    counts = Counter(d.tag_id for dets in detections for d in dets)
-    if not counts:
-        raise ValueError("detections: no tag detected in any photo")
-    ref = counts.most_common(1)[0][0]
-    obj = tag_object_points(tag_size)
-    objh = np.c_[obj, np.ones(4)]
-    acc: dict = {}
-    for dets in detections:
-        by = {d.tag_id: d for d in dets}
-        if ref not in by or len(by) < 2:
+    detections = [list(d) for d in detections]
+    if not isinstance(folds, int) or folds < 2:
+        raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
+    used = [i for i, d in enumerate(detections) if d]
+    sq, cnt = 0.0, 0
+    for f in range(folds):
+        test = [i for k, i in enumerate(used) if k % folds == f]
+        if not test:
             continue
-        T_ref = solve_tag_pose(by[ref].corners, K, dist, tag_size).w2c
-        inv_ref = np.linalg.inv(T_ref)
-        for t, d in by.items():
-            if t != ref:
-                T_t = solve_tag_pose(d.corners, K, dist, tag_size).w2c
-                acc.setdefault(t, []).append((inv_ref @ T_t @ objh.T).T[:, :3])
-    board = {ref: obj}
-    for t, cs in acc.items():
-        if len(cs) >= min_photos:
-            c = np.median(np.stack(cs), axis=0)
-            c[:, 2] = 0.0
-            board[t] = c
-    return board
+        train = [d if i not in test else [] for i, d in enumerate(detections)]
+        res = calibrate_camera(train, image_size, tag_size=tag_size, board=board, model=model, init=init)
+        Kc = K_to_opencv(res.K)
+        obj, img, _, _ = _views([detections[i] for i in test], tag_size, board)
+        for o, p in zip(obj, img):
+            ok, rvec, tvec = cv2.solvePnP(o, p, Kc, res.dist, flags=cv2.SOLVEPNP_IPPE if len(o) == 4 else
+                                          cv2.SOLVEPNP_ITERATIVE)
+            if not ok:
+                continue
+            rvec, tvec = cv2.solvePnPRefineLM(o, p, Kc, res.dist, rvec, tvec)
+            proj, _ = cv2.projectPoints(o, rvec, tvec, Kc, res.dist)
+            e2 = ((proj.reshape(-1, 2) - p.reshape(-1, 2)) ** 2).sum(1)
+            sq += float(e2.sum())
+            cnt += len(e2)
+    if cnt == 0:
+        raise ValueError("detections: no held-out view could be posed")
+    return float(np.sqrt(sq / cnt))
 
 
-def detect_in_photos(paths, dictionary="DICT_4X4_50", max_side=2000, min_sharpness=0.1, tag_ids=None,
-                     progress=False, keep_images=False):
-    """Read and detect every photo. Returns ``(records, skipped)``.
+def compare_models(detections, image_size, tag_size=None, board=None, models=("k1", "k1k2", "rational"),
+                   folds: int = 5, init=None) -> list:
+    """Fit each distortion model of ``models`` and describe it: training RMS, held-out error
+    (:func:`held_out_error`), intrinsics, and where the model holds (:func:`distortion_validity`).
 
-    ``records``: list of dicts ``{"file", "path", "size": (W, H), "detections": [TagDetection],
-    "sharpness", "image"}`` (``image`` only with ``keep_images``, else None: phone photos are big) for photos with at least one tag (of ``tag_ids``, if given) that is sharp enough;
-    ``skipped``: ``[{"file", "reason"}]`` for the others (unreadable, no tag, another dictionary,
-    blurry). Never raises for a bad photo.
+    Returns:
+        one dict per model: ``model``, ``rms_px``, ``held_out_px``, ``K`` (3x3 list), ``dist``,
+        ``valid_radius``, ``valid_radius_px``, ``covers_frame``, and ``result`` (the
+        :class:`CalibrationResult`, not JSON).
 
     Example:
-        >>> records, skipped = detect_in_photos([])
-        >>> records, skipped
-        ([], [])
+        >>> from toolkit.calibration.synthetic import project_points, random_poses
+        >>> K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+        >>> board = grid_board(3, 3, 0.04, 0.01)
+        >>> dets = [[TagDetection(t, project_points(c, K, np.array([-0.1, 0, 0, 0, 0]), p)) for t, c in board.items()]
+        ...         for p in random_poses(8, seed=2)]
+        >>> [(c["model"], c["held_out_px"] < 0.01) for c in compare_models(dets, (320, 240), board=board, models=("k1",))]
+        [('k1', True)]
     """
-    from tqdm import tqdm
-
-    records, skipped = [], []
-    it = tqdm(paths, desc="detect", unit="photo", disable=not progress)
-    for p in it:
-        name = os.path.basename(p)
+    out = []
+    W, H = int(image_size[0]), int(image_size[1])
+    for m in models:
+        res = calibrate_camera(detections, image_size, tag_size=tag_size, board=board, model=m, init=init)
+        val = distortion_validity(res.K, res.dist, W, H)
         try:
-            image = read_image(p)
-        except ValueError as exc:
-            skipped.append({"file": name, "reason": f"unreadable: {exc}"})
-            continue
-        dets = detect_tags(image, dictionary, max_side=max_side)
-        if tag_ids is not None:
-            dets = [d for d in dets if d.tag_id in tag_ids]
-        if not dets:
-            other = identify_dictionary(image, exclude=dictionary) if dictionary is not None else None
-            if other is not None:
-                reason = f"no {dictionary} tag found, but the photo has {other} tags (use --dictionary {other})"
-            elif tag_ids is not None:
-                reason = f"tag {sorted(tag_ids)[0] if len(tag_ids) == 1 else sorted(tag_ids)} not detected " \
-                         f"(not in view, occluded, too blurry or too small)"
-            else:
-                reason = f"no {dictionary} tag detected (no tag in view, too blurry, too small or too dark)"
-            skipped.append({"file": name, "reason": reason})
-            continue
-        scores = [sharpness(image, d.corners) for d in dets]
-        score = float(np.median(scores))
-        if score < min_sharpness:
-            skipped.append({"file": name, "reason": f"blurry: tag sharpness {score:.3f} < {min_sharpness} "
-                                                    f"(corners would be inaccurate)"})
-            continue
-        records.append({"file": name, "path": p, "size": (image.shape[1], image.shape[0]), "detections": dets,
-                        "sharpness": score, "image": image if keep_images else None})
-    return records, skipped
+            ho = held_out_error(detections, image_size, tag_size, board, m, folds, init)
+        except ValueError:
+            ho = float("nan")
+        out.append({"model": m, "rms_px": round(res.rms, 4), "held_out_px": round(ho, 4),
+                    "K": np.round(res.K, 3).tolist(), "dist": np.round(res.dist, 6).tolist(),
+                    "valid_radius": round(val["valid_radius"], 4), "valid_radius_px": round(val["valid_radius_px"], 1),
+                    "covers_frame": val["covers_frame"], "result": res})
+    return out
 
 
-def _common_size(records, skipped):
-    sizes = {}
-    for r in records:
-        sizes[r["size"]] = sizes.get(r["size"], 0) + 1
-    if not sizes:
-        return None, records
-    size = max(sizes, key=sizes.get)
-    keep = []
-    for r in records:
-        if r["size"] == size:
-            keep.append(r)
-        elif r["size"] == (size[1], size[0]):
-            skipped.append({"file": r["file"], "reason": f"rotated relative to the other photos ({r['size'][0]}x"
-                                                         f"{r['size'][1]} vs {size[0]}x{size[1]}); one camera.json "
-                                                         "holds one orientation"})
-        else:
-            skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
-                                                         f"the others' {size[0]}x{size[1]}"})
-    return size, keep
+def choose_model(candidates: list, simpler_within: float = 0.02) -> tuple:
+    """Pick among :func:`compare_models` candidates: those one-to-one over the whole frame first,
+    then the lowest held-out error; a simpler model (earlier in the list) within ``simpler_within``
+    (relative) of the best held-out error is preferred. Returns ``(candidate, reason)``.
+
+    Example:
+        >>> c = [{"model": "k1", "held_out_px": 1.35, "covers_frame": True},
+        ...      {"model": "k1k2", "held_out_px": 1.30, "covers_frame": False}]
+        >>> choose_model(c)[0]["model"]
+        'k1'
+    """
+    if not candidates:
+        raise ValueError("candidates: nothing to choose from")
+    ok = [c for c in candidates if c["covers_frame"] and np.isfinite(c["held_out_px"])]
+    folding = [c["model"] for c in candidates if not c["covers_frame"]]
+    if not ok:
+        best = max(candidates, key=lambda c: c.get("valid_radius", 0.0))
+        return best, (f"every model folds inside the frame; {best['model']} holds the farthest out "
+                      f"(to {best.get('valid_radius_px', float('nan')):.0f} px from the principal point); "
+                      "photograph the sheet in the image corners too")
+    top = min(c["held_out_px"] for c in ok)
+    pick = next(c for c in ok if c["held_out_px"] <= top * (1 + simpler_within))
+    why = f"{pick['model']}: lowest held-out error ({pick['held_out_px']:.3f} px) among the models one-to-one " \
+          f"over the whole frame"
+    if pick["held_out_px"] > top:
+        why = f"{pick['model']}: the simplest model one-to-one over the whole frame within " \
+              f"{100 * simpler_within:.0f} % of the lowest held-out error ({top:.3f} px)"
+    if folding:
+        why += f"; rejected because they fold inside the frame: {', '.join(folding)}"
+    return pick, why
 
 
 def calibrate_photos(
@@ -387,6 +334,9 @@ def calibrate_photos(
     fix_k3: bool = True,
     progress: bool = False,
     infer_layout: bool = True,
+    model: str = "auto",
+    refine_layout: bool = True,
+    folds: int = 5,
 ) -> dict:
     """Calibrate from photo files or folders: detect, calibrate, and describe the result.
 
@@ -395,12 +345,24 @@ def calibrate_photos(
     its layout is inferred (:func:`infer_board`) and the calibration is run again with it (kept
     only if its RMS stays below ``max(1 px, 3 x`` the per-tag RMS)). On the synthetic set this
     takes the principal-point error from about 8 px to about 0.5 px. Pass ``infer_layout=False``
-    for tags that are not on one sheet.
+    for tags that are not on one sheet. An inferred layout is then re-measured (:func:`refine_board`:
+    every corner triangulated from the posed photos, a bent sheet's real shape) and kept when that
+    lowers the RMS by more than 20 %.
+
+    The fitted distortion is checked to be one-to-one over the whole frame
+    (:func:`~toolkit.calibration.undistort.distortion_validity`). When it folds back inside the frame
+    (``model="auto"``), a warning is recorded and the models ``k1``, ``k1k2`` and ``rational`` are
+    refitted and compared by ``folds``-fold held-out error over the photos (:func:`compare_models`,
+    :func:`choose_model`). ``model`` names one of :data:`MODELS` to fit only that one.
 
     Returns:
         the camera.json content (see :func:`save_camera`): ``K`` (3x3, toolkit convention, full
-        resolution), ``dist``, ``image_size`` ``[W, H]``, ``rms_px``, ``photos`` (per photo: file,
-        tags, rms_px), ``skipped`` (file, reason), ``dictionary``, timings.
+        resolution), ``dist``, ``image_size`` ``[W, H]``, ``rms_px``, ``distortion_model``,
+        ``valid_radius`` (normalized undistorted radius up to which the model is one-to-one),
+        ``valid_radius_px`` (the same limit in photo pixels from the principal point),
+        ``covers_frame``, ``model_selection`` (when the first fit folded: every candidate's RMS,
+        held-out error, intrinsics and validity, the chosen one and why), ``warnings``, ``photos``
+        (per photo: file, tags, rms_px), ``skipped`` (file, reason), ``dictionary``, timings.
 
     Raises:
         ValueError: no photo, or no usable photo (with the reasons).
@@ -411,8 +373,9 @@ def calibrate_photos(
         ...
         ValueError: photos: no image files given
     """
-    from .detection import get_dictionary
-
+    if model != "auto" and model not in MODELS:
+        raise ValueError(f"model must be 'auto' or one of {', '.join(MODELS)}, got {model!r}")
+    first_model = model if model != "auto" else ("k1k2" if fix_k3 else "k1k2k3")
     paths = list_images(photos)
     if not paths:
         raise ValueError("photos: no image files given")
@@ -435,7 +398,7 @@ def calibrate_photos(
                          f"{min_needed}" + (f" (skipped: {why})" if why else ""))
     dets = [r["detections"] for r in records]
     try:
-        res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3)
+        res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3, model=first_model)
     except ValueError as exc:
         raise ValueError(f"photos: {exc}") from None
     target = "board" if board is not None else "per-tag"
@@ -448,12 +411,60 @@ def calibrate_photos(
                 cand = infer_board(dets, K_i, d_i, float(tag_size))
                 if len(cand) < 2:
                     break
-                res2 = calibrate_camera(dets, size, board=cand, fix_k3=fix_k3)
+                res2 = calibrate_camera(dets, size, board=cand, model=first_model)
                 K_i, d_i = res2.K, res2.dist
             if res2 is not None and res2.rms < max(1.0, 3.0 * res.rms) and len(cand) >= 2:
                 res, target, inferred = res2, "inferred-board", cand
         except ValueError:
             pass
+    used_board = board if board is not None else inferred
+    init, refined = None, False
+    if inferred is not None and refine_layout:
+        # the sheet's real shape: triangulate every corner from the posed photos, recalibrate, repeat
+        cur, best = inferred, res
+        for _ in range(3):
+            w2cs = [None] * len(dets)
+            for rv, tv, ow in zip(best.rvecs, best.tvecs, best.view_owner):
+                w2cs[ow] = np.eye(4)
+                w2cs[ow][:3, :3] = cv2.Rodrigues(rv)[0]
+                w2cs[ow][:3, 3] = np.asarray(tv).reshape(3)
+            cur = refine_board(dets, cur, best.K, best.dist, w2cs)
+            try:
+                r3 = calibrate_camera(dets, size, board=cur, model=first_model, init=(best.K, best.dist))
+            except (ValueError, cv2.error):
+                break
+            if not r3.rms < best.rms:
+                break
+            best, used_board = r3, cur
+        if best.rms < 0.8 * res.rms:  # only when the layout was a real error source
+            res, inferred, refined, init = best, used_board, True, (best.K, best.dist)
+        else:
+            used_board = inferred
+    W, H = int(size[0]), int(size[1])
+    validity = distortion_validity(res.K, res.dist, W, H)
+    warnings, selection = [], None
+    if not validity["covers_frame"]:
+        warnings.append(
+            f"the fitted distortion ({res.model}: k1 {res.dist[0]:.3f}, k2 {res.dist[1]:.3f}) folds back inside the frame: "
+            f"it is one-to-one only up to {validity['valid_radius_px']:.0f} px from the principal point, the farthest "
+            f"corner is {validity['frame_radius_px']:.0f} px away (the photos do not constrain the image's outer "
+            "part: photograph the sheet in the corners of the frame too)"
+            + ("; refitting other models, chosen by held-out error" if model == "auto" else ""))
+        if model == "auto":
+            try:
+                cands = compare_models(dets, size, tag_size if used_board is None else None, used_board,
+                                       ("k1", "k1k2", "rational"), folds=folds, init=init)
+            except (ValueError, cv2.error) as exc:
+                warnings.append(f"model comparison failed ({exc}); keeping {res.model}")
+            else:
+                pick, why = choose_model(cands)
+                res = pick["result"]
+                validity = distortion_validity(res.K, res.dist, W, H)
+                selection = {"chosen": pick["model"], "reason": why, "folds": folds,
+                             "candidates": [{k: v for k, v in c.items() if k != "result"} for c in cands]}
+                if not validity["covers_frame"]:
+                    warnings.append(f"the chosen model {pick['model']} still folds inside the frame; the modelled "
+                                    f"area ends {validity['valid_radius_px']:.0f} px from the principal point")
     t2 = time.perf_counter()
     per_photo = []
     for r, e in zip(records, res.view_errors):
@@ -470,6 +481,13 @@ def calibrate_photos(
         "dist": res.dist.tolist(),
         "image_size": [int(size[0]), int(size[1])],
         "rms_px": round(res.rms, 4),
+        "distortion_model": res.model,
+        "valid_radius": round(validity["valid_radius"], 5),
+        "valid_radius_px": round(validity["valid_radius_px"], 1),
+        "frame_radius_px": round(validity["frame_radius_px"], 1),
+        "covers_frame": validity["covers_frame"],
+        **({"model_selection": selection} if selection else {}),
+        "warnings": warnings,
         "dictionary": dictionary if isinstance(dictionary, str) else str(dictionary),
         "tag_size": tag_size,
         "board": board is not None,
@@ -477,54 +495,9 @@ def calibrate_photos(
         "photos": per_photo,
         "dropped_tags": dropped,
         "skipped": skipped,
-        **({"inferred_board": {str(k): np.round(v, 6).tolist() for k, v in inferred.items()}} if inferred else {}),
+        **({"inferred_board": {str(k): np.round(v, 6).tolist() for k, v in inferred.items()},
+            "layout_refined": refined} if inferred else {}),
         "timing_s_per_photo": {"detect": round((t1 - t0) / n, 4), "calibrate": round((t2 - t1) / n, 4)},
     }
 
 
-def save_camera(path: str | os.PathLike, camera: dict) -> None:
-    """Write a camera dict (from :func:`calibrate_photos`, or with at least ``K``, ``dist``, ``image_size``) as JSON.
-
-    Example:
-        >>> import tempfile
-        >>> p = os.path.join(tempfile.mkdtemp(), "camera.json")
-        >>> save_camera(p, {"K": np.eye(3), "dist": np.zeros(5), "image_size": [4, 3]})
-        >>> load_camera(p)["image_size"]
-        (4, 3)
-    """
-    for k in ("K", "dist", "image_size"):
-        if k not in camera:
-            raise ValueError(f"camera must have the key {k!r}")
-    out = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in camera.items()}
-    out.setdefault("format", CAMERA_FORMAT)
-    with open(path, "w") as f:
-        json.dump(out, f, indent=2)
-
-
-def load_camera(path: str | os.PathLike) -> dict:
-    """Read a camera.json. Returns a dict with ``K`` ``(3, 3)`` float64 (toolkit convention),
-    ``dist`` ``(n,)`` float64, ``image_size`` ``(W, H)``, plus the file's other fields.
-
-    Example:
-        >>> load_camera("/nonexistent.json")
-        Traceback (most recent call last):
-        ...
-        ValueError: camera '/nonexistent.json' could not be read: No such file or directory
-    """
-    try:
-        with open(path) as f:
-            cam = json.load(f)
-    except OSError as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} could not be read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} is not valid JSON: {exc}") from None
-    try:
-        K = np.asarray(cam["K"], dtype=np.float64)
-        dist = np.asarray(cam["dist"], dtype=np.float64).reshape(-1)
-        size = tuple(int(v) for v in cam["image_size"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"camera {os.fspath(path)!r} lacks a valid K, dist or image_size ({exc})") from None
-    if K.shape != (3, 3) or dist.shape[0] not in (4, 5, 8, 12, 14) or len(size) != 2:
-        raise ValueError(f"camera {os.fspath(path)!r}: K must be 3x3, dist 4/5/8/12/14 numbers, image_size [W, H]")
-    cam.update(K=K, dist=dist, image_size=size)
-    return cam

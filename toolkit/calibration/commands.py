@@ -10,8 +10,8 @@ import json
 import os
 import time
 
-from ..arguments import (check_output_file, finite_floats, fraction, int_at_least, nonnegative_float, nonnegative_int,
-                         positive_float, positive_int, positive_ints)
+from ..arguments import (check_output_file, finite_floats, float_at_most, fraction, int_at_least, nonnegative_float,
+                         nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
 from ..errors import ToolkitError
 
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "check_camera"]
@@ -78,8 +78,10 @@ def calibrate_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: photos: no image files given
     """
-    from .calibrate import calibrate_photos, load_board, save_camera
-    from .detection import IMAGE_EXTENSIONS
+    from .board import load_board
+    from .calibrate import calibrate_photos
+    from .camera_io import save_camera
+    from .photos import IMAGE_EXTENSIONS
 
     check_output_file(args.out, (".json",), [*args.photos, args.board], reads=IMAGE_EXTENSIONS)
     if args.tag_size is not None and not args.tag_size > 0:
@@ -96,7 +98,7 @@ def calibrate_command(args) -> int:
     try:
         cam = calibrate_photos(args.photos, tag_size=args.tag_size, dictionary=args.dictionary, board=board,
                                max_side=args.max_side, min_sharpness=args.min_sharpness, fix_k3=not args.free_k3,
-                               progress=not args.quiet, infer_layout=not args.separate_tags)
+                               progress=not args.quiet, infer_layout=not args.separate_tags, model=args.model)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_camera(args.out, cam)
@@ -106,6 +108,18 @@ def calibrate_command(args) -> int:
           f"RMS={cam['rms_px']:.3f} px -> {args.out}")
     for s in cam["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
+    for w in cam.get("warnings", []):
+        print(f"  warning: {w}")
+    sel = cam.get("model_selection")
+    if sel:
+        print("  model      RMS px  held-out px    fx       fy       cx       cy     one-to-one over the frame")
+        for c in sel["candidates"]:
+            K = c["K"]
+            print(f"  {c['model']:<9} {c['rms_px']:7.3f} {c['held_out_px']:10.3f}  {K[0][0]:8.1f} {K[1][1]:8.1f} "
+                  f"{K[0][2]:8.1f} {K[1][2]:8.1f}   {'yes' if c['covers_frame'] else 'no (to %.0f px)' % c['valid_radius_px']}")
+        print(f"  chosen: {sel['reason']}")
+    print(f"  distortion model {cam['distortion_model']} {[round(v, 4) for v in cam['dist']]}, valid up to "
+          f"{cam['valid_radius_px']:.0f} px from the principal point (frame corners at {cam['frame_radius_px']:.0f} px)")
     if cam["rms_px"] > 1.0:
         print("  warning: RMS above 1 px: check for blurry photos or a wrong --tag-size/--board")
     return 0
@@ -123,9 +137,9 @@ def capture_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: camera '/nonexistent.json' could not be read: No such file or directory
     """
-    from .calibrate import load_camera
+    from .camera_io import load_camera
     from .capture import capture_dataset, save_dataset, save_report
-    from .detection import IMAGE_EXTENSIONS
+    from .photos import IMAGE_EXTENSIONS
 
     inputs = [*args.photos, args.camera]
     check_output_file(args.out, (".npz",), inputs, reads=IMAGE_EXTENSIONS)
@@ -146,7 +160,8 @@ def capture_command(args) -> int:
             dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
             crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
             max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
-            progress=not args.quiet)
+            progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
+            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
@@ -157,6 +172,8 @@ def capture_command(args) -> int:
           f"{report['image_size'][1]}, focal {report['focal']:.2f}, near {report['near']:.3f} far {report['far']:.3f}, "
           f"azimuth spread {cov['azimuth_spread_deg']:.0f} deg, elevation {cov['elevation_min_deg']:.0f}.."
           f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
+    b = report["scene_box"]["aabb"]
+    print(f"  scene box [{', '.join(f'{v:.3f}' for v in b)}] ({report['scene_box']['method']})")
     for s in report["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in report["warnings"]:
@@ -203,7 +220,7 @@ def show_command(args) -> int:
         except (OSError, KeyError, ValueError, TypeError):
             tag_size = None
     if tag_size:
-        from .calibrate import tag_object_points
+        from .board import tag_object_points
 
         tag = tag_object_points(float(tag_size))
     pl = dataset_scene(ds, split=args.split, n_rays=args.rays, n_points=args.points, tag_corners=tag,
@@ -240,6 +257,9 @@ def register(subparsers) -> None:
     p.add_argument("--separate-tags", action="store_true",
                    help="without --board, the tags are not on one rigid sheet: do not infer their layout")
     p.add_argument("--free-k3", action="store_true", help="also estimate k3 (wide lenses)")
+    p.add_argument("--model", default="auto", choices=["auto", "k1", "k1k2", "k1k2k3", "rational"],
+                   help="distortion model; auto: k1k2 (k1k2k3 with --free-k3), refitted and chosen by held-out "
+                        "error among k1, k1k2, rational when it folds inside the frame")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=calibrate_command)
 
@@ -256,10 +276,19 @@ def register(subparsers) -> None:
     p.add_argument("--dictionary", default="DICT_4X4_50")
     p.add_argument("--val-fraction", type=fraction, default=0.1)
     p.add_argument("--n-test", type=nonnegative_int, default=60, help="poses of the test orbit")
-    p.add_argument("--no-crop", action="store_true", help="keep undistortion's black borders")
+    p.add_argument("--alpha", type=unit_float, default=None,
+                   help="undistorted view: 0 (default) only pixels with a source in the photo (no black pixel), "
+                        "1 every photo pixel where the distortion model holds (black corners)")
+    p.add_argument("--no-crop", action="store_true", help="same as --alpha 1 (keep undistortion's black borders)")
+    p.add_argument("--no-undistort", action="store_true", help="package the photos with their lens distortion")
     p.add_argument("--center", type=finite_floats(3), default=[0.0, 0.0, 0.0], help="x,y,z (tag frame, metres) the test orbit circles")
     p.add_argument("--object-radius", type=positive_float, help="scene radius for near/far (default 0.75 x camera distance)")
-    p.add_argument("--max-error", type=positive_float, default=2.0, help="skip frames with a larger tag reprojection RMS (px)")
+    p.add_argument("--max-error", type=positive_float, default=2.0,
+                   help="tag reprojection RMS floor (px, for photos of 1000+ px; scaled down for smaller ones)")
+    p.add_argument("--max-error-frac", type=positive_float, default=0.015,
+                   help="skip frames whose tag reprojection RMS exceeds max(floor, this x the tag's side in px)")
+    p.add_argument("--view-fraction", type=float_at_most(1.0), default=0.8,
+                   help="share of the cameras that must see a point of the scene box, in (0, 1]")
     p.add_argument("--max-side", type=int_at_least(16), default=2000)
     p.add_argument("--min-sharpness", type=nonnegative_float, default=0.1)
     p.add_argument("--quiet", action="store_true")

@@ -61,10 +61,6 @@ def test_show_command_on_a_capture(tmp_path):
     from toolkit.calibration.capture import capture_dataset, save_dataset, save_report
     from toolkit.calibration.commands import register, report_path_for
 
-    try:
-        import toolkit.data  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"toolkit.data is not importable yet: {exc}")
     data, report = capture_dataset(object_set()["paths"][:8], calibrated_camera(), tag_size=TAG_SIZE, width=96,
                                    n_test=4, min_frames=1)
     p = tmp_path / "dataset.npz"
@@ -84,7 +80,7 @@ def test_show_command_on_lego(tmp_path):
 
     from toolkit.calibration.commands import register
 
-    root = Path(os.environ.get("TOOLKIT_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+    root = Path(os.environ.get("TOOLKIT_DATA") or Path(__file__).resolve().parents[3] / "shared" / "data")
     lego = root / "lego_200x200.npz"
     if not lego.is_file():
         pytest.skip(f"real data {lego} not found (set TOOLKIT_DATA to the folder holding lego_200x200.npz)")
