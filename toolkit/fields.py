@@ -27,7 +27,7 @@ from torch.nn import functional as F
 from ._checks import check_aabb, check_last_dims, check_positive_int
 from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
 
-__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "get_density_activation"]
+__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "get_density_activation"]
 
 
 class MLP(nn.Module):
@@ -319,3 +319,49 @@ class VoxelField(nn.Module):
             directions = directions.expand(*lead, 3)
         rgb = self.rgb_at(idx, w, directions)
         return FieldOutputs(sigma.reshape(lead), rgb.reshape(*lead, 3))
+
+
+class DirectionalBackground(nn.Module):
+    """What lies outside the scene box, as a colour by view direction: a learned environment map.
+
+    A real capture sees the floor and the room beyond any box; with nothing to explain them, a
+    field fills the box with floaters. This field gives each ray a colour ``sigmoid(g(u, v))`` of a
+    bilinear ``(H, W)`` grid over the direction's equirectangular coordinates (azimuth about
+    ``up``, elevation), blended behind the box's content by the remaining transmittance (see
+    :func:`toolkit.rendering.render_rgb`'s per-ray background). It costs one 4-row gather a ray.
+
+    Args:
+        resolution: ``(H, W)`` grid vertices (elevation, azimuth).
+        up: the world's up axis (``(0, 0, 1)``: a tag lying on the floor; Lego's z is up too).
+
+    Shapes: ``directions (..., 3)`` unit vectors -> ``(..., 3)`` colours in ``[0, 1]``.
+
+    Example:
+        >>> bg = DirectionalBackground((8, 16))
+        >>> bg(torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)).shape
+        torch.Size([5, 3])
+    """
+
+    def __init__(self, resolution: Sequence[int] = (64, 128), up: Sequence[float] = (0.0, 0.0, 1.0)):
+        super().__init__()
+        res = tuple(int(r) for r in resolution)
+        if len(res) != 2 or any(r < 2 for r in res):
+            raise ValueError(f"resolution must be two ints >= 2, got {resolution!r}")
+        up_t = torch.as_tensor(up, dtype=torch.float32)
+        if up_t.shape != (3,) or not bool(torch.isfinite(up_t).all()) or float(up_t.norm()) == 0:
+            raise ValueError(f"up must be a non-zero 3-vector, got {up!r}")
+        up_t = up_t / up_t.norm()
+        # an orthonormal frame (e1, e2, up) for the azimuth
+        helper = torch.tensor([1.0, 0.0, 0.0]) if abs(float(up_t[0])) < 0.9 else torch.tensor([0.0, 1.0, 0.0])
+        e1 = F.normalize(helper - (helper @ up_t) * up_t, dim=0)
+        self.register_buffer("frame", torch.stack([e1, torch.linalg.cross(up_t, e1), up_t]), persistent=False)
+        self.resolution = res
+        self.grid = DenseGrid(res, 3)
+
+    def forward(self, directions: torch.Tensor) -> torch.Tensor:
+        check_last_dims("directions", directions, (3,))
+        lead = directions.shape[:-1]
+        d = F.normalize(directions.reshape(-1, 3).float(), dim=-1) @ self.frame.T
+        u = torch.atan2(d[:, 1], d[:, 0]) / (2 * math.pi) + 0.5
+        v = torch.asin(d[:, 2].clamp(-1.0, 1.0)) / math.pi + 0.5
+        return torch.sigmoid(self.grid(torch.stack([v, u], dim=-1))).reshape(*lead, 3)

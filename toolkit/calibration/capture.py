@@ -9,7 +9,8 @@ scene box (:func:`scene_box`) with near/far that fit it, and the angular coverag
 The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
-``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units).
+``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units),
+``background_model`` (``"directional"``: what lies outside the box is learned by view direction).
 """
 
 from __future__ import annotations
@@ -468,6 +469,8 @@ def capture_dataset(
         "near": np.float32(near),
         "far": np.float32(far),
         "aabb": np.asarray(box["aabb"], dtype=np.float32),
+        # a real capture sees the room beyond any box: models learn it as a colour by view direction
+        "background_model": np.array("directional"),
     }
     n_photos = len(paths)
     report = {

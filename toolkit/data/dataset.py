@@ -45,7 +45,10 @@ class SceneDataset:
         near, far: the ray interval to render.
         background: the colour the images were composited on, ``(3,)`` floats, or ``None``.
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units, or ``None``
-            (unknown: models fall back to their preset's box). Travels into the model's config.
+            (unknown: models fall back to their preset's box).
+        background_model: how a model should treat what lies outside the box: ``None`` (the
+            images have a plain background, e.g. Lego's black), or ``"directional"`` (a real
+            capture: the room beyond the box, learned as a colour by view direction).
         source: where it was loaded from.
 
     Example:
@@ -63,6 +66,7 @@ class SceneDataset:
     far: float = 6.0
     background: Optional[tuple] = None
     aabb: Optional[tuple] = None
+    background_model: Optional[str] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
 
@@ -71,6 +75,23 @@ class SceneDataset:
         if s is None:
             raise ToolkitError(f"{self.source or 'dataset'} has no {name!r} split")
         return s
+
+    def scene_config(self) -> dict:
+        """The model settings this dataset knows (its box, how to treat its background): they fill a
+        model's config where the config leaves them to the preset.
+
+        Example:
+            >>> from toolkit.cameras import orbit_poses
+            >>> cams = Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8)
+            >>> SceneDataset(train=Split(cams), aabb=(-1, -1, -1, 1, 1, 1), background_model="directional").scene_config()
+            {'aabb': [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0], 'background_model': 'directional'}
+        """
+        out = {}
+        if self.aabb is not None:
+            out["aabb"] = [float(v) for v in self.aabb]
+        if self.background_model is not None:
+            out["background_model"] = self.background_model
+        return out
 
     @property
     def image_size(self) -> tuple[int, int]:

@@ -3,7 +3,8 @@
 
 Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in CS180's own file, and
 ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
-``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``.
+``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``, ``aabb``
+(the scene box, world units) and ``background_model`` (``"directional"`` for a real capture).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ __all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
 
 REQUIRED_KEYS = ("focal",)  # or K; and at least one split: c2ws_<split>, with images_<split> in one of them
 SPLITS = ("train", "val", "test")
+BACKGROUND_MODELS = ("directional",)
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
@@ -187,11 +189,18 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
             raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
         aabb = tuple(float(v) for v in box)
-    return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb, source=str(path))
+    background_model = None
+    if "background_model" in keys:
+        value = data["background_model"]
+        background_model = str(value.reshape(-1)[0]) if value.dtype.kind == "U" and value.size == 1 else None
+        if background_model not in BACKGROUND_MODELS:
+            raise ToolkitError(f"{path}: background_model must be one of {list(BACKGROUND_MODELS)}, got {value!r}")
+    return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
+                        background_model=background_model, source=str(path))
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
-             K=None, near=None, far=None, aabb=None) -> Path:
+             K=None, near=None, far=None, aabb=None, background_model=None) -> Path:
     """Write a CS180-layout dataset (images as uint8, poses as float32, OpenCV axes).
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
@@ -228,6 +237,10 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         arrays["near"] = np.float32(near)
     if far is not None:
         arrays["far"] = np.float32(far)
+    if background_model is not None:
+        if background_model not in BACKGROUND_MODELS:
+            raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {background_model!r}")
+        arrays["background_model"] = np.array(background_model)
     if aabb is not None:
         arrays["aabb"] = np.asarray(aabb, np.float32).reshape(6)
     path = Path(path)

@@ -75,6 +75,9 @@ class RadianceFieldModel(Model):
         sample_filter: optional module ``filter(rays, samples) -> (rays, samples)`` that may clip the
             rays (``near``/``far``) and set ``samples.mask`` (empty-space skipping).
         background: default background colour ``(3,)`` or ``None`` (black).
+        background_field: optional module ``directions (N, 3) -> (N, 3)`` colours of what lies
+            beyond the rendered interval (e.g. :class:`~toolkit.fields.DirectionalBackground`);
+            it replaces the constant background.
 
     Call: ``model(rays, outputs=("rgb",), background=None) -> dict`` with the requested outputs of
     the final pass and, for a hierarchical model, the coarse pass under ``"coarse"`` (training
@@ -97,6 +100,7 @@ class RadianceFieldModel(Model):
         num_fine_samples: int = 128,
         sample_filter: Optional[nn.Module] = None,
         background: Optional[Iterable[float]] = None,
+        background_field: Optional[nn.Module] = None,
     ):
         super().__init__()
         self.field = field
@@ -105,6 +109,13 @@ class RadianceFieldModel(Model):
         self.pdf_sampler = PDFSampler(num_fine_samples) if fine_field is not None else None
         self.sample_filter = sample_filter
         self.renderer = VolumeRenderer(background)
+        self.background_field = background_field
+
+    def ray_background(self, rays: RayBundle, background=None):
+        """The colour behind each ray: the background field's ``(N, 3)`` if the model has one, else ``background``."""
+        if self.background_field is not None:
+            return self.background_field(rays.directions)
+        return background
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """The density ``(...)`` of the final pass's field at world ``positions`` ``(..., 3)``."""
@@ -123,6 +134,8 @@ class RadianceFieldModel(Model):
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
         outputs = tuple(outputs)
         rays = rays.flatten()
+        if "rgb" in outputs:
+            background = self.ray_background(rays, background)
         samples = self.sampler(rays, generator=generator)
         if self.sample_filter is not None:
             rays, samples = self.sample_filter(rays, samples)

@@ -20,13 +20,13 @@ from torch import nn
 from torch.nn import functional as F
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import VoxelField
+from ..fields import DirectionalBackground, VoxelField
 from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
 from .mlp import RadianceFieldModel
 
-__all__ = ["VoxelModel", "build_voxel_model", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
+__all__ = ["VoxelModel", "build_voxel_model", "background_field", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
 
 
 class VoxelModel(RadianceFieldModel):
@@ -42,6 +42,8 @@ class VoxelModel(RadianceFieldModel):
         warmup_samples: samples per ray while the occupancy grid warms up (0: ``num_samples``).
         sparsity_weight: weight of the mean-opacity regulariser in :meth:`loss_dict`.
         background: default background colour or ``None``.
+        background_field: optional learned background by view direction (see
+            :class:`~toolkit.fields.DirectionalBackground`) for what lies outside the box.
         grid_lr_scale: lr of the grid tables relative to the trainer's lr.
 
     Example:
@@ -54,11 +56,12 @@ class VoxelModel(RadianceFieldModel):
 
     def __init__(self, field: VoxelField, occupancy: OccupancyGrid, num_samples: int = 256,
                  background: Optional[Iterable[float]] = None, grid_lr_scale: float = 1.0, warmup_samples: int = 0,
-                 sparsity_weight: float = 0.0):
+                 sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None):
         if not isinstance(field, VoxelField):
             raise TypeError(f"VoxelModel needs a VoxelField, got {type(field).__name__}; "
                             "use RadianceFieldModel(field, sample_filter=OccupancyGrid(...)) for other fields")
-        super().__init__(field, num_samples=num_samples, sample_filter=occupancy, background=background)
+        super().__init__(field, num_samples=num_samples, sample_filter=occupancy, background=background,
+                         background_field=background_field)
         self.num_samples = num_samples
         self.warmup_samples = check_nonnegative_int("warmup_samples", warmup_samples)
         if not sparsity_weight >= 0:
@@ -82,6 +85,8 @@ class VoxelModel(RadianceFieldModel):
         rays = rays.flatten()
         occ: OccupancyGrid = self.sample_filter
         field: VoxelField = self.field
+        if "rgb" in outputs:
+            background = self.ray_background(rays, background)
         samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
         clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
         N, S = samples.mask.shape
@@ -139,8 +144,10 @@ VOXEL_DEFAULTS = {
     "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
     "resolution": 128,
     "sh_degree": 0,
-    "density_scale": 25.0,
-    "initial_density": 0.01,
+    # densities per box side (divided by the box's longest side): the same opacities whatever the
+    # scene's units (Lego's 3-unit box: 25 and 0.01 per unit; a 0.3 m capture: 250 and 0.1 per metre)
+    "box_density_scale": 75.0,
+    "box_initial_density": 0.03,
     # sampling and empty-space skipping
     "num_samples": 192,
     "occupancy_resolution": 64,
@@ -152,6 +159,10 @@ VOXEL_DEFAULTS = {
     "sparsity_weight": 1e-2,
     "early_stop_eps": 1e-4,
     "background": None,
+    # what lies outside the box: "none" (a colour: black or the dataset's), or "directional" (a learned
+    # colour by view direction, for real captures; a capture's dataset asks for it)
+    "background_model": "none",
+    "background_resolution": [64, 128],
     # training (read by toolkit.pipelines.train_nerf)
     "batch_rays": 4096,
     "lr": 0.1,
@@ -162,6 +173,10 @@ VOXEL_DEFAULTS = {
 def build_voxel_model(cfg: dict) -> VoxelModel:
     """Build the ``"fast"`` preset from a config dict (missing keys take :data:`VOXEL_DEFAULTS`).
 
+    ``box_density_scale`` and ``box_initial_density`` are densities per box side: the field gets
+    them divided by the box's longest side, so a scene in metres and one in Lego's units start
+    equally transparent and become opaque equally fast (no preset hard-codes one scene's units).
+
     Example:
         >>> m = build_voxel_model({"resolution": 8, "occupancy_resolution": 4})
         >>> m.field.resolution, m.sample_filter.resolution
@@ -169,8 +184,10 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     """
     cfg = dict(VOXEL_DEFAULTS, **{k: v for k, v in cfg.items() if k != "model"})
     check_nonnegative_int("num_samples", cfg["num_samples"])
-    field = VoxelField(cfg["aabb"], cfg["resolution"], cfg["sh_degree"], cfg["density_scale"], cfg["initial_density"])
     box = check_aabb(cfg["aabb"])
+    side = float((box[3:] - box[:3]).max())
+    field = VoxelField(cfg["aabb"], cfg["resolution"], cfg["sh_degree"], cfg["box_density_scale"] / side,
+                       cfg["box_initial_density"] / side)
     # the typical sample spacing: the box diagonal over the samples (an upper bound on a ray's step)
     step = float((box[3:] - box[:3]).norm()) / max(cfg["num_samples"], 1)
     occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
@@ -178,7 +195,23 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                         update_every=cfg["occupancy_update_every"],
                         warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
     return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
-                      warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"])
+                      warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
+                      background_field=background_field(cfg))
+
+
+def background_field(cfg: dict) -> Optional[nn.Module]:
+    """The model's background field from ``cfg["background_model"]``: ``None`` for ``"none"``.
+
+    Example:
+        >>> type(background_field({"background_model": "directional", "background_resolution": [4, 8]})).__name__
+        'DirectionalBackground'
+    """
+    kind = cfg.get("background_model", "none")
+    if kind == "none":
+        return None
+    if kind == "directional":
+        return DirectionalBackground(cfg.get("background_resolution", (64, 128)))
+    raise ValueError(f"background_model must be 'none' or 'directional', got {kind!r}")
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}

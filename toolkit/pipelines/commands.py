@@ -120,11 +120,11 @@ SETTING_RANGES = {
     **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
                                     "warmup_samples")},
     "sh_degree": (int, 0, 2),
-    **{k: (float, 0.0, None) for k in ("initial_density", "sparsity_weight", "early_stop_eps",
+    **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
                                         "occupancy_alpha_threshold")},
     "occupancy_decay": (float, 0.0, 1.0),
 }
-POSITIVE_SETTINGS = ("lr", "lr_final", "density_scale")
+POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale")
 
 
 def validate_config(cfg: dict) -> dict:

@@ -175,7 +175,8 @@ def train_nerf(
         config: a model config (``{"model": name, **settings}``; missing settings take the preset's
             defaults, :func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and ``lr_final``
             are read from it. The dataset's scene box (``dataset.aabb``) and background fill the
-            model's ``aabb`` / ``background`` when ``config`` does not set them.
+            model's settings it knows (``aabb``, ``background_model``, ``background``; see
+            :meth:`~toolkit.data.SceneDataset.scene_config`) when ``config`` does not set them.
         out_dir: where metrics, renders and the checkpoint go.
         steps, minutes: the budget (either may be ``None``, not both).
         val_every: validate (and log a ``val_psnr``) every so many steps.
@@ -218,8 +219,9 @@ def train_nerf(
 
     cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
     # scene facts the dataset knows travel into the model's config, unless the config sets them
-    if "aabb" in cfg and "aabb" not in config and dataset.aabb is not None:
-        cfg["aabb"] = list(dataset.aabb)
+    for key, value in dataset.scene_config().items():
+        if key in cfg and key not in config:
+            cfg[key] = value
     if cfg.get("background") is None and dataset.background is not None:
         cfg["background"] = list(dataset.background)
     background = None if cfg.get("background") is None else torch.tensor(cfg["background"], dtype=torch.float32, device=device)
