@@ -27,7 +27,7 @@ from torch.nn import functional as F
 from ._checks import check_aabb, check_last_dims, check_positive_int
 from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
 
-__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "get_density_activation"]
+__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground", "get_density_activation"]
 
 
 class MLP(nn.Module):
@@ -358,10 +358,76 @@ class DirectionalBackground(nn.Module):
         self.resolution = res
         self.grid = DenseGrid(res, 3)
 
-    def forward(self, directions: torch.Tensor) -> torch.Tensor:
+    def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Colours ``(..., 3)`` of unit ``directions`` ``(..., 3)`` (``origins`` are not needed: the map is at infinity)."""
         check_last_dims("directions", directions, (3,))
         lead = directions.shape[:-1]
         d = F.normalize(directions.reshape(-1, 3).float(), dim=-1) @ self.frame.T
         u = torch.atan2(d[:, 1], d[:, 0]) / (2 * math.pi) + 0.5
         v = torch.asin(d[:, 2].clamp(-1.0, 1.0)) / math.pi + 0.5
         return torch.sigmoid(self.grid(torch.stack([v, u], dim=-1))).reshape(*lead, 3)
+
+
+class GroundBackground(nn.Module):
+    """What lies outside the scene box of a capture on a floor: the ground plane, and the room as a colour by direction.
+
+    A capture's world frame is the tag's, so the floor the object stands on is the plane ``z = 0``.
+    A ray that goes down meets it at ``o + t d``; its colour there is ``sigmoid(g(q))`` of a bilinear
+    ``R x R`` grid over the plane, contracted around the box (mip-NeRF 360's contraction in 2D:
+    ``q = p`` inside the box's footprint, ``q = (2 - 1/r) p / r`` beyond, with ``p`` the hit point
+    relative to the box's centre in units of its half side and ``r = |p|_inf``), so the grid is
+    fine near the object and coarse far away, and the whole infinite floor fits. Unlike a colour
+    by direction, the floor seen from many places stays one floor (parallax). Rays that go up (or
+    run parallel to the floor) take the colour of a :class:`DirectionalBackground`.
+
+    Args:
+        aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units, z up).
+        resolution: grid vertices per side of the plane's contracted square.
+        sky_resolution: ``(H, W)`` of the directional map for rays that do not meet the floor.
+        height: the floor's ``z`` (0: the tag's plane).
+
+    Shapes: ``directions (..., 3)`` and ``origins (..., 3)`` -> ``(..., 3)`` colours in ``[0, 1]``.
+
+    Example:
+        >>> bg = GroundBackground([-1, -1, 0, 1, 1, 1], resolution=8, sky_resolution=(4, 8))
+        >>> o = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0]])
+        >>> d = torch.tensor([[0.0, 0.6, -0.8], [0.0, 0.6, 0.8]])   # down to the floor, up to the room
+        >>> bg(d, o).shape, bg.hits_floor(d, o)[0].tolist()
+        (torch.Size([2, 3]), [True, False])
+    """
+
+    def __init__(self, aabb: Sequence[float], resolution: int = 256, sky_resolution: Sequence[int] = (64, 128),
+                 height: float = 0.0):
+        super().__init__()
+        box = check_aabb(aabb)
+        check_positive_int("resolution", resolution)
+        if resolution < 2:
+            raise ValueError(f"resolution must be >= 2, got {resolution}")
+        self.register_buffer("center", (box[:2] + box[3:5]) / 2, persistent=False)
+        self.register_buffer("half_side", ((box[3:5] - box[:2]) / 2).max(), persistent=False)
+        self.height = float(height)
+        self.plane = DenseGrid((resolution, resolution), 3)
+        self.sky = DirectionalBackground(sky_resolution)
+
+    def hits_floor(self, directions: torch.Tensor, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Whether each ray meets the floor in front of its origin (``(...)`` bool) and where: ``(..., 2)`` xy."""
+        dz = directions[..., 2]
+        t = (self.height - origins[..., 2]) / torch.where(dz.abs() > 1e-6, dz, torch.full_like(dz, -1e-6))
+        hit = (dz < -1e-6) & (t > 0)
+        xy = origins[..., :2] + t.clamp(0.0, 1e6)[..., None] * directions[..., :2]
+        return hit, xy
+
+    def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
+        check_last_dims("directions", directions, (3,))
+        if origins is None:
+            raise ValueError("GroundBackground needs the rays' origins")
+        check_last_dims("origins", origins, (3,))
+        lead = directions.shape[:-1]
+        d = directions.reshape(-1, 3).float()
+        o = origins.reshape(-1, 3).float().expand_as(d)
+        hit, xy = self.hits_floor(d, o)
+        p = (xy - self.center) / self.half_side
+        r = p.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
+        q = torch.where(r <= 1, p, (2 - 1 / r) * p / r)
+        floor = torch.sigmoid(self.plane(q / 4 + 0.5))
+        return torch.where(hit[:, None], floor, self.sky(d)).reshape(*lead, 3)

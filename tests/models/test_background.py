@@ -63,3 +63,37 @@ def test_a_dataset_asks_for_its_background_model(tmp_path):
     r = train_nerf(ds, {"model": "fast", "resolution": 8, "occupancy_resolution": 4, "num_samples": 8, "batch_rays": 16,
                         "background_model": "none"}, tmp_path / "run2", steps=1, progress=False)
     assert r.model.background_field is None  # an explicit setting wins
+
+
+def floor_colour(xy: torch.Tensor) -> torch.Tensor:
+    """A smooth floor texture on z = 0 that extends far beyond the box."""
+    x, y = xy.unbind(-1)
+    return torch.stack([0.5 + 0.3 * torch.sin(1.5 * x), 0.5 + 0.3 * torch.cos(1.2 * y), 0.4 + 0.2 * torch.sin(x + y)], -1)
+
+
+def _floor_dataset(n=14, size=16):
+    from toolkit.fields import GroundBackground
+
+    cams = Cameras.from_focal(size * 0.7, orbit_poses(n, 3.0, elevation_deg=35.0), size, size)
+    images = []
+    for i in range(n):
+        rays = camera_rays(cams, i, 0.1, 10.0)
+        hit, xy = GroundBackground([-1, -1, 0, 1, 1, 1]).hits_floor(rays.directions, rays.origins)
+        images.append(torch.where(hit[..., None], floor_colour(xy), sky(rays.directions)))
+    images = torch.stack(images)
+    return SceneDataset(train=Split(cams[:-2], images[:-2]), val=Split(cams[-2:], images[-2:]), near=0.1, far=10.0,
+                        aabb=(-1, -1, 0.05, 1, 1, 1))
+
+
+def test_a_floor_beyond_the_box_needs_the_ground_model(tmp_path):
+    """Seen from many places, a floor is not a colour by direction (parallax); the ground model holds it."""
+    ds = _floor_dataset()
+    base = {"model": "fast", "resolution": 16, "occupancy_resolution": 8, "num_samples": 32, "batch_rays": 512,
+            "background_resolution": [16, 32], "ground_resolution": 64}
+    ground = train_nerf(ds, dict(base, background_model="ground"), tmp_path / "g", steps=200, val_every=200, progress=False)
+    directional = train_nerf(ds, dict(base, background_model="directional"), tmp_path / "d", steps=200, val_every=200,
+                             progress=False)
+    # measured: ground 19.0 dB val / 29.5 dB train, directional 13.0 / 17.3 (12 views of 16x16: the
+    # val views see floor the train views barely do)
+    assert ground.history[-1]["train_psnr"] > 26.0, ground.history[-1]
+    assert ground.val_psnr > directional.val_psnr + 4.0, (ground.val_psnr, directional.val_psnr)

@@ -10,7 +10,7 @@ The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) floa
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
 ``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units),
-``background_model`` (``"directional"``: what lies outside the box is learned by view direction).
+``background_model`` (``"ground"``: outside the box, the floor z = 0 and the room by view direction).
 """
 
 from __future__ import annotations
@@ -469,8 +469,9 @@ def capture_dataset(
         "near": np.float32(near),
         "far": np.float32(far),
         "aabb": np.asarray(box["aabb"], dtype=np.float32),
-        # a real capture sees the room beyond any box: models learn it as a colour by view direction
-        "background_model": np.array("directional"),
+        # a real capture sees the floor and the room beyond any box: models learn the floor (the tag's
+        # plane) as a contracted texture and the room as a colour by view direction (docs/capture.md)
+        "background_model": np.array("ground"),
     }
     n_photos = len(paths)
     report = {

@@ -47,8 +47,9 @@ class SceneDataset:
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units, or ``None``
             (unknown: models fall back to their preset's box).
         background_model: how a model should treat what lies outside the box: ``None`` (the
-            images have a plain background, e.g. Lego's black), or ``"directional"`` (a real
-            capture: the room beyond the box, learned as a colour by view direction).
+            images have a plain background, e.g. Lego's black), ``"directional"`` (a colour by
+            view direction) or ``"ground"`` (a capture on a floor: the floor ``z = 0`` as a
+            texture, the room by direction; see :class:`toolkit.fields.GroundBackground`).
         source: where it was loaded from.
 
     Example:

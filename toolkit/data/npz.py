@@ -4,7 +4,7 @@
 Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in CS180's own file, and
 ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
 ``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``, ``aabb``
-(the scene box, world units) and ``background_model`` (``"directional"`` for a real capture).
+(the scene box, world units) and ``background_model`` (``"ground"`` for a capture on a floor).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ __all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
 
 REQUIRED_KEYS = ("focal",)  # or K; and at least one split: c2ws_<split>, with images_<split> in one of them
 SPLITS = ("train", "val", "test")
-BACKGROUND_MODELS = ("directional",)
+BACKGROUND_MODELS = ("directional", "ground")
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:

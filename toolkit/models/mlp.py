@@ -114,7 +114,7 @@ class RadianceFieldModel(Model):
     def ray_background(self, rays: RayBundle, background=None):
         """The colour behind each ray: the background field's ``(N, 3)`` if the model has one, else ``background``."""
         if self.background_field is not None:
-            return self.background_field(rays.directions)
+            return self.background_field(rays.directions, rays.origins)
         return background
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:

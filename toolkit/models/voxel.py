@@ -20,7 +20,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import DirectionalBackground, VoxelField
+from ..fields import DirectionalBackground, GroundBackground, VoxelField
 from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
@@ -159,10 +159,12 @@ VOXEL_DEFAULTS = {
     "sparsity_weight": 1e-2,
     "early_stop_eps": 1e-4,
     "background": None,
-    # what lies outside the box: "none" (a colour: black or the dataset's), or "directional" (a learned
-    # colour by view direction, for real captures; a capture's dataset asks for it)
+    # what lies outside the box: "none" (a colour: black or the dataset's), "directional" (a learned
+    # colour by view direction) or "ground" (the floor z = 0 as a contracted texture, the room by
+    # direction: a capture on a floor, whose dataset asks for it)
     "background_model": "none",
     "background_resolution": [64, 128],
+    "ground_resolution": 256,
     # training (read by toolkit.pipelines.train_nerf)
     "batch_rays": 4096,
     "lr": 0.1,
@@ -211,7 +213,9 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
         return None
     if kind == "directional":
         return DirectionalBackground(cfg.get("background_resolution", (64, 128)))
-    raise ValueError(f"background_model must be 'none' or 'directional', got {kind!r}")
+    if kind == "ground":
+        return GroundBackground(cfg["aabb"], cfg.get("ground_resolution", 256), cfg.get("background_resolution", (64, 128)))
+    raise ValueError(f"background_model must be 'none', 'directional' or 'ground', got {kind!r}")
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
