@@ -47,7 +47,8 @@ def test_npz_layout(tmp_path):
     save_dataset(p, data)
     with np.load(p) as z:
         assert set(z.files) == {"images_train", "c2ws_train", "images_val", "c2ws_val", "c2ws_test", "focal", "K",
-                                "near", "far", "aabb"}
+                                "near", "far", "aabb", "background_model"}
+        assert str(z["background_model"]) == "ground"
     json.dumps(report)  # JSON-ready
 
 
