@@ -151,24 +151,3 @@ def _common_size(records, skipped):
             skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
                                                          f"the others' {size[0]}x{size[1]}"})
     return size, keep
-
-
-def _common_size(records, skipped):
-    sizes = {}
-    for r in records:
-        sizes[r["size"]] = sizes.get(r["size"], 0) + 1
-    if not sizes:
-        return None, records
-    size = max(sizes, key=sizes.get)
-    keep = []
-    for r in records:
-        if r["size"] == size:
-            keep.append(r)
-        elif r["size"] == (size[1], size[0]):
-            skipped.append({"file": r["file"], "reason": f"rotated relative to the other photos ({r['size'][0]}x"
-                                                         f"{r['size'][1]} vs {size[0]}x{size[1]}); one camera.json "
-                                                         "holds one orientation"})
-        else:
-            skipped.append({"file": r["file"], "reason": f"image size {r['size'][0]}x{r['size'][1]} differs from "
-                                                         f"the others' {size[0]}x{size[1]}"})
-    return size, keep
