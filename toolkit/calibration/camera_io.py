@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 
+from .._atomic import atomic_path
+
 __all__ = ["CAMERA_FORMAT", "save_camera", "load_camera"]
 
 CAMERA_FORMAT = "toolkit-camera-v1"
@@ -33,7 +35,7 @@ def save_camera(path: str | os.PathLike, camera: dict) -> None:
     out = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in camera.items()}
     out.setdefault("format", CAMERA_FORMAT)
     os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    with open(path, "w") as f:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:  # a reader never sees half a camera
         json.dump(out, f, indent=2)
 
 

@@ -548,5 +548,5 @@ def save_report(path: str | os.PathLike, report: dict) -> None:
         {'warnings': []}
     """
     os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    with open(path, "w") as f:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
         json.dump(report, f, indent=2)
