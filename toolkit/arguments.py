@@ -82,6 +82,14 @@ def _number(text, kind, what):
     return value
 
 
+def _float_where(text, what: str, ok) -> float:
+    """A finite number for which ``ok(value)`` holds, else ``must be <what>, got <value>``."""
+    value = _number(text, float, what)
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {value:g}")
+    return value
+
+
 def int_at_least(low: int, what: str | None = None):
     """A ``type=`` callable: an integer >= ``low``.
 
@@ -159,10 +167,7 @@ def positive_float(text) -> float:
         >>> positive_float("1e-3")
         0.001
     """
-    value = _number(text, float, "a positive number")
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {value:g}")
-    return value
+    return _float_where(text, "a positive number", lambda v: v > 0)
 
 
 def nonnegative_float(text) -> float:
@@ -172,10 +177,7 @@ def nonnegative_float(text) -> float:
         >>> nonnegative_float("0")
         0.0
     """
-    value = _number(text, float, "a non-negative number")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {value:g}")
-    return value
+    return _float_where(text, "a non-negative number", lambda v: v >= 0)
 
 
 def unit_float(text) -> float:
@@ -185,10 +187,7 @@ def unit_float(text) -> float:
         >>> unit_float("0.3")
         0.3
     """
-    value = _number(text, float, "a number in [0, 1]")
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {value:g}")
-    return value
+    return _float_where(text, "a number in [0, 1]", lambda v: 0 <= v <= 1)
 
 
 def fraction(text) -> float:
@@ -198,10 +197,7 @@ def fraction(text) -> float:
         >>> fraction("0.1")
         0.1
     """
-    value = _number(text, float, "a number in [0, 1)")
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"must be a number in [0, 1), got {value:g}")
-    return value
+    return _float_where(text, "a number in [0, 1)", lambda v: 0 <= v < 1)
 
 
 def float_at_most(high: float, low_exclusive: float = 0.0):
@@ -214,10 +210,7 @@ def float_at_most(high: float, low_exclusive: float = 0.0):
     what = f"a number in ({low_exclusive:g}, {high:g}]"
 
     def parse(text):
-        value = _number(text, float, what)
-        if not low_exclusive < value <= high:
-            raise argparse.ArgumentTypeError(f"must be {what}, got {value:g}")
-        return value
+        return _float_where(text, what, lambda v: low_exclusive < v <= high)
 
     parse.__name__ = what
     return parse

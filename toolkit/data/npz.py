@@ -22,9 +22,8 @@ from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
 from .images import to_rgb, to_unit_float
 
-__all__ = ["load_npz", "save_npz", "check_intrinsics", "REQUIRED_KEYS"]
+__all__ = ["load_npz", "save_npz", "check_intrinsics"]
 
-REQUIRED_KEYS = ("focal",)  # or K; and at least one split: c2ws_<split>, with images_<split> in one of them
 SPLITS = ("train", "val", "test")
 BACKGROUND_MODELS = ("directional", "ground")
 
