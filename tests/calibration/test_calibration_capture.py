@@ -228,3 +228,30 @@ def test_photos_at_another_resolution_use_scaled_K(tmp_path):
     assert "rotated" in report["skipped"][0]["reason"]
     c2w = np.array([f["c2w_opencv"] for f in report["frames"]])
     assert rotation_error_deg(c2w, o["c2w"][idx]).max() < 1.0
+
+
+def test_capture_on_a_board_poses_from_every_tag(tmp_path, capsys):
+    """`toolkit capture --board`: photos of a sheet of 20 tags, each posed from all the tags it shows."""
+    from calibration_fixtures import calibration_set
+    from toolkit.calibration.commands import register
+    from toolkit.calibration.poses import rotation_error_deg
+
+    s = calibration_set()
+    cam_path = tmp_path / "camera.json"
+    save_camera(cam_path, calibrated_camera())
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    out = tmp_path / "board.npz"
+    args = parser.parse_args(["capture", s["folder"], "--camera", str(cam_path), "--board", s["board"], "--width", "80",
+                              "--n-test", "4", "--out", str(out), "--quiet"])
+    assert args.func(args) == 0
+    assert "14 frame(s) used of 14" in capsys.readouterr().out
+    report = json.loads((tmp_path / "board.report.json").read_text())
+    assert min(f["tags_used"] for f in report["frames"]) >= 4
+    assert "board's frame" in report["conventions"]["world"]
+    c2w = np.array([f["c2w_opencv"] for f in report["frames"]])
+    assert rotation_error_deg(c2w, s["c2w"]).max() < 0.2
+    # without --board a tag size is needed
+    args = parser.parse_args(["capture", s["folder"], "--camera", str(cam_path), "--out", str(out)])
+    with pytest.raises(ToolkitError, match="--tag-size"):
+        args.func(args)

@@ -102,3 +102,37 @@ def test_flipped_ippe_solution_is_corrected():
     fixed, idx = correct_flips(poses, corners, o["K"], o["dist"], TAG_SIZE)
     assert idx == [9]
     assert rotation_error_deg(fixed[9].c2w, o["c2w"][9]) < 0.5
+
+
+def test_board_pose_uses_every_visible_tag():
+    """Poses from all tags of a sheet beat poses from one of its tags, against ground truth."""
+    from calibration_fixtures import calibration_set
+    from toolkit.calibration.board import load_board
+    from toolkit.calibration.poses import solve_board_pose
+
+    s = calibration_set()
+    board = load_board(s["board"])
+    board_rot, tag_rot, board_err = [], [], []
+    for img, c2w in zip(s["images"], s["c2w"]):
+        dets = [d for d in detect_tags(img) if d.tag_id in board]
+        assert len(dets) >= 4
+        pose = solve_board_pose(dets, board, s["K"], s["dist"])
+        board_rot.append(float(rotation_error_deg(pose.c2w, c2w)))
+        board_err.append(pose.error_px)
+        # the same photo posed from its most central tag alone, carried into the board's frame
+        one = dets[0]
+        single = solve_board_pose([one], board, s["K"], s["dist"])
+        tag_rot.append(float(rotation_error_deg(single.c2w, c2w)))
+        assert single.alt_c2w is not None and pose.alt_c2w is None  # one tag leaves IPPE's mirror ambiguity
+    assert max(board_rot) < 0.1, board_rot
+    assert np.mean(board_rot) < 0.5 * np.mean(tag_rot), (np.mean(board_rot), np.mean(tag_rot))
+    assert max(board_err) < 0.5
+
+
+def test_board_pose_bad_input():
+    from toolkit.calibration.board import grid_board
+    from toolkit.calibration.detection import TagDetection
+    from toolkit.calibration.poses import solve_board_pose
+
+    with pytest.raises(ValueError, match="none of the board's tags"):
+        solve_board_pose([TagDetection(9, np.zeros((4, 2)))], grid_board(2, 1, 0.04, 0.01), np.eye(3), np.zeros(5))

@@ -1,7 +1,9 @@
 """Turn photos of an object beside an ArUco tag into a CS180-layout NeRF dataset plus a report.
 
-Per photo: detect the tag, solve its pose (IPPE_SQUARE + LM), invert to camera-to-world (OpenCV
-axes, world = the tag's frame: origin at its centre, z out of the paper), downscale to about twice
+Per photo: detect the tag, solve its pose (IPPE_SQUARE + LM; with a ``board``, from every visible
+tag of the sheet: :func:`~toolkit.calibration.poses.solve_board_pose`), invert to camera-to-world
+(OpenCV axes, world = the tag's frame: origin at its centre, z out of the paper; with a board, the
+board's frame), downscale to about twice
 the packaged width, undistort by the forward map into a new pinhole K (``alpha`` 0: no black
 pixel), resize to the requested width (K scaled). Then split train/val, add a test orbit, find the
 scene box (:func:`scene_box`) with near/far that fit it, and the angular coverage.
@@ -26,7 +28,7 @@ from .._atomic import atomic_path
 from .camera_io import load_camera
 from .detection import get_dictionary
 from .photos import _common_size, detect_in_photos, list_images, read_image
-from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_tag_pose
+from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_board_pose, solve_tag_pose
 from .undistort import distortion_validity, resize, undistort, undistort_camera
 
 __all__ = ["capture_dataset", "save_dataset", "save_report", "coverage", "near_far", "scene_box", "split_indices",
@@ -226,6 +228,7 @@ def capture_dataset(
     max_error_frac: float = 0.015,
     view_fraction: float = 0.8,
     oversample: float = 8.0,
+    board: dict | None = None,
 ) -> tuple:
     """Build a CS180-layout dataset from object photos (see the module docstring for the keys).
 
@@ -253,7 +256,12 @@ def capture_dataset(
             undistortion, which then resamples far fewer pixels.
         min_frames: fewer usable frames than this triggers a warning.
         fix_flips: replace a frame's pose by IPPE's mirrored solution when that one agrees with the
-            neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`).
+            neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`;
+            single-tag poses only).
+        board: ``{tag_id: (4, 3) corners}`` of the sheet the object sits on
+            (:func:`~toolkit.calibration.board.load_board`): each photo is posed from every visible
+            tag of it (:func:`~toolkit.calibration.poses.solve_board_pose`), the world is the
+            board's frame, and ``tag_size`` / ``tag_id`` are not used.
 
     Returns:
         ``(data, report)``: ``data`` the npz arrays (dict), ``report`` a JSON-ready dict.
@@ -273,7 +281,9 @@ def capture_dataset(
         camera = load_camera(camera)
     if not isinstance(camera, dict) or not all(k in camera for k in ("K", "dist", "image_size")):
         raise ValueError("camera must be a camera.json path or a dict with K, dist and image_size")
-    if not (isinstance(tag_size, (int, float)) and tag_size > 0):
+    if board is not None and (not isinstance(board, dict) or not board):
+        raise ValueError("board must be a non-empty {tag_id: (4, 3) corners} dict")
+    if board is None and not (isinstance(tag_size, (int, float)) and tag_size > 0):
         raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
     if not isinstance(tag_id, int) or tag_id < 0:
         raise ValueError(f"tag_id must be a non-negative integer, got {tag_id!r}")
@@ -293,7 +303,8 @@ def capture_dataset(
     center = np.asarray(center, dtype=np.float64).reshape(3)
 
     t0 = time.perf_counter()
-    records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, tag_ids={tag_id},
+    wanted = set(board) if board is not None else {tag_id}
+    records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, tag_ids=wanted,
                                         progress=progress)
     t_detect = time.perf_counter() - t0
     size, records = _common_size(records, skipped)
@@ -313,23 +324,28 @@ def capture_dataset(
     frames = []
     floor_px = max_error_px * (min(1.0, max(size) / 1000.0) if size is not None else 1.0)
     for r in records:
-        det = r["detections"][0]
+        dets = r["detections"]
+        side_px = float(np.median([det.side_px() for det in dets]))
         try:
-            pose = solve_tag_pose(det.corners, K_cam, dist, float(tag_size))
+            if board is not None:
+                pose = solve_board_pose(dets, board, K_cam, dist)
+            else:
+                pose = solve_tag_pose(dets[0].corners, K_cam, dist, float(tag_size))
         except ValueError as exc:
             skipped.append({"file": r["file"], "reason": f"pose failed: {exc}"})
             continue
-        bar = max(floor_px, max_error_frac * det.side_px())
+        bar = max(floor_px, max_error_frac * side_px)
         if pose.error_px > bar:
-            skipped.append({"file": r["file"], "reason": f"tag reprojection error {pose.error_px:.2f} px > "
+            what = f"the {len(dets)} tags' corners" if len(dets) > 1 else "the tag"
+            skipped.append({"file": r["file"], "reason": f"reprojection error of {what} {pose.error_px:.2f} px > "
                                                          f"{bar:.2f} px (max({floor_px:.2f} px, {max_error_frac:g} x "
-                                                         f"the tag's {det.side_px():.0f} px side): misdetected, "
+                                                         f"the tag's {side_px:.0f} px side): misdetected, "
                                                          "blurred or bent tag)"})
             continue
         if pose.c2w[2, 3] <= 0:
             skipped.append({"file": r["file"], "reason": "camera below the tag's plane (flipped pose)"})
             continue
-        frames.append({"record": r, "pose": pose, "tag_side_px": det.side_px()})
+        frames.append({"record": r, "pose": pose, "tag_side_px": side_px, "n_tags": len(dets)})
     t_pose = time.perf_counter() - t0
     order = {os.path.basename(p): i for i, p in enumerate(paths)}
     skipped.sort(key=lambda s: order.get(s["file"], 0))
@@ -339,7 +355,7 @@ def capture_dataset(
         raise ValueError(f"photos: no usable photo among {len(paths)} (tag {tag_id} of {dictionary}): {why}{more}")
     frames.sort(key=lambda f: order[f["record"]["file"]])
     flipped = []
-    if fix_flips:
+    if fix_flips and board is None:
         new_poses, idx = correct_flips([f["pose"] for f in frames], [f["record"]["detections"][0].corners for f in frames],
                                        K_cam, dist, float(tag_size),
                                        max(floor_px, max_error_frac * float(np.median([f["tag_side_px"] for f in frames]))))
@@ -449,6 +465,7 @@ def capture_dataset(
             "pose_ambiguity": round(f["pose"].ambiguity, 4),
             "flip_corrected": bool(f.get("flip_corrected", False)),
             "tag_side_px": round(f["tag_side_px"], 1),
+            "tags_used": f["n_tags"],
             "sharpness": round(f["record"]["sharpness"], 3),
             "azimuth_deg": cov["azimuth_deg"][i],
             "elevation_deg": cov["elevation_deg"][i],
@@ -477,12 +494,15 @@ def capture_dataset(
     report = {
         "format": "toolkit-capture-report-v1",
         "conventions": {
-            "world": "tag frame: origin at the tag centre, x right / y up along the printed tag, z out of the paper",
+            "world": ("tag frame: origin at the tag centre, x right / y up along the printed tag, z out of the paper"
+                      if board is None else "the board's frame (its layout file's coordinates), z out of the paper"),
             "c2w": "npz c2ws use OpenCV camera axes (x right, y down, z forward); c2w_opengl = c2w_opencv @ "
                    "diag(1, -1, -1, 1)",
             "pixels": "K uses pixel centres at +0.5",
         },
-        "tag": {"id": tag_id, "size_m": tag_size, "dictionary": dictionary},
+        "tag": ({"id": tag_id, "size_m": tag_size, "dictionary": dictionary} if board is None else
+                {"board_ids": sorted(int(k) for k in board), "dictionary": dictionary,
+                 "posed_from": "every visible tag of the board (solve_board_pose)"}),
         "camera": {"K_photo": K_cam.tolist(), "dist": dist.tolist(), "photo_size": [W0, H0]},
         "undistortion": {
             "undistorted": ucam is not None,

@@ -141,7 +141,7 @@ def capture_command(args) -> int:
     from .capture import capture_dataset, save_dataset, save_report
     from .photos import IMAGE_EXTENSIONS
 
-    inputs = [*args.photos, args.camera]
+    inputs = [*args.photos, args.camera, *([args.board] if args.board else [])]
     check_output_file(args.out, (".npz",), inputs, reads=IMAGE_EXTENSIONS)
     rpath = args.report or report_path_for(args.out)
     check_output_file(rpath, (".json",), [*inputs, args.out], name="--report", reads=IMAGE_EXTENSIONS)
@@ -150,13 +150,21 @@ def capture_command(args) -> int:
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     check_camera(camera, args.camera)
-    if not args.tag_size > 0:
-        raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
+    board = None
+    if args.board:
+        from .board import load_board
+
+        try:
+            board = load_board(args.board)
+        except ValueError as exc:
+            raise ToolkitError(str(exc)) from None
+    elif args.tag_size is None:
+        raise ToolkitError("give --tag-size (the tag's side in metres), or --board (a sheet's layout)")
     center = args.center
     t0 = time.perf_counter()
     try:
         data, report = capture_dataset(
-            args.photos, camera, tag_size=args.tag_size, tag_id=args.tag_id, width=args.width,
+            args.photos, camera, tag_size=args.tag_size, tag_id=args.tag_id, board=board, width=args.width,
             dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
             crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
             max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
@@ -269,7 +277,9 @@ def register(subparsers) -> None:
     p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order")
     p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
     p.add_argument("--tag-id", type=nonnegative_int, default=0)
-    p.add_argument("--tag-size", type=positive_float, required=True, help="tag side in metres")
+    p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board)")
+    p.add_argument("--board", help="JSON layout of the sheet of tags the object sits on (as for `toolkit calibrate "
+                                   "--board`): each photo is posed from every visible tag, the world is the board's frame")
     p.add_argument("--width", type=int_at_least(8), default=200, help="packaged image width (height keeps the aspect)")
     p.add_argument("--out", required=True, help="dataset .npz to write")
     p.add_argument("--report", help="report JSON (default: beside --out, .report.json)")

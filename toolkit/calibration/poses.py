@@ -1,4 +1,5 @@
-"""Camera poses from one square tag: ``cv2.solvePnP`` (``SOLVEPNP_IPPE_SQUARE``) + LM refinement.
+"""Camera poses from one square tag (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` + LM refinement),
+or from every visible tag of a sheet of several (:func:`solve_board_pose`).
 
 kornia's ``solve_pnp_dlt`` needs six or more non-coplanar points, so a tag's four coplanar corners
 go to OpenCV's IPPE solver, which returns the two poses a square can have (the mirror ambiguity
@@ -24,7 +25,7 @@ import torch
 from ..cameras import K_to_opencv, pixels_from_opencv, pixels_to_opencv
 from .board import tag_object_points
 
-__all__ = ["TagPose", "solve_tag_pose", "w2c_to_c2w", "rotation_error_deg", "reprojection_errors", "pose_outliers",
+__all__ = ["TagPose", "solve_tag_pose", "solve_board_pose", "w2c_to_c2w", "rotation_error_deg", "reprojection_errors", "pose_outliers",
            "correct_flips"]
 
 
@@ -169,6 +170,90 @@ def solve_tag_pose(corners, K, dist, tag_size: float, refine: bool = True) -> Ta
         alt_err = float(errs[alt])
         alt_c2w = w2c_to_c2w(_rt_to_w2c(rvecs[alt], tvecs[alt]))
     return TagPose(w2c, w2c_to_c2w(w2c), err, alt_err, alt_c2w)
+
+
+def _rigid_fit(src, dst) -> np.ndarray:
+    """The ``(4, 4)`` rotation + translation taking ``src`` ``(n, 3)`` points onto ``dst`` (Kabsch, least squares)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, cd - R @ cs
+    return T
+
+
+def solve_board_pose(detections, board: dict, K, dist, refine: bool = True) -> TagPose:
+    """Pose of the camera from every visible tag of a sheet of tags (a board).
+
+    Each visible tag's own square pose (IPPE, both of its mirror solutions) is carried into the
+    board's frame and scored by the reprojection error of *all* visible corners; the best start is
+    refined by LM over all of them. With two or more tags in view the mirror ambiguity of a single
+    square disappears, and the pose rests on corners spread over the sheet instead of one tag's.
+
+    Args:
+        detections: :class:`~toolkit.calibration.detection.TagDetection` list of one photo; tags not
+            in ``board`` are ignored.
+        board: ``{tag_id: (4, 3) corners}`` in the board's frame (:func:`~toolkit.calibration.board.grid_board`,
+            :func:`~toolkit.calibration.board.load_board`); this frame is the world's.
+        K, dist: the photo's toolkit-convention intrinsics and OpenCV distortion.
+        refine: run ``cv2.solvePnPRefineLM`` over all visible corners.
+
+    Returns:
+        :class:`TagPose` (``error_px``: RMS over all visible corners; ``alt_error_px``: the best
+        start's other mirror solution's error when one tag is seen, ``inf`` with more tags).
+
+    Raises:
+        ValueError: no tag of the board among the detections.
+
+    Example:
+        >>> from toolkit.calibration.board import grid_board
+        >>> from toolkit.calibration.detection import TagDetection
+        >>> from toolkit.calibration.synthetic import project_points
+        >>> K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+        >>> c2w = np.array([[1.0, 0, 0, 0.02], [0, -0.8, 0.6, -0.3], [0, -0.6, -0.8, 0.4], [0, 0, 0, 1]])
+        >>> board = grid_board(3, 2, 0.04, 0.01)
+        >>> dets = [TagDetection(i, project_points(board[i], K, np.zeros(5), c2w)) for i in (0, 4, 5)]
+        >>> pose = solve_board_pose(dets, board, K, np.zeros(5))
+        >>> np.allclose(pose.c2w, c2w, atol=1e-6), pose.error_px < 1e-6
+        (True, True)
+    """
+    used = [d for d in detections if d.tag_id in board]
+    if not used:
+        raise ValueError(f"detections: none of the board's tags ({sorted(board)[:8]}...) is visible")
+    K = np.asarray(K, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64).reshape(-1)
+    obj = np.concatenate([np.asarray(board[d.tag_id], dtype=np.float64) for d in used])
+    img = np.concatenate([np.asarray(d.corners, dtype=np.float64) for d in used])
+    starts = []  # (board w2c, the tag's other solution's board w2c) per visible tag
+    for d in used:
+        corners_b = np.asarray(board[d.tag_id], dtype=np.float64)
+        side = float(np.mean(np.linalg.norm(corners_b - np.roll(corners_b, -1, axis=0), axis=1)))
+        local = tag_object_points(side)
+        tag_to_board = _rigid_fit(local, corners_b)
+        try:
+            tp = solve_tag_pose(d.corners, K, dist, side, refine=False)
+        except ValueError:
+            continue
+        board_to_tag = np.linalg.inv(tag_to_board)
+        alt = None if tp.alt_c2w is None else np.linalg.inv(tp.alt_c2w) @ board_to_tag
+        starts.append((tp.w2c @ board_to_tag, alt))
+    if not starts:
+        raise ValueError("corners: IPPE found no pose for any visible tag")
+
+    def rms(w2c):
+        return float(np.sqrt(np.mean(reprojection_errors(obj, img, K, dist, w2c) ** 2)))
+
+    candidates = [w for pair in starts for w in pair if w is not None]
+    errors = [rms(w) for w in candidates]
+    best = int(np.argmin(errors))
+    w2c = candidates[best]
+    if refine:
+        w2c = _refine(obj, img, K, dist, w2c)
+    alt_err, alt_c2w = float("inf"), None
+    if len(candidates) == 2 and len(starts) == 1:  # one tag: its other mirror solution is the alternative
+        alt_err, alt_c2w = errors[1 - best], w2c_to_c2w(candidates[1 - best])
+    return TagPose(w2c, w2c_to_c2w(w2c), rms(w2c), alt_err, alt_c2w)
 
 
 def rotation_error_deg(R_a, R_b) -> np.ndarray:
