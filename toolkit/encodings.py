@@ -231,6 +231,37 @@ class DenseGrid(nn.Module):
         flat = x.reshape(-1, self.in_dim)
         return self.interpolate(*self.corners(flat)).reshape(*lead, self.out_dim)
 
+    def total_variation(self, num_vertices: Optional[int] = None, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """Mean over vertices of the squared differences to their ``+1`` neighbours, summed over axes (per channel).
+
+        The smoothness prior of Plenoxels and DVGO: it fills a table's unobserved or noisy vertices
+        from their neighbours. ``num_vertices`` random vertices (drawn anew per call, as Plenoxels
+        does; ``None``: all) keep its cost fixed whatever the resolution; the estimate is unbiased.
+
+        Example:
+            >>> g = DenseGrid((3, 3), 1)
+            >>> with torch.no_grad():
+            ...     _ = g.table.copy_(torch.arange(9.0)[:, None])   # value = 3 row + column
+            >>> round(float(g.total_variation()), 3)   # 6 steps of 3 down, 6 of 1 across, over 9 vertices
+            6.667
+        """
+        res = self.resolution
+        n = math.prod(res)
+        dev = self.table.device
+        if num_vertices is None or num_vertices >= n:
+            ids = torch.arange(n, device=dev)
+        else:
+            ids = torch.randint(n, (int(num_vertices),), generator=generator).to(dev)
+        total = self.table.new_zeros(())
+        stride = 1
+        for axis in range(self.in_dim - 1, -1, -1):
+            coord = (ids // stride) % res[axis]
+            ok = ids[coord < res[axis] - 1]
+            diff = self.table[ok + stride] - self.table[ok]
+            total = total + diff.square().sum() / max(ids.numel(), 1)
+            stride *= res[axis]
+        return total / self.out_dim
+
 
 _PRIMES = (1, 2654435761, 805459861, 3674653429)
 

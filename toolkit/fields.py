@@ -26,8 +26,10 @@ from torch.nn import functional as F
 
 from ._checks import check_aabb, check_last_dims, check_positive_int
 from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
+from .rendering import volume_weights
 
-__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground", "get_density_activation"]
+__all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground",
+           "ContractedBackground", "contract", "get_density_activation"]
 
 
 class MLP(nn.Module):
@@ -417,6 +419,12 @@ class GroundBackground(nn.Module):
         xy = origins[..., :2] + t.clamp(0.0, 1e6)[..., None] * directions[..., :2]
         return hit, xy
 
+    def floor_distance(self, directions: torch.Tensor, origins: torch.Tensor) -> torch.Tensor:
+        """``(...)`` distance along each ray to the floor (``inf`` for a ray that does not meet it in front)."""
+        dz = directions[..., 2]
+        t = (self.height - origins[..., 2]) / torch.where(dz.abs() > 1e-6, dz, torch.full_like(dz, -1e-6))
+        return torch.where((dz < -1e-6) & (t > 0), t, torch.full_like(t, float("inf")))
+
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
         check_last_dims("directions", directions, (3,))
         if origins is None:
@@ -426,8 +434,133 @@ class GroundBackground(nn.Module):
         d = directions.reshape(-1, 3).float()
         o = origins.reshape(-1, 3).float().expand_as(d)
         hit, xy = self.hits_floor(d, o)
+        return torch.where(hit[:, None], self.floor_colour(xy), self.sky(d)).reshape(*lead, 3)
+
+    def floor_colour(self, xy: torch.Tensor) -> torch.Tensor:
+        """Colours ``(M, 3)`` of the floor at points ``xy`` ``(M, 2)`` (world units): the contracted texture."""
         p = (xy - self.center) / self.half_side
         r = p.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
         q = torch.where(r <= 1, p, (2 - 1 / r) * p / r)
-        floor = torch.sigmoid(self.plane(q / 4 + 0.5))
-        return torch.where(hit[:, None], floor, self.sky(d)).reshape(*lead, 3)
+        return torch.sigmoid(self.plane(q / 4 + 0.5))
+
+
+def contract(x: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's contraction with the max norm: ``x`` if ``|x|_inf <= 1``, else ``(2 - 1/r) x / r``.
+
+    Maps all of space into the cube ``[-2, 2]^3``: the unit cube stays as it is, and the space
+    beyond it is squeezed so that distance ``r`` lands at ``2 - 1/r`` (infinity on the cube's
+    surface). The max norm (MERF, Zip-NeRF) makes the contracted space a cube a dense grid fills.
+
+    Example:
+        >>> contract(torch.tensor([[0.5, -0.5, 0.0], [2.0, 0.0, 0.0], [0.0, -1e6, 1e6]]))
+        tensor([[ 0.5000, -0.5000,  0.0000],
+                [ 1.5000,  0.0000,  0.0000],
+                [ 0.0000, -2.0000,  2.0000]])
+    """
+    r = x.abs().amax(dim=-1, keepdim=True)
+    return torch.where(r <= 1, x, (2 - 1 / r.clamp_min(1.0)) * x / r.clamp_min(1e-12))
+
+
+class ContractedBackground(nn.Module):
+    """Everything outside the scene box, as a voxel radiance field in contracted space (mip-NeRF 360, DVGO v2).
+
+    A real capture sees the floor, the walls and the furniture beyond the box. This field holds
+    them at their true distances: world points are expressed in box units (``p = (x - c) / h``, the
+    box becomes the cube ``[-1, 1]^3``), contracted by :func:`contract` into ``[-2, 2]^3`` and looked
+    up in a dense :class:`VoxelField` over that cube (fine near the box, coarse far away, the whole
+    unbounded scene in one table). Each ray is rendered from where it leaves the box (or, when it
+    misses the box, from where it passes nearest the box's centre) to infinity with ``num_samples`` samples spaced
+    ``t = t0 + h_max * u / (1 - u)`` (half of them within one box half-side of ``t0``, the rest
+    ever sparser out to about 1000 half-sides) and jittered in training; intervals are measured in
+    contracted space, and the last sample, on the cube's surface (infinity), is opaque: the sky.
+    The result is the colour behind the box's content, composited by the box's transmittance
+    (:func:`toolkit.rendering.render_rgb`'s per-ray background), which is exact volume rendering
+    for everything behind the box. Unlike a colour by direction, a wall seen from many places
+    stays one wall (parallax).
+
+    Args:
+        aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units).
+        resolution: grid vertices per axis over the contracted cube (the box itself is its inner
+            half, which rays behind the box never sample: the outside gets ``7/8`` of the table).
+        num_samples: samples per ray outside the box.
+        density_scale, initial_density: densities per contracted unit (see :class:`VoxelField`).
+
+    Shapes: ``directions (..., 3)`` unit vectors and ``origins (..., 3)`` -> ``(..., 3)`` colours in
+    ``[0, 1]``.
+
+    Example:
+        >>> bg = ContractedBackground([-1, -1, -1, 1, 1, 1], resolution=8, num_samples=8)
+        >>> o = torch.tensor([[0.0, 0.0, -3.0], [5.0, 0.0, -3.0]])   # one ray through the box, one beside it
+        >>> d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+        >>> bg(d, o).shape, bg.start_distance(d, o).tolist()
+        (torch.Size([2, 3]), [4.0, 3.0])
+    """
+
+    def __init__(self, aabb: Sequence[float], resolution: int = 64, num_samples: int = 32,
+                 density_scale: float = 20.0, initial_density: float = 0.01, floor_resolution: Optional[int] = None,
+                 floor_height: float = 0.0):
+        super().__init__()
+        box = check_aabb(aabb)
+        check_positive_int("resolution", resolution)
+        check_positive_int("num_samples", num_samples)
+        if resolution < 2 or num_samples < 2:
+            raise ValueError(f"resolution and num_samples must be >= 2, got {resolution} and {num_samples}")
+        self.register_buffer("aabb", box, persistent=False)
+        self.register_buffer("center", (box[:3] + box[3:]) / 2, persistent=False)
+        self.register_buffer("half_extent", (box[3:] - box[:3]) / 2, persistent=False)
+        self.num_samples = int(num_samples)
+        self.field = VoxelField([-2.0, -2.0, -2.0, 2.0, 2.0, 2.0], resolution, sh_degree=0,
+                                density_scale=density_scale, initial_density=initial_density)
+        # the floor: an opaque plane that ends the rays going down (its texture a GroundBackground's)
+        self.floor = None if floor_resolution is None else GroundBackground(aabb, floor_resolution, (2, 2), floor_height)
+
+    def start_distance(self, directions: torch.Tensor, origins: torch.Tensor) -> torch.Tensor:
+        """``(N,)`` distances along each ray where the outside begins: the box's exit, or 0 for a ray that misses it."""
+        inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+        t0 = (self.aabb[:3] - origins) * inv
+        t1 = (self.aabb[3:] - origins) * inv
+        t_enter = torch.minimum(t0, t1).amax(dim=-1)
+        t_exit = torch.maximum(t0, t1).amin(dim=-1)
+        hit = (t_exit > t_enter) & (t_exit > 0)
+        # a ray beside the box starts where it passes the box's centre: the space between a camera
+        # and the scene is free, and samples there would let floaters explain single photos
+        t_closest = ((self.center - origins) * directions).sum(-1).clamp_min(0.0)
+        return torch.where(hit, t_exit, t_closest)
+
+    def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
+        check_last_dims("directions", directions, (3,))
+        if origins is None:
+            raise ValueError("ContractedBackground needs the rays' origins")
+        check_last_dims("origins", origins, (3,))
+        lead = directions.shape[:-1]
+        d = directions.reshape(-1, 3).float()
+        o = origins.reshape(-1, 3).float().expand_as(d)
+        n, s = d.shape[0], self.num_samples
+        scale = self.half_extent.max()
+        t0 = self.start_distance(d, o)
+        # u in [0, u_end): t = t0 + scale u / (1 - u) runs from t0 to 1000 half-sides (u_max), or to
+        # the floor; jittered within each bin in training
+        u_max = 1000.0 / 1001.0
+        u_end = torch.full_like(t0, u_max)
+        if self.floor is not None:
+            t_floor = self.floor.floor_distance(d, o)
+            on_floor = torch.isfinite(t_floor)
+            gap = (torch.where(on_floor, t_floor, t0) - t0).clamp_min(0.0)
+            u_end = torch.where(on_floor, (gap / (scale + gap)).clamp(max=u_max), u_end)
+        u = torch.arange(s, device=d.device, dtype=d.dtype).expand(n, s)
+        u = (u + (torch.rand(n, s, device=d.device) if self.training else 0.5)) * (u_end[:, None] / s)
+        t = t0[:, None] + scale * u / (1 - u)
+        x = contract((o[:, None, :] + t[..., None] * d[:, None, :] - self.center) / self.half_extent)
+        # the last sample is opaque: the floor where the ray meets it, else the cube's surface (infinity)
+        x = torch.cat([x, contract(d[:, None, :] / self.half_extent * 1e9)], dim=1)
+        deltas = torch.cat([(x[:, 1:-1] - x[:, :-2]).norm(dim=-1), (x[:, -2] - x[:, -3]).norm(dim=-1)[:, None]], dim=1)
+        idx, w, _ = self.field.lookup(x.reshape(-1, 3))
+        sigma = self.field.density_at(idx, w, torch.ones(idx.shape[0], dtype=torch.bool, device=d.device)).view(n, s + 1)
+        weights = volume_weights(sigma[:, :-1], deltas)
+        weights = torch.cat([weights, (1 - weights.sum(dim=1, keepdim=True)).clamp_min(0.0)], dim=1)
+        rgb = self.field.rgb_at(idx, w, None).view(n, s + 1, 3)
+        if self.floor is not None:
+            hit_xy = o[:, :2] + torch.where(on_floor, t_floor, torch.zeros_like(t_floor))[:, None] * d[:, :2]
+            last = torch.where(on_floor[:, None], self.floor.floor_colour(hit_xy), rgb[:, -1])
+            rgb = torch.cat([rgb[:, :-1], last[:, None]], dim=1)
+        return (weights[..., None] * rgb).sum(dim=1).reshape(*lead, 3)

@@ -81,3 +81,24 @@ def test_grid_field_fits_a_small_image_quickly():
         opt.step()
     psnr = -10 * torch.log10(F.mse_loss(field(uv), img)).item()
     assert psnr > 30, psnr
+
+
+def test_total_variation_matches_forward_differences():
+    """DenseGrid.total_variation over all vertices is the sum of squared forward differences over vertices and channels."""
+    from toolkit.encodings import DenseGrid
+
+    g = DenseGrid((5, 6, 7), 3, init_std=1.0)
+    vol = g.table.detach().view(5, 6, 7, 3)
+    expected = sum(torch.diff(vol, dim=a).square().sum() for a in range(3)) / (5 * 6 * 7) / 3
+    torch.testing.assert_close(g.total_variation(), expected)
+    # a random subset estimates it without bias (mean of many draws within 3 %)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        est = torch.stack([g.total_variation(64, generator=gen) for _ in range(400)]).mean()
+        expected = expected.detach()
+    assert abs(float(est) / float(expected) - 1) < 0.03, (float(est), float(expected))
+    # and it is differentiable in the table: a constant grid has zero TV and zero gradient
+    c = DenseGrid((4, 4, 4), 2, init_value=0.7)
+    tv = c.total_variation()
+    tv.backward()
+    assert float(tv) == 0.0 and float(c.table.grad.abs().max()) == 0.0

@@ -8,7 +8,8 @@ occupied samples' grid corners and densities once, uses the densities for early 
 and renders them packed with the one rendering kernel (:mod:`toolkit.rendering`). Training hooks:
 ``before_step`` (the occupancy update, and coarse sampling while the grid warms up),
 ``param_groups`` (fused Adam for the big tables) and ``loss_dict`` (colour MSE and a small sparsity
-regulariser: without it, black haze in front of the black background keeps cells occupied).
+regulariser: without it, black haze in front of the black background keeps cells occupied; and
+optionally total variation of the tables).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import DirectionalBackground, GroundBackground, VoxelField
+from ..fields import ContractedBackground, DirectionalBackground, GroundBackground, VoxelField
 from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
@@ -56,7 +57,8 @@ class VoxelModel(RadianceFieldModel):
 
     def __init__(self, field: VoxelField, occupancy: OccupancyGrid, num_samples: int = 256,
                  background: Optional[Iterable[float]] = None, grid_lr_scale: float = 1.0, warmup_samples: int = 0,
-                 sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None):
+                 sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None,
+                 tv_weight: float = 0.0, tv_color_weight: float = 0.0, tv_vertices: int = 65536):
         if not isinstance(field, VoxelField):
             raise TypeError(f"VoxelModel needs a VoxelField, got {type(field).__name__}; "
                             "use RadianceFieldModel(field, sample_filter=OccupancyGrid(...)) for other fields")
@@ -67,6 +69,11 @@ class VoxelModel(RadianceFieldModel):
         if not sparsity_weight >= 0:
             raise ValueError(f"sparsity_weight must be >= 0, got {sparsity_weight}")
         self.sparsity_weight = float(sparsity_weight)
+        for name, v in (("tv_weight", tv_weight), ("tv_color_weight", tv_color_weight)):
+            if not v >= 0:
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        self.tv_weight, self.tv_color_weight = float(tv_weight), float(tv_color_weight)
+        self.tv_vertices = check_nonnegative_int("tv_vertices", tv_vertices)
         self.grid_lr_scale = float(grid_lr_scale)
 
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
@@ -124,6 +131,10 @@ class VoxelModel(RadianceFieldModel):
         losses = {"rgb": F.mse_loss(outputs["rgb"], target)}
         if "sparsity" in outputs:
             losses["sparsity"] = self.sparsity_weight * outputs["sparsity"]
+        if self.training and self.tv_weight > 0:
+            losses["tv"] = self.tv_weight * self.field.density_grid.total_variation(self.tv_vertices or None)
+        if self.training and self.tv_color_weight > 0:
+            losses["tv_color"] = self.tv_color_weight * self.field.color_grid.total_variation(self.tv_vertices or None)
         return losses
 
     def before_step(self, step: int) -> None:
@@ -157,6 +168,11 @@ VOXEL_DEFAULTS = {
     "occupancy_warmup_steps": 64,
     "warmup_samples": 48,
     "sparsity_weight": 1e-2,
+    # total variation of the raw density and colour tables over tv_vertices random vertices a step
+    # (Plenoxels, DVGO): smooths what few rays constrain (real captures)
+    "tv_weight": 0.0,
+    "tv_color_weight": 0.0,
+    "tv_vertices": 65536,
     "early_stop_eps": 1e-4,
     "background": None,
     # what lies outside the box: "none" (a colour: black or the dataset's), "directional" (a learned
@@ -165,6 +181,8 @@ VOXEL_DEFAULTS = {
     "background_model": "none",
     "background_resolution": [64, 128],
     "ground_resolution": 256,
+    "outer_resolution": 64,
+    "outer_samples": 32,
     # training (read by toolkit.pipelines.train_nerf)
     "batch_rays": 4096,
     "lr": 0.1,
@@ -198,7 +216,8 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                         warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
     return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
                       warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
-                      background_field=background_field(cfg))
+                      background_field=background_field(cfg), tv_weight=cfg["tv_weight"],
+                      tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"])
 
 
 def background_field(cfg: dict) -> Optional[nn.Module]:
@@ -215,7 +234,10 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
         return DirectionalBackground(cfg.get("background_resolution", (64, 128)))
     if kind == "ground":
         return GroundBackground(cfg["aabb"], cfg.get("ground_resolution", 256), cfg.get("background_resolution", (64, 128)))
-    raise ValueError(f"background_model must be 'none', 'directional' or 'ground', got {kind!r}")
+    if kind in ("contracted", "room"):
+        return ContractedBackground(cfg["aabb"], cfg.get("outer_resolution", 64), cfg.get("outer_samples", 32),
+                                    floor_resolution=cfg.get("ground_resolution", 256) if kind == "room" else None)
+    raise ValueError(f"background_model must be 'none', 'directional', 'ground', 'contracted' or 'room', got {kind!r}")
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
