@@ -184,6 +184,7 @@ def validate_config(cfg: dict) -> dict:
 
 
 def _train(args) -> int:
+    from .. import distributed
     from ..data import load_dataset
     from ..models import model_config
     from .run_folder import check_resume_settings
@@ -213,10 +214,13 @@ def _train(args) -> int:
         dataset.far = args.far if args.far is not None else dataset.far
         if not 0 <= dataset.near < dataset.far:
             raise ToolkitError(f"need 0 <= near < far, got {dataset.near}, {dataset.far}")
-    res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
-                     val_views=args.val_views, checkpoint_every=args.checkpoint_every,
-                     checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
-                     seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
+    with distributed.session():  # under torchrun: one rank of a data-parallel run (docs/distributed.md)
+        res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
+                         val_views=args.val_views, checkpoint_every=args.checkpoint_every,
+                         checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
+                         seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
+        if not distributed.is_main():
+            return 130 if res.interrupted else 0
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
           f"val PSNR {val}; wrote {args.out}/metrics.csv, psnr.png, val/, checkpoint.pt")
@@ -230,6 +234,7 @@ MAX_SCALE = 16.0  # --scale: at most 16x the trained resolution (256x the pixels
 def _render(args) -> int:
     import torch
 
+    from .. import distributed
     from ..cameras import Cameras
     from ..data import load_dataset
     from .render import model_from_checkpoint, render_path, scene_orbit
@@ -257,8 +262,9 @@ def _render(args) -> int:
         cams = cams.resize(max(1, round(H * args.scale)), max(1, round(W * args.scale)))
     bg = args.background if args.background else scene.get("background")
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
-    written = render_path(model, cams, scene["near"], scene["far"], args.out, outputs, background, args.acc_thresh,
-                          chunk=args.chunk, progress=not args.quiet, fps=args.fps)
+    with distributed.session("cpu"):  # under torchrun the ranks share the frames
+        written = render_path(model, cams, scene["near"], scene["far"], args.out, outputs, background, args.acc_thresh,
+                              chunk=args.chunk, progress=not args.quiet, fps=args.fps)
     for k, paths in written.items():
         print(f"{k}: {len(cams)} frames in {Path(args.out) / k}/, video {paths[-1] if paths[-1].suffix == '.mp4' else paths[-1]}")
     return 0
@@ -266,6 +272,7 @@ def _render(args) -> int:
 
 # ---------------------------------------------------------------- eval
 def _eval(args) -> int:
+    from .. import distributed
     from .evaluate import evaluate_checkpoint
 
     data = args.data
@@ -275,8 +282,10 @@ def _eval(args) -> int:
         data = load_checkpoint(args.checkpoint).get("scene", {}).get("data")
         if not data:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
-    result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr)
-    print(json.dumps(result))
+    with distributed.session("cpu"):  # under torchrun the ranks share the views
+        result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr)
+    if result is not None:  # rank 0 (or the only process)
+        print(json.dumps(result))
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
+from .. import distributed as dist
 from ..data import SceneDataset, load_dataset
 from ..errors import ToolkitError
 from ..metrics import psnr, ssim
@@ -26,6 +27,10 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     tables; ``ssim_window`` says so; ``None`` for images smaller than the window),
     ``psnr_per_image``, ``seconds_per_frame``.
 
+    Under torchrun (:mod:`toolkit.distributed`) the ranks score every ``world``-th view each and
+    rank 0 returns the report of all views (``seconds_per_frame``: the group's wall clock over the
+    views); the other ranks return ``None``.
+
     Example:
         >>> import tempfile, os
         >>> from toolkit.cameras import Cameras, orbit_poses
@@ -46,20 +51,24 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     if sp.images is None or len(sp) == 0:
         raise ToolkitError(f"the {split!r} split of {dataset.source} has no images to compare against")
     scene = ckpt["scene"]
-    if (sp.cameras.height, sp.cameras.width) != (scene["height"], scene["width"]):
+    if (sp.cameras.height, sp.cameras.width) != (scene["height"], scene["width"]) and dist.is_main():
         print(f"note: evaluating at {sp.cameras.height}x{sp.cameras.width}; the model was trained at {scene['height']}x{scene['width']}",
               file=notes or sys.stderr)
     bg = scene.get("background")
     import torch
 
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
-    psnrs, ssims, t0 = [], [], time.perf_counter()
-    for i in range(len(sp)):
+    scores, t0 = [], time.perf_counter()
+    for i in dist.shard(len(sp)):
         out = model.render_image(sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
-        psnrs.append(psnr(out["rgb"], sp.images[i]))
-        if min(sp.cameras.height, sp.cameras.width) >= SSIM_WINDOW:
-            ssims.append(ssim(out["rgb"], sp.images[i], SSIM_WINDOW))
+        scores.append((psnr(out["rgb"], sp.images[i]),
+                       ssim(out["rgb"], sp.images[i], SSIM_WINDOW) if min(sp.cameras.height, sp.cameras.width) >= SSIM_WINDOW else None))
+    scores = dist.gather_to_main(len(sp), scores)  # every view, in order, on rank 0
     elapsed = time.perf_counter() - t0
+    if scores is None:
+        return None
+    psnrs = [p for p, _ in scores]
+    ssims = [s for _, s in scores if s is not None]
     return {
         "split": split,
         "num_images": len(sp),

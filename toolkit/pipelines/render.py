@@ -9,6 +9,7 @@ from typing import Iterable, Optional, Sequence
 import numpy as np
 import torch
 
+from .. import distributed as dist
 from ..cameras import Cameras, orbit_poses
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
@@ -95,6 +96,9 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
     video's depths, the same range for every frame; rays whose opacity is below ``acc_thresh``
     (default 1e-3) are masked (black). Returns ``{output: [paths]}``.
 
+    Under torchrun (:mod:`toolkit.distributed`) the ranks render every ``world``-th frame each, and
+    rank 0 gathers them and writes the same files one process writes; the other ranks return ``{}``.
+
     Example:
         >>> import tempfile
         >>> model = build_model({"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4})
@@ -109,7 +113,7 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
     out_dir = Path(out_dir)
     need = set(outputs) | ({"opacity"} if "depth" in outputs else set())
     frames: dict[str, list] = {k: [] for k in outputs}
-    for i in tqdm(range(len(cameras)), desc="render", disable=not progress, unit="frame"):
+    for i in tqdm(dist.shard(len(cameras)), desc="render", disable=not progress or not dist.is_main(), unit="frame"):
         out = model.render_image(cameras, i, near, far, tuple(sorted(need)), chunk, background)
         for k in outputs:
             if k == "rgb":
@@ -120,6 +124,11 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
             else:
                 img = to_uint8(out[k][..., 0:1].expand(*out[k].shape[:-1], 3))
             frames[k].append(img)
+    if dist.is_distributed():  # every frame, in order, on rank 0
+        gathered = dist.gather_to_main(len(cameras), [{k: frames[k][j] for k in outputs} for j in range(len(frames[outputs[0]]))])
+        if gathered is None:
+            return {}
+        frames = {k: [g[k] for g in gathered] for k in outputs}
     if "depth" in frames:
         lo, hi = _depth_range(frames["depth"], near, far)
         frames["depth"] = [colorize(d, lo, hi, m) for d, m in frames["depth"]]

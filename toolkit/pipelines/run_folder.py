@@ -11,7 +11,8 @@
   the folder puts the previous run back first.
 * ``resume`` is refused when the checkpoint cannot be continued: entries missing, or another dataset.
 
-:func:`guarded` applies all of this to :func:`toolkit.pipelines.train_nerf.train_nerf`.
+:func:`guarded` applies all of this to :func:`toolkit.pipelines.train_nerf.train_nerf`. Under torchrun
+only rank 0 holds the folder (the lock, the checks, the undo); the other ranks wait for its verdict.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from .. import distributed
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
 
@@ -340,8 +342,20 @@ def guarded(train):
         bound.apply_defaults()
         a = bound.arguments
         check_dataset(a["dataset"])
+        if not distributed.is_main():  # rank 0 holds the folder; the others train once it has taken it
+            verdict = distributed.broadcast_object(None)
+            if verdict is not None:
+                raise ToolkitError(f"rank 0 refused the run: {verdict}")
+            return train(*bound.args, **bound.kwargs)
         check = (lambda out: check_resume(out / "checkpoint.pt", a["dataset"])) if a.get("resume") else None
-        with run_folder(a["out_dir"], resume=a.get("resume", False), overwrite=a.get("overwrite", False), check=check):
+        with contextlib.ExitStack() as stack:
+            try:
+                stack.enter_context(run_folder(a["out_dir"], resume=a.get("resume", False),
+                                               overwrite=a.get("overwrite", False), check=check))
+            except BaseException as e:
+                distributed.broadcast_object(str(e) or type(e).__name__)
+                raise
+            distributed.broadcast_object(None)
             return train(*bound.args, **bound.kwargs)
 
     return wrapper

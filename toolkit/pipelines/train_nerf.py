@@ -16,6 +16,11 @@ Written to ``out_dir``:
   config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
   exactly from it;
 * ``val/step_XXXXXX.png`` (prediction beside ground truth) at each validation; ``psnr.png`` curves.
+
+Under ``torchrun`` (a process group of several ranks, :mod:`toolkit.distributed`) every rank trains
+on its own ``batch_rays`` rays from its own generator, the gradients are averaged over the ranks
+before each step, and rank 0 alone writes the files above (``metrics.csv`` reports the mean loss
+over the ranks' batches). ``docs/distributed.md`` describes what resuming by another world size keeps.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import torch
 
 from .._atomic import atomic_path
 from .._checks import value_checks
+from .. import distributed as dist
 from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
@@ -212,9 +218,10 @@ def train_nerf(
     if checkpoint_minutes is not None and not checkpoint_minutes > 0:
         raise ValueError(f"checkpoint_minutes must be positive, got {checkpoint_minutes}")
     checkpoint_every = checkpoint_every or val_every
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = dist.local_device(device)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if dist.is_main():
+        out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics_path = out_dir / "checkpoint.pt", out_dir / "metrics.csv"
 
     cfg = model_config(config["model"], **{k: v for k, v in config.items() if k != "model"})
@@ -230,11 +237,12 @@ def train_nerf(
     model = build_model(cfg).to(device)
     lr0 = float(cfg["lr"])
     optimizer = _make_optimizer(model, lr0)
-    generator = torch.Generator().manual_seed(seed)
+    generator = torch.Generator().manual_seed(dist.rank_seed(seed))
     start_step, seconds, history = 0, 0.0, []
 
-    if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, map_location=device)
+    # rank 0 reads the checkpoint and hands it to the others (the run folder need not be shared)
+    ckpt = dist.broadcast_object(load_checkpoint(ckpt_path) if resume and dist.is_main() and ckpt_path.exists() else None)
+    if ckpt is not None:
         if ckpt.get("config", {}).get("model") != cfg["model"]:
             raise ToolkitError(f"{ckpt_path} is from a {ckpt.get('config', {}).get('model')!r} model, not {cfg['model']!r}")
         cfg = ckpt["config"]
@@ -246,11 +254,18 @@ def train_nerf(
         optimizer = _make_optimizer(model, lr0)
         optimizer.load_state_dict(ckpt["optimizer"])
         start_step, seconds, history = int(ckpt["step"]), float(ckpt["seconds"]), list(ckpt["history"])
-        generator.set_state(ckpt["generator_state"])
+        states = ckpt.get("generator_states") or [ckpt["generator_state"]]  # one per rank; older runs: one
+        if len(states) == dist.world_size():
+            generator.set_state(states[dist.rank()])
+        else:  # written by another number of ranks: fresh per-rank streams, the same for the same world size
+            generator.manual_seed(dist.rank_seed(seed, step=start_step))
         torch.set_rng_state(ckpt["torch_rng_state"])
     elif resume:
         raise ToolkitError(f"nothing to resume: {ckpt_path} does not exist")
-    _write_metrics(metrics_path, history)
+    dist.broadcast_module(model)  # every rank starts from rank 0's weights and buffers
+    reduce_grads = dist.GradientAllReduce(model.parameters())
+    if dist.is_main():
+        _write_metrics(metrics_path, history)
 
     train = dataset.split("train")
     if train.images is None:
@@ -271,18 +286,24 @@ def train_nerf(
 
     last_checkpoint = time.monotonic()
 
-    def checkpoint(step: int) -> None:
+    def checkpoint(step: int, gather: bool = True) -> None:
+        # every rank's ray generator, so the same number of ranks continues bit-identically; not after
+        # an interrupt, where the ranks may stand at different points (a collective could hang)
         nonlocal last_checkpoint
         last_checkpoint = time.monotonic()
+        states = dist.gather_objects(generator.get_state()) if gather or dist.world_size() == 1 else None
+        if not dist.is_main():
+            return
         save_checkpoint(ckpt_path, {
             "config": cfg, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "seconds": seconds, "history": history, "scene": scene, "generator_state": generator.get_state(),
-            "torch_rng_state": torch.get_rng_state(),
+            "torch_rng_state": torch.get_rng_state(), "world_size": dist.world_size(),
+            **({"generator_states": states} if states else {}),
         })
 
     from tqdm import tqdm
 
-    bar = tqdm(total=steps, initial=start_step, disable=not progress, unit="step", dynamic_ncols=True,
+    bar = tqdm(total=steps, initial=start_step, disable=not progress or not dist.is_main(), unit="step", dynamic_ncols=True,
                desc=f"train {cfg['model']}")
     step, last_val, interrupted = start_step, None, False
     model.train()
@@ -307,12 +328,18 @@ def train_nerf(
             loss = sum(losses.values())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            reduce_grads()  # the mean gradient over the ranks (no-op in one process)
             optimizer.step()
             seconds += time.perf_counter() - t0
+            due = checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes
+            if dist.is_distributed():  # rank 0's clock decides the budget, the schedule and timed checkpoints
+                seconds, due = dist.broadcast_floats(seconds, float(due))
             last = step == steps or (minutes is not None and seconds >= minutes * 60)
             is_val = has_val and (step % val_every == 0 or last)  # the final step is always validated
             if step % log_every == 0 or is_val or step == 1:
-                row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3),
+                loss_value, mse_value = dist.all_mean(loss.item(), mse.item())
+            if (step % log_every == 0 or is_val or step == 1) and dist.is_main():
+                row = {"step": step, "seconds": round(seconds, 3), "loss": loss_value, "train_psnr": round(mse_to_psnr(mse_value), 3),
                        "val_psnr": None, "lr": float(f"{lr:.6g}")}
                 if is_val:
                     last_val, _, renders = validate(model, dataset, views, background)
@@ -327,8 +354,7 @@ def train_nerf(
                 if minutes is not None:  # the time budget's ETA (tqdm's own ETA covers the step budget)
                     info["time_left"] = f"{max(0.0, minutes * 60 - seconds) / 60:.1f}min"
                 bar.set_postfix(info)
-            if step % checkpoint_every == 0 or (
-                    checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes):
+            if step % checkpoint_every == 0 or due:
                 checkpoint(step)
             bar.update(1)
     except KeyboardInterrupt:
@@ -337,7 +363,7 @@ def train_nerf(
         bar.close()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    checkpoint(step)
-    if history:
+    checkpoint(step, gather=not interrupted)
+    if history and dist.is_main():
         plot_curves(out_dir / "psnr.png", history, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF")
     return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted)
