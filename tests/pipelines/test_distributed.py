@@ -9,7 +9,9 @@ gradient averaging, the broadcast clock and the occupancy updates are the real o
 
 from __future__ import annotations
 
+import datetime
 import os
+import time
 
 import pytest
 import torch
@@ -58,19 +60,34 @@ def _patch(setattr_):
     setattr_(train_module, "build_model", _no_jitter)
 
 
-def _train(data, cfg, out, steps=STEPS):
+def _train(data, cfg, out, steps=STEPS, resume=False):
+    # the lr decays over STEPS whatever the stop, so a run stopped early and resumed follows the same schedule
     return train_module.train_nerf(load_dataset(data), cfg, out, steps=steps, val_every=STEPS, progress=False,
-                                   checkpoint_minutes=None, device="cpu")
+                                   checkpoint_minutes=None, device="cpu", lr_decay_steps=STEPS, resume=resume)
 
 
 def _rank_main(rank, world, folder, data):
     torch.set_num_threads(1)
-    tdist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=world)
+    # a deadlock (ranks that disagree on the step count) fails in a minute instead of gloo's 30
+    tdist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=world,
+                             timeout=datetime.timedelta(seconds=60))
     try:
         _patch(setattr)
         for name, cfg in CONFIGS.items():
             res = _train(data, cfg, os.path.join(folder, f"run-{name}"))
             torch.save({k: v.clone() for k, v in res.model.state_dict().items()}, os.path.join(folder, f"{name}-rank{rank}.pt"))
+        # with the trainer's own per-rank ray streams (and jitter): straight through, and stopped then resumed
+        train_module.PixelRaySampler, train_module.build_model = PixelRaySampler, build_model
+        for name, stop in (("straight", STEPS), ("stopped", 3)):
+            _train(data, CONFIGS["vanilla"], os.path.join(folder, f"run-{name}"), steps=stop)
+        _train(data, CONFIGS["vanilla"], os.path.join(folder, "run-stopped"), resume=True)
+        # a time budget, with validations (rank 0 only, outside the clock) that the other rank waits
+        # for inside its next step: its own clock would run out steps before rank 0's
+        validate = train_module.validate
+        train_module.validate = lambda *a, **k: (time.sleep(0.2), validate(*a, **k))[1]
+        res = train_module.train_nerf(load_dataset(data), CONFIGS["vanilla"], os.path.join(folder, "run-minutes"), steps=None,
+                                      minutes=0.02, val_every=10, progress=False, checkpoint_minutes=None, device="cpu")
+        torch.save({"step": res.step, "seconds": res.seconds}, os.path.join(folder, f"minutes-rank{rank}.pt"))
     finally:
         tdist.destroy_process_group()
 
@@ -118,3 +135,26 @@ def test_the_ranks_checkpoint_holds_every_ranks_ray_stream(two_rank_runs):
     assert not torch.equal(ckpt["generator_states"][0], ckpt["generator_states"][1])  # seed + rank: two streams
     # rank 0 alone wrote: one metrics file, no lock or backup left behind
     assert sorted(p.name for p in (folder / "run-vanilla").iterdir()) == ["checkpoint.pt", "metrics.csv", "psnr.png", "val"]
+
+
+def test_a_run_resumed_by_as_many_ranks_continues_bit_identically(two_rank_runs):
+    folder, _ = two_rank_runs
+    straight = torch.load(folder / "run-straight" / "checkpoint.pt", weights_only=True)
+    resumed = torch.load(folder / "run-stopped" / "checkpoint.pt", weights_only=True)
+    assert straight["step"] == resumed["step"] == STEPS
+    for k, v in straight["model"].items():
+        assert torch.equal(v, resumed["model"][k]), k
+    for a, b in zip(straight["generator_states"], resumed["generator_states"]):
+        assert torch.equal(a, b)
+    # and the per-rank streams were in use: these runs differ from the shared-ray runs above
+    other = torch.load(folder / "vanilla-rank0.pt", weights_only=True)
+    assert not all(torch.equal(v, other[k]) for k, v in straight["model"].items())
+
+
+def test_a_time_budget_ends_on_the_same_step_on_every_rank(two_rank_runs):
+    folder, _ = two_rank_runs
+    ends = [torch.load(folder / f"minutes-rank{r}.pt", weights_only=True) for r in range(RANKS)]
+    assert ends[0]["step"] == ends[1]["step"] > 10  # rank 0's clock, broadcast, decided for both
+    assert ends[0]["seconds"] == ends[1]["seconds"] >= 0.02 * 60
+    ckpt = torch.load(folder / "run-minutes" / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == ends[0]["step"]

@@ -254,7 +254,8 @@ def train_nerf(
         optimizer = _make_optimizer(model, lr0)
         optimizer.load_state_dict(ckpt["optimizer"])
         start_step, seconds, history = int(ckpt["step"]), float(ckpt["seconds"]), list(ckpt["history"])
-        states = ckpt.get("generator_states") or [ckpt["generator_state"]]  # one per rank; older runs: one
+        # one ray stream per rank; a single-process run's checkpoint holds its one stream as generator_state
+        states = ckpt.get("generator_states") or ([ckpt["generator_state"]] if ckpt.get("world_size", 1) == 1 else [])
         if len(states) == dist.world_size():
             generator.set_state(states[dist.rank()])
         else:  # written by another number of ranks: fresh per-rank streams, the same for the same world size
