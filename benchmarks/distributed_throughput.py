@@ -4,7 +4,9 @@ For each preset the same global batch is trained on Lego 200x200 (a) in one proc
 threads and (b) as two torchrun ranks (gloo, one thread each) with half the batch each, the
 gradients averaged by :class:`toolkit.distributed.GradientAllReduce` (or, with ``--ddp``, by
 ``DistributedDataParallel``). Each rank times every step and its two collectives (the gradient
-all-reduce and the trainer's per-step clock broadcast); rank 0 reports the medians.
+all-reduce and the trainer's per-step clock broadcast; both include waiting for the slower rank),
+then times the all-reduce of the same bytes alone after a barrier (``pure_allreduce_ms``); rank 0
+reports the medians.
 
 It also writes the communication each preset's *default* model needs a step (bytes all-reduced, the
 ring all-reduce's traffic per rank, and the seconds that takes at 10 and 100 Gbit/s).
@@ -111,10 +113,21 @@ def worker(args) -> None:
             times.append(t4 - t0)
             reduces.append(t2 - t1)
             clocks.append(t4 - t3)
+    pure = 0.0
+    if distributed.is_distributed():  # the all-reduce alone: after a barrier, so no rank waits for another's compute
+        import torch.distributed as tdist
+
+        flat, runs = torch.zeros(reduce.bytes_per_step // 4), []
+        for _ in range(5):
+            tdist.barrier()
+            t0 = time.perf_counter()
+            tdist.all_reduce(flat)
+            runs.append(time.perf_counter() - t0)
+        pure = statistics.median(runs)
     if r == 0:
         med = statistics.median(times)
         print(json.dumps({"step_s": med, "allreduce_s": statistics.median(reduces), "clock_s": statistics.median(clocks),
-                          "bytes_per_step": reduce.bytes_per_step, "steps": args.steps}))
+                          "pure_allreduce_s": pure, "bytes_per_step": reduce.bytes_per_step, "steps": args.steps}))
     if distributed.is_distributed():
         import torch.distributed as tdist
 
@@ -142,6 +155,7 @@ def main() -> None:
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "lego_200x200.npz"))
     p.add_argument("--steps", type=int, help="timed steps (default per preset)")
     p.add_argument("--ddp", action="store_true", help="also time DistributedDataParallel instead of the explicit all-reduce")
+    p.add_argument("--configs", nargs="+", help="only these of 1x1 1x2 2x1 2x1-ddp (default: all)")
     p.add_argument("--tag", default="distributed_throughput")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--preset", help=argparse.SUPPRESS)
@@ -163,6 +177,7 @@ def main() -> None:
     for preset in args.presets:
         steps = args.steps or STEPS[preset]
         modes = [("1x1", 1, 1, False), ("1x2", 1, 2, False), ("2x1", 2, 1, False)] + ([("2x1-ddp", 2, 1, True)] if args.ddp else [])
+        modes = [m for m in modes if not args.configs or m[0] in args.configs]
         for label, nproc, threads, ddp in modes:
             load = os.getloadavg()[0]
             res = run_config(preset, nproc, threads, args.data, steps, ddp)
@@ -170,7 +185,7 @@ def main() -> None:
             row = {"preset": preset, "config": label, "global_batch": rays, "steps": steps,
                    "steps_per_s": round(1.0 / res["step_s"], 3), "rays_per_s": round(rays / res["step_s"], 1),
                    "step_ms": round(1e3 * res["step_s"], 2), "allreduce_ms": round(1e3 * res["allreduce_s"], 2),
-                   "clock_ms": round(1e3 * res["clock_s"], 3),
+                   "clock_ms": round(1e3 * res["clock_s"], 3), "pure_allreduce_ms": round(1e3 * res["pure_allreduce_s"], 2),
                    "comm_share": round((res["allreduce_s"] + res["clock_s"]) / res["step_s"], 4) if nproc > 1 else 0.0,
                    "bytes_per_step": res["bytes_per_step"], "load_1min": round(load, 2)}
             print(row, flush=True)

@@ -35,9 +35,9 @@ from typing import Optional
 
 import torch
 
+from .. import distributed as dist
 from .._atomic import atomic_path
 from .._checks import value_checks
-from .. import distributed as dist
 from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
