@@ -66,12 +66,26 @@ def _train(data, cfg, out, steps=STEPS, resume=False):
                                    checkpoint_minutes=None, device="cpu", lr_decay_steps=STEPS, resume=resume)
 
 
+def _helpers(rank, folder):
+    # a gradient on rank 0 only is averaged (halved) on both; one on no rank stays None
+    a, b = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))
+    if rank == 0:
+        a.grad = torch.tensor([2.0, 4.0, 6.0])
+    distributed.GradientAllReduce([a, b])()
+    # 5 items over 2 ranks (3 and 2) come back in order on rank 0
+    items = [f"item{i}" for i in distributed.shard(5)]
+    torch.save({"a": a.grad, "b_is_none": b.grad is None, "gathered": distributed.gather_to_main(5, items),
+                "floats": distributed.broadcast_floats(float(rank) + 0.5), "mean": distributed.all_mean(float(rank))},
+               os.path.join(folder, f"helpers-rank{rank}.pt"))
+
+
 def _rank_main(rank, world, folder, data):
     torch.set_num_threads(1)
     # a deadlock (ranks that disagree on the step count) fails in a minute instead of gloo's 30
     tdist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=world,
                              timeout=datetime.timedelta(seconds=60))
     try:
+        _helpers(rank, folder)
         _patch(setattr)
         for name, cfg in CONFIGS.items():
             res = _train(data, cfg, os.path.join(folder, f"run-{name}"))
@@ -158,3 +172,12 @@ def test_a_time_budget_ends_on_the_same_step_on_every_rank(two_rank_runs):
     assert ends[0]["seconds"] == ends[1]["seconds"] >= 0.02 * 60
     ckpt = torch.load(folder / "run-minutes" / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == ends[0]["step"]
+
+
+def test_the_collectives_average_gather_and_broadcast(two_rank_runs):
+    folder, _ = two_rank_runs
+    got = [torch.load(folder / f"helpers-rank{r}.pt", weights_only=True) for r in range(RANKS)]
+    for g in got:
+        assert g["a"].tolist() == [1.0, 2.0, 3.0] and g["b_is_none"]
+        assert g["floats"] == (0.5,) and g["mean"] == (0.5,)
+    assert got[0]["gathered"] == [f"item{i}" for i in range(5)] and got[1]["gathered"] is None
