@@ -29,7 +29,12 @@ from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
 from .rendering import volume_weights
 
 __all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground",
-           "ContractedBackground", "contract", "get_density_activation"]
+           "ContractedBackground", "contract", "get_density_activation", "BACKGROUND_MODELS"]
+
+#: what a model may put outside its scene box (``background_model``): nothing (a colour), a colour by
+#: direction, the floor plane + a colour by direction, a contracted 3D outside, or the contracted
+#: outside ended by the floor plane (a capture on a floor: what ``toolkit capture`` asks for)
+BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 
 
 class MLP(nn.Module):

@@ -48,7 +48,7 @@ def test_npz_layout(tmp_path):
     with np.load(p) as z:
         assert set(z.files) == {"images_train", "c2ws_train", "images_val", "c2ws_val", "c2ws_test", "focal", "K",
                                 "near", "far", "aabb", "background_model"}
-        assert str(z["background_model"]) == "ground"
+        assert str(z["background_model"]) == "room"
     json.dumps(report)  # JSON-ready
 
 

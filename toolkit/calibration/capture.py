@@ -12,7 +12,8 @@ The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) floa
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
 ``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units),
-``background_model`` (``"ground"``: outside the box, the floor z = 0 and the room by view direction).
+``background_model`` (``"room"``: outside the box, a contracted 3D room whose rays going down end
+on the floor z = 0; see :class:`toolkit.fields.ContractedBackground`).
 """
 
 from __future__ import annotations
@@ -486,9 +487,9 @@ def capture_dataset(
         "near": np.float32(near),
         "far": np.float32(far),
         "aabb": np.asarray(box["aabb"], dtype=np.float32),
-        # a real capture sees the floor and the room beyond any box: models learn the floor (the tag's
-        # plane) as a contracted texture and the room as a colour by view direction (docs/capture.md)
-        "background_model": np.array("ground"),
+        # a real capture sees the floor and the room beyond any box: models learn the room as a
+        # contracted voxel field and the floor (the tag's plane) as a texture (docs/capture.md)
+        "background_model": np.array("room"),
     }
     n_photos = len(paths)
     report = {

@@ -47,9 +47,10 @@ class SceneDataset:
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` in world units, or ``None``
             (unknown: models fall back to their preset's box).
         background_model: how a model should treat what lies outside the box: ``None`` (the
-            images have a plain background, e.g. Lego's black), ``"directional"`` (a colour by
-            view direction) or ``"ground"`` (a capture on a floor: the floor ``z = 0`` as a
-            texture, the room by direction; see :class:`toolkit.fields.GroundBackground`).
+            images have a plain background, e.g. Lego's black) or one of
+            :data:`toolkit.fields.BACKGROUND_MODELS`, e.g. ``"directional"`` (a colour by view
+            direction) or ``"room"`` (a capture on a floor: a contracted 3D outside whose rays
+            going down end on the floor ``z = 0``; see :class:`toolkit.fields.ContractedBackground`).
         source: where it was loaded from.
 
     Example:

@@ -4,7 +4,8 @@
 Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in CS180's own file, and
 ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
 ``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``, ``aabb``
-(the scene box, world units) and ``background_model`` (``"ground"`` for a capture on a floor).
+(the scene box, world units) and ``background_model`` (one of :data:`toolkit.fields.BACKGROUND_MODELS`;
+``"room"`` for a capture on a floor).
 """
 
 from __future__ import annotations
@@ -19,13 +20,13 @@ import torch
 from .._atomic import atomic_path
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
+from ..fields import BACKGROUND_MODELS
 from .dataset import SceneDataset, Split
 from .images import to_rgb, to_unit_float
 
 __all__ = ["load_npz", "save_npz", "check_intrinsics"]
 
 SPLITS = ("train", "val", "test")
-BACKGROUND_MODELS = ("directional", "ground")
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:

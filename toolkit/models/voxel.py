@@ -21,7 +21,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import ContractedBackground, DirectionalBackground, GroundBackground, VoxelField
+from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField
 from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
@@ -175,9 +175,10 @@ VOXEL_DEFAULTS = {
     "tv_vertices": 65536,
     "early_stop_eps": 1e-4,
     "background": None,
-    # what lies outside the box: "none" (a colour: black or the dataset's), "directional" (a learned
-    # colour by view direction) or "ground" (the floor z = 0 as a contracted texture, the room by
-    # direction: a capture on a floor, whose dataset asks for it)
+    # what lies outside the box (toolkit.fields.BACKGROUND_MODELS): "none" (a colour: black or the
+    # dataset's), "directional" (a learned colour by view direction), "ground" (the floor z = 0 as a
+    # contracted texture, the room by direction), "contracted" (a voxel field over mip-NeRF 360's
+    # contracted space) or "room" (that field, downward rays ending on the floor: a capture's choice)
     "background_model": "none",
     "background_resolution": [64, 128],
     "ground_resolution": 256,
@@ -237,7 +238,7 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
     if kind in ("contracted", "room"):
         return ContractedBackground(cfg["aabb"], cfg.get("outer_resolution", 64), cfg.get("outer_samples", 32),
                                     floor_resolution=cfg.get("ground_resolution", 256) if kind == "room" else None)
-    raise ValueError(f"background_model must be 'none', 'directional', 'ground', 'contracted' or 'room', got {kind!r}")
+    raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
