@@ -29,6 +29,11 @@ from .mlp import RadianceFieldModel
 __all__ = ["VoxelModel", "build_voxel_model", "background_field", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
 
 
+
+def _real(x: torch.Tensor) -> torch.Tensor:
+    """float32 for rendering, except float64 stays float64 (a float64 model checks its gradients exactly)."""
+    return x if x.dtype == torch.float64 else x.float()
+
 class VoxelModel(RadianceFieldModel):
     """A single-pass voxel radiance field whose samples are filtered by an occupancy grid.
 
@@ -92,7 +97,7 @@ class VoxelModel(RadianceFieldModel):
         N, S = samples.mask.shape
         ray_idx, samp_idx = samples.mask.nonzero(as_tuple=True)
         t_mid = samples.t_mids[ray_idx, samp_idx]
-        delta = samples.deltas[ray_idx, samp_idx].float()
+        delta = _real(samples.deltas[ray_idx, samp_idx])
         d = clipped.directions[ray_idx]
         idx, w, inside = field.lookup(clipped.origins[ray_idx] + d * t_mid[:, None])
         sigma = field.density_at(idx, w, inside)
@@ -102,15 +107,15 @@ class VoxelModel(RadianceFieldModel):
                 sel = keep.nonzero(as_tuple=True)[0]
                 ray_idx, samp_idx, t_mid, delta, d = ray_idx[sel], samp_idx[sel], t_mid[sel], delta[sel], d[sel]
                 idx, w, sigma = idx[sel], w[sel], sigma[sel]
-        weights = volume_weights(sigma.float(), delta, ray_idx, N)
-        rgb = field.rgb_at(idx, w, d).float() if "rgb" in outputs else None
-        result = self.renderer.render(weights, rgb, t_mid.float(), [o for o in outputs if o != "weights"], background,
+        weights = volume_weights(_real(sigma), delta, ray_idx, N)
+        rgb = _real(field.rgb_at(idx, w, d)) if "rgb" in outputs else None
+        result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights"], background,
                                       ray_indices=ray_idx, num_rays=N)
         if "weights" in outputs:
             result["weights"] = weights.new_zeros(N, S).index_put((ray_idx, samp_idx), weights)
         if self.training and self.sparsity_weight > 0:
             # the mean opacity of the evaluated samples (pushes density nothing needs towards 0)
-            alpha = -torch.expm1(-(sigma.float() * delta).clamp(max=80.0))
+            alpha = -torch.expm1(-(_real(sigma) * delta).clamp(max=80.0))
             result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
         return result
 
