@@ -216,11 +216,22 @@ def _train(args) -> int:
     res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
                      val_views=args.val_views, checkpoint_every=args.checkpoint_every,
                      checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
-                     seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every)
+                     seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every,
+                     refine_poses=args.refine_poses, refine_focal=args.refine_focal, pose_settings=_pose_settings(args))
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
           f"val PSNR {val}; wrote {args.out}/metrics.csv, psnr.png, val/, checkpoint.pt")
     return 130 if res.interrupted else 0
+
+
+def _pose_settings(args) -> dict:
+    if not (args.refine_poses or args.refine_focal):
+        given = [f for f in ("pose_lr", "pose_lr_final", "pose_warmup_steps", "pose_weight") if getattr(args, f) is not None]
+        if given:
+            raise ToolkitError(f"--{given[0].replace('_', '-')} needs --refine-poses (or --refine-focal)")
+        return {}
+    names = {"pose_lr": "lr", "pose_lr_final": "lr_final", "pose_warmup_steps": "warmup_steps", "pose_weight": "weight"}
+    return {k: getattr(args, f) for f, k in names.items() if getattr(args, f) is not None}
 
 
 # ---------------------------------------------------------------- render
@@ -248,11 +259,15 @@ def _render(args) -> int:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
         ds = load_dataset(data)
         c2w = ds.split("test").cameras.c2w
-    else:
-        c2w = scene_orbit(scene["train_c2ws"], args.frames)
+        if "refined_c2ws" in scene:  # a pose-refined model: the given test poses moved into its frame
+            from ..camera_opt import align_cameras, refined_frame_alignment
+
+            c2w = align_cameras(c2w.double(), *refined_frame_alignment(scene["train_c2ws"], scene["refined_c2ws"])).float()
+    else:  # the orbit about the cameras the model was trained with (the refined ones where refined)
+        c2w = scene_orbit(scene.get("refined_c2ws", scene["train_c2ws"]), args.frames)
     if args.max_frames:
         c2w = c2w[: args.max_frames]
-    cams = Cameras.from_K(scene["K"], c2w, H, W)
+    cams = Cameras.from_K(scene["refined_K"][0] if "refined_K" in scene else scene["K"], c2w, H, W)
     if args.scale != 1.0:
         cams = cams.resize(max(1, round(H * args.scale)), max(1, round(W * args.scale)))
     bg = args.background if args.background else scene.get("background")
@@ -275,7 +290,10 @@ def _eval(args) -> int:
         data = load_checkpoint(args.checkpoint).get("scene", {}).get("data")
         if not data:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
-    result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr)
+    if args.align_steps and not args.align_poses:
+        raise ToolkitError("--align-steps needs --align-poses")
+    result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr,
+                                 align_poses=args.align_poses, align_steps=args.align_steps or 0)
     print(json.dumps(result))
     return 0
 
@@ -352,6 +370,12 @@ def register(subparsers) -> None:
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any model setting, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
     p.add_argument("--log-every", type=positive_int, default=10, help="steps between metrics.csv rows")
     p.add_argument("--no-view-dependence", action="store_true")
+    p.add_argument("--refine-poses", action="store_true", help="learn a per-frame pose correction with the field")
+    p.add_argument("--refine-focal", action="store_true", help="learn a focal scale shared by all frames (with the poses)")
+    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 1e-3), decays to --pose-lr-final")
+    p.add_argument("--pose-lr-final", type=positive_float, help="default 1e-4")
+    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 100)")
+    p.add_argument("--pose-weight", type=nonnegative_float, help="weight of the mean |correction|^2 regulariser (default 0)")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
@@ -378,6 +402,10 @@ def register(subparsers) -> None:
     p.add_argument("--data", help="dataset (default: the one the checkpoint was trained on)")
     p.add_argument("--split", choices=["val", "test", "train"], default="val")
     p.add_argument("--chunk", type=positive_int, default=8192)
+    p.add_argument("--align-poses", action="store_true",
+                   help="move the evaluated cameras into the model's frame (Umeyama: given -> refined training cameras)")
+    p.add_argument("--align-steps", type=nonnegative_int,
+                   help="with --align-poses: also fit each view's pose to its image for N steps, model frozen")
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("demo", help="the whole NeRF job on a generated scene (no download)")

@@ -15,8 +15,16 @@ __all__ = ["evaluate_checkpoint"]
 SSIM_WINDOW = 11
 
 
-def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192, notes=None) -> dict:
+def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192, notes=None,
+                        align_poses: bool = False, align_steps: int = 0, align_lr: float = 2e-3) -> dict:
     """Render every view of ``split`` (``images_<split>`` with ``c2ws_<split>``) and score it.
+
+    ``align_poses``: move the evaluated cameras into the model's frame first: the similarity
+    (Umeyama, on the camera centres) that takes the given training cameras to the refined ones of
+    a pose-refined run (the identity for a run without refinement), and its learned focal scale;
+    then, with ``align_steps > 0``, each view's pose is optimised against its image for that many
+    Adam steps (lr ``align_lr``) with the model frozen (BARF's protocol). The report's
+    ``pose_alignment`` says which was used.
 
     ``notes``: a text stream for remarks (e.g. a resolution other than the trained one); default
     ``sys.stderr``, so standard output carries the JSON report only.
@@ -53,9 +61,15 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     import torch
 
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
+    cameras, near, far = sp.cameras, dataset.near, dataset.far
+    alignment = {"method": "none", "refined_model": ckpt.get("camera") is not None}
+    if align_steps and not align_poses:
+        raise ValueError("align_steps needs align_poses")
+    if align_poses:
+        cameras, near, far, alignment = _align(model, ckpt, sp, near, far, align_steps, align_lr, chunk, background, alignment)
     psnrs, ssims, t0 = [], [], time.perf_counter()
     for i in range(len(sp)):
-        out = model.render_image(sp.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        out = model.render_image(cameras, i, near, far, ("rgb",), chunk, background)
         psnrs.append(psnr(out["rgb"], sp.images[i]))
         if min(sp.cameras.height, sp.cameras.width) >= SSIM_WINDOW:
             ssims.append(ssim(out["rgb"], sp.images[i], SSIM_WINDOW))
@@ -69,4 +83,28 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
         "psnr_per_image": psnrs,
         "seconds_per_frame": elapsed / len(sp),
         "checkpoint_step": int(ckpt["step"]),
+        "pose_alignment": alignment,
     }
+
+
+def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment):
+    import torch
+
+    from ..cameras import Cameras
+    from .camera_refine import aligned_cameras, correction_from_checkpoint, optimise_view_pose
+
+    scene = ckpt["scene"]
+    given = scene["train_c2ws"]
+    refined = scene.get("refined_c2ws", given)
+    corr = correction_from_checkpoint(ckpt)
+    focal = 1.0 if corr is None else float(corr.focal_scale().detach())
+    cams, s = aligned_cameras(sp.cameras, given, refined, focal)
+    alignment.update(method="umeyama", scale=s, focal_scale=focal, steps=0)
+    near, far = near * s, far * s
+    if steps:
+        dist = float(given[:, :3, 3].double().norm(dim=-1).mean()) if corr is None else corr.translation_scale
+        views = [optimise_view_pose(model, cams[i], sp.images[i], near, far, steps, lr, background=background,
+                                    seed=i, translation_scale=dist) for i in range(len(sp))]
+        cams = Cameras(torch.cat([v.K for v in views]), torch.cat([v.c2w for v in views]), cams.height, cams.width)
+        alignment.update(method="umeyama+photometric", steps=int(steps), lr=float(lr))
+    return cams, near, far, alignment

@@ -38,6 +38,8 @@ from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config
 from ..plots import image_grid, plot_curves
+from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, log_corrections,
+                            make_camera_correction, refined_scene)
 from .run_folder import guarded
 
 __all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
@@ -65,8 +67,11 @@ class TrainResult:
     interrupted: bool = False
 
 
-def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192) -> tuple[float, list, list]:
+def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192, cameras=None) -> tuple[float, list, list]:
     """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``.
+
+    ``cameras``: the val cameras to render from (default the dataset's; a pose-refined run passes
+    them moved into its refined frame).
 
 
     Example:
@@ -83,8 +88,9 @@ def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 
     if val.images is None:
         raise ToolkitError("the val split has no images")
     psnrs, renders = [], []
+    cameras = val.cameras if cameras is None else cameras
     for i in views:
-        out = model.render_image(val.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+        out = model.render_image(cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
         renders.append(out["rgb"])
         psnrs.append(psnr(out["rgb"], val.images[i]))
     return float(sum(psnrs) / len(psnrs)), psnrs, renders
@@ -167,6 +173,9 @@ def train_nerf(
     data_path: Optional[str] = None,
     lr_decay_steps: Optional[int] = None,
     overwrite: bool = False,
+    refine_poses: bool = False,
+    refine_focal: bool = False,
+    pose_settings: Optional[dict] = None,
 ) -> TrainResult:
     """Train ``config``'s model on ``dataset``; stop after ``steps`` or ``minutes``, whichever first.
 
@@ -190,6 +199,12 @@ def train_nerf(
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
         lr_decay_steps: steps over which the lr decays to ``lr_final`` (default: the budget,
             ``steps`` and/or ``minutes``, whichever ends first).
+        refine_poses, refine_focal: learn a per-frame pose correction (and a shared focal scale)
+            with the field (:mod:`toolkit.camera_opt`); ``pose_settings`` overrides
+            :data:`~toolkit.camera_opt.POSE_DEFAULTS`. The checkpoint then holds the correction and
+            the refined cameras, validation renders the val cameras moved into the refined frame
+            (Umeyama on the camera centres), and ``out_dir/cameras.csv`` lists each frame's
+            correction at each validation.
 
     Example:
         >>> import tempfile, os
@@ -232,6 +247,12 @@ def train_nerf(
     optimizer = _make_optimizer(model, lr0)
     generator = torch.Generator().manual_seed(seed)
     start_step, seconds, history = 0, 0.0, []
+    train = dataset.split("train")
+    correction, pose_cfg = None, None
+    if refine_poses or refine_focal:
+        correction, pose_cfg = make_camera_correction(train.cameras, dataset, refine_focal, pose_settings)
+        correction = correction.to(device)
+        _add_camera_group(optimizer, correction, pose_cfg, lr0)
 
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, map_location=device)
@@ -244,6 +265,11 @@ def train_nerf(
         except RuntimeError as e:
             raise ToolkitError(f"{ckpt_path} does not match its model config: {str(e).splitlines()[0]}") from None
         optimizer = _make_optimizer(model, lr0)
+        if (ckpt.get("camera") is not None) != (correction is not None):
+            raise ToolkitError(f"{ckpt_path} was trained {'with' if ckpt.get('camera') else 'without'} pose refinement; resume it the same way")
+        if correction is not None:
+            correction.load_state_dict(ckpt["camera"]["state"])
+            _add_camera_group(optimizer, correction, pose_cfg, lr0)
         optimizer.load_state_dict(ckpt["optimizer"])
         start_step, seconds, history = int(ckpt["step"]), float(ckpt["seconds"]), list(ckpt["history"])
         generator.set_state(ckpt["generator_state"])
@@ -252,7 +278,6 @@ def train_nerf(
         raise ToolkitError(f"nothing to resume: {ckpt_path} does not exist")
     _write_metrics(metrics_path, history)
 
-    train = dataset.split("train")
     if train.images is None:
         raise ToolkitError("the train split has no images")
     sampler = PixelRaySampler(train.images.to(device), train.cameras.to(device), dataset.near, dataset.far, generator)
@@ -274,11 +299,15 @@ def train_nerf(
     def checkpoint(step: int) -> None:
         nonlocal last_checkpoint
         last_checkpoint = time.monotonic()
-        save_checkpoint(ckpt_path, {
+        payload = {
             "config": cfg, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "seconds": seconds, "history": history, "scene": scene, "generator_state": generator.get_state(),
             "torch_rng_state": torch.get_rng_state(),
-        })
+        }
+        if correction is not None:
+            payload["camera"] = camera_checkpoint(correction, pose_cfg, train.cameras)
+            scene.update(refined_scene(payload["camera"]))
+        save_checkpoint(ckpt_path, payload)
 
     from tqdm import tqdm
 
@@ -298,13 +327,19 @@ def train_nerf(
             lr = lr_at(cfg, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
             for g in optimizer.param_groups:
                 g["lr"] = lr * g.get("base_lr_scale", 1.0)
+            if correction is not None:
+                camera_lr(optimizer, pose_cfg, step, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
             model.before_step(step)
             with value_checks(False):  # the sampler's images and cameras were checked when it was built
                 rays, target = sampler.sample(batch)
+                if correction is not None:  # the same pixels through the corrected cameras
+                    rays = correction.correct_rays(rays, sampler.cameras)
             out = model(rays, outputs=("rgb",), background=background, generator=generator)
             losses = model.loss_dict(out, target)
             mse = losses["rgb"]
             loss = sum(losses.values())
+            if correction is not None and pose_cfg["weight"] > 0:
+                loss = loss + pose_cfg["weight"] * correction.regularizer()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -315,7 +350,10 @@ def train_nerf(
                 row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3),
                        "val_psnr": None, "lr": float(f"{lr:.6g}")}
                 if is_val:
-                    last_val, _, renders = validate(model, dataset, views, background)
+                    val_cams = None if correction is None else aligned_val_cameras(correction, train.cameras, dataset)
+                    last_val, _, renders = validate(model, dataset, views, background, cameras=val_cams)
+                    if correction is not None:
+                        log_corrections(out_dir / "cameras.csv", correction, step, seconds, dataset)
                     row["val_psnr"] = round(last_val, 3)
                     (out_dir / "val").mkdir(exist_ok=True)
                     image_grid(out_dir / "val" / f"step_{step:06d}.png", [renders[0], dataset.val.images[views[0]]],
