@@ -10,7 +10,7 @@ validates with the val cameras moved into its frame); the rotation error of the 
 ``--align-steps``, the per-view photometric alignment too).
 
     python benchmarks/pose_refinement.py --seconds 300          # the issue's 5-minute runs
-    python benchmarks/pose_refinement.py --seconds 90 --tag short
+    python benchmarks/pose_refinement.py --steps 300 --tag short   # a check on a shared machine
 
 Writes ``benchmarks/results/pose_refinement[_TAG].csv`` (curves), ``..._summary.json`` and ``.png``.
 """
@@ -51,6 +51,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "lego_200x200.npz"))
     p.add_argument("--seconds", type=float, default=300.0, help="training seconds per run")
+    p.add_argument("--steps", type=int, help="a step budget instead (same work whatever the machine's load; the lr decays over it)")
     p.add_argument("--rotation-deg", type=float, default=3.0)
     p.add_argument("--translation", type=float, default=0.03, help="fraction of the camera distance")
     p.add_argument("--seed", type=int, default=0)
@@ -83,7 +84,7 @@ def main(argv=None):
         ds = load_dataset(args.data) if run == "clean" else noisy_ds
         out = Path(args.work) / f"{run}{suffix}"
         t0 = time.time()
-        res = train_nerf(ds, {"model": args.model}, out, steps=None, minutes=args.seconds / 60.0, val_every=args.val_every,
+        res = train_nerf(ds, {"model": args.model}, out, steps=args.steps, minutes=None if args.steps else args.seconds / 60.0, val_every=args.val_every,
                          val_views=args.val_views, checkpoint_minutes=None, overwrite=True, seed=args.seed, progress=False,
                          refine_poses=run == "refined", pose_settings=settings if run == "refined" else None)
         wall = time.time() - t0

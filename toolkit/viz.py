@@ -201,6 +201,26 @@ def build_scene(
     return pl
 
 
+def add_frustums(plotter, c2ws, K, height: int, width: int, depth: float, color="crimson", line_width: int = 2):
+    """Draw wireframe camera frustums ``(N, 4, 4)`` (OpenCV axes) of length ``depth`` on an existing plotter.
+
+    For a second set of cameras beside :func:`build_scene`'s (e.g. the refined poses of a run).
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> K = np.array([[20.0, 0, 8], [0, 20, 6], [0, 0, 1]])
+        >>> p = build_scene(orbit_poses(2, 3.0).numpy(), K, 12, 16, off_screen=True, window_size=(64, 48))
+        >>> add_frustums(p, orbit_poses(2, 3.0).numpy(), K, 12, 16, 0.5); p.close()
+    """
+    pv = _pv()
+    c2ws = _np(c2ws, "c2ws", (4, 4)).reshape(-1, 4, 4)
+    corners = frustum_corners(c2ws, _np(K, "K", (3, 3)), height, width, depth)
+    lines = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
+    for i in range(c2ws.shape[0]):
+        pl_pts = np.vstack([c2ws[i, :3, 3][None], corners[i]])
+        plotter.add_mesh(pv.PolyData(pl_pts, lines=lines), color=color, line_width=line_width)
+
+
 def save_scene_png(path: str | os.PathLike, plotter=None, view_from=None, **scene_kwargs) -> str:
     """Render a scene offscreen to a PNG and close it; returns the path.
 

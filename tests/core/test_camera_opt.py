@@ -195,3 +195,50 @@ def test_perturbation_has_the_asked_size_and_the_correction_can_undo_it():
     with torch.no_grad():
         corr.tangent.copy_(Se3.from_matrix(torch.linalg.inv(noisy) @ c2w).log())
     assert torch.allclose(corr.corrected(noisy).detach(), c2w, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_known_perturbation_converges_back_with_the_field_frozen():
+    """Images of a known textured field from 6 cameras; the poses moved by 1.5 deg and 2 % of the camera
+    distance (seeded); the correction alone, trained by Adam on the colour (3e-3 decaying 10x over
+    250 steps, 1024 rays a step), brings them back.
+
+    Measured (this seed): mean rotation error 1.5 -> 0.060 deg (max 0.17), mean centre error
+    0.060 -> 0.0025 units. Tolerances: twice the measured errors.
+    """
+    from toolkit import value_checks
+    from toolkit.data import PixelRaySampler
+
+    torch.manual_seed(0)
+    model = build_model({"model": "fast", "resolution": 12, "occupancy_resolution": 8, "num_samples": 32, "sh_degree": 0,
+                         "aabb": [-1, -1, -1, 1, 1, 1]}).eval()
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(0)
+        model.field.density_grid.table.copy_(torch.randn(model.field.density_grid.table.shape, generator=g) * 2 - 1)
+        model.field.color_grid.table.copy_(torch.randn(model.field.color_grid.table.shape, generator=g) * 2)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    clean = orbit_poses(6, 3.0, elevation_deg=25.0)
+    cams = Cameras.from_focal(40.0, clean, 32, 32)
+    images = torch.stack([model.render_image(cams, i, 1.0, 5.0)["rgb"] for i in range(6)])
+    noisy = perturb_poses(clean, 1.5, 0.02, seed=0)
+    before = pose_errors(noisy, clean, align=False)
+    assert float(before["rotation_deg"].mean()) == pytest.approx(1.5)
+    ncams = Cameras(cams.K, noisy, 32, 32)
+    corr = CameraCorrection(6, translation_scale=3.0)
+    opt = torch.optim.Adam(corr.parameters(), lr=3e-3)
+    sampler = PixelRaySampler(images, ncams, 1.0, 5.0, torch.Generator().manual_seed(0))
+    steps = 250
+    for step in range(1, steps + 1):
+        with value_checks(False):
+            rays, target = sampler.sample(1024)
+            rays = corr.correct_rays(rays, ncams)
+        loss = torch.nn.functional.mse_loss(model(rays)["rgb"], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        for group in opt.param_groups:
+            group["lr"] = 3e-3 * 0.1 ** (step / steps)
+    after = pose_errors(corr.corrected(noisy).detach(), clean, align=False)
+    assert float(after["rotation_deg"].mean()) < 0.12 and float(after["rotation_deg"].max()) < 0.35
+    assert float(after["translation"].mean()) < 0.005

@@ -181,6 +181,26 @@ def capture_command(args) -> int:
     return 0
 
 
+def _refined_cameras(checkpoint, ds, split):
+    """A pose-refined run's training cameras, moved into the dataset's frame: ``(c2ws, K)`` numpy."""
+    from ..camera_opt import align_cameras, align_umeyama
+    from ..checkpoints import load_checkpoint
+
+    if split != "train":
+        raise ToolkitError("--checkpoint draws the refined training cameras: use it with --split train")
+    ckpt = load_checkpoint(checkpoint)
+    scene = ckpt.get("scene") if isinstance(ckpt, dict) else None
+    if not isinstance(scene, dict) or "refined_c2ws" not in scene:
+        raise ToolkitError(f"{checkpoint} is not from a run with --refine-poses (it holds no refined cameras)")
+    given = ds.split("train").cameras.c2w.double()
+    refined = scene["refined_c2ws"].double()
+    if refined.shape != given.shape:
+        raise ToolkitError(f"{checkpoint} refined {refined.shape[0]} cameras but the dataset has {given.shape[0]} training cameras")
+    # the joint fit fixes the frame only up to a similarity: show the corrections, not that drift
+    moved = align_cameras(refined, *align_umeyama(refined[:, :3, 3], given[:, :3, 3]))
+    return moved.numpy(), scene["refined_K"][0].double().numpy()
+
+
 def show_command(args) -> int:
     """``toolkit show DATA --out view.png``: cameras, images, rays and samples (and the tag) in 3D.
 
@@ -208,7 +228,7 @@ def show_command(args) -> int:
     if not interactive and not args.out:
         raise ToolkitError("no display (or no --interactive): give --out view.png")
     if args.out is not None:
-        check_output_file(args.out, (".png",), [args.data, report_path_for(args.data)])
+        check_output_file(args.out, (".png",), [args.data, report_path_for(args.data)] + ([args.checkpoint] if args.checkpoint else []))
     ds = load_dataset(args.data)
     tag = None
     tag_size = args.tag_size
@@ -223,8 +243,18 @@ def show_command(args) -> int:
         from .board import tag_object_points
 
         tag = tag_object_points(float(tag_size))
+    refined = _refined_cameras(args.checkpoint, ds, args.split) if args.checkpoint else None
+    extra = {"colors": "gray"} if refined is not None else {}
     pl = dataset_scene(ds, split=args.split, n_rays=args.rays, n_points=args.points, tag_corners=tag,
-                       with_images=not args.no_images, off_screen=not interactive, window_size=(w, h))
+                       with_images=not args.no_images, off_screen=not interactive, window_size=(w, h), **extra)
+    if refined is not None:
+        from ..viz import add_frustums
+
+        c2w_given = ds.split(args.split).cameras.c2w.double().numpy()
+        centres = c2w_given[:, :3, 3]
+        spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).max()) if len(centres) > 1 else 0.0
+        add_frustums(pl, refined[0], refined[1], ds.image_size[0], ds.image_size[1], 0.15 * spread if spread > 0 else 1.0)
+        pl.add_text("gray: given cameras, red: refined", font_size=10, color="black")
     if interactive:
         pl.show(screenshot=args.out) if args.out else pl.show()
     else:
@@ -306,4 +336,5 @@ def register(subparsers) -> None:
     p.add_argument("--no-images", action="store_true")
     p.add_argument("--window", type=positive_ints(2), default=[1200, 900], help="width,height of the PNG")
     p.add_argument("--interactive", action="store_true", help="open a window when a display exists")
+    p.add_argument("--checkpoint", help="a run trained with --refine-poses on this data: draw its refined cameras beside the given ones")
     p.set_defaults(func=show_command)

@@ -30,6 +30,7 @@ from ..errors import ToolkitError
 
 __all__ = ["make_camera_correction", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
            "aligned_val_cameras", "aligned_cameras", "log_corrections", "refined_scene", "optimise_view_pose",
+           "plot_corrections",
            "CAMERA_COLUMNS"]
 
 CAMERA_COLUMNS = ("step", "seconds", "mean_rotation_deg", "max_rotation_deg", "mean_translation", "focal_scale",
@@ -181,7 +182,36 @@ def log_corrections(path: Path, correction: CameraCorrection, step: int, seconds
         w.writerow(["frame", "rotation_deg", "translation"] + [f"v{i}" for i in range(6)])
         for i in range(correction.num_frames):
             w.writerow([i, f"{float(rot[i]):.6g}", f"{float(trans[i]):.6g}"] + [f"{float(v):.6g}" for v in tangent[i]])
+    plot_corrections(path.with_name("corrections.png"), rot, trans, f"step {step}")
     return row
+
+
+def plot_corrections(path, rotation_deg, translation, title: str = "") -> None:
+    """Bar charts of each frame's correction: rotation (degrees) and centre shift (world units).
+
+    Example:
+        >>> import tempfile, os
+        >>> p = os.path.join(tempfile.mkdtemp(), "c.png")
+        >>> plot_corrections(p, torch.tensor([0.5, 1.0]), torch.tensor([0.01, 0.02])); os.path.getsize(p) > 0
+        True
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = list(range(len(rotation_deg)))
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
+    a.bar(frames, [float(v) for v in rotation_deg], color="tab:red")
+    a.set_ylabel("rotation (deg)")
+    b.bar(frames, [float(v) for v in translation], color="tab:blue")
+    b.set_ylabel("centre shift")
+    b.set_xlabel("training frame")
+    a.set_title(f"per-frame pose corrections {title}".strip())
+    fig.tight_layout()
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
 
 
 def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float, far: float, steps: int,

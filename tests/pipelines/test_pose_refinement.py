@@ -1,0 +1,129 @@
+"""``toolkit train --refine-poses``, ``toolkit eval --align-poses`` and ``toolkit render`` with refined cameras."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from pipeline_fixtures import TINY_MODEL, run_toolkit, tiny_dataset
+from toolkit.camera_opt import align_cameras, refined_frame_alignment
+from toolkit.checkpoints import load_checkpoint
+from toolkit.pipelines.camera_refine import camera_lr
+from toolkit.pipelines.train_nerf import budget_fraction
+
+pytestmark = pytest.mark.slow  # end-to-end runs of the commands
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_dataset(tmp_path_factory.mktemp("data"))
+
+
+@pytest.fixture(scope="module")
+def refined(tmp_path_factory, data):
+    out = tmp_path_factory.mktemp("refined")
+    run_toolkit("train", data, "--out", out, "--model", "vanilla", "--steps", 30, "--val-every", 15, *TINY_MODEL,
+                "--refine-poses", "--refine-focal", "--pose-lr", "0.01", "--pose-warmup-steps", "10", "--quiet")
+    return out
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory, data):
+    out = tmp_path_factory.mktemp("plain")
+    run_toolkit("train", data, "--out", out, "--model", "vanilla", "--steps", 30, "--val-every", 15, *TINY_MODEL, "--quiet")
+    return out
+
+
+def test_refined_run_records_its_cameras(refined, plain):
+    ck = load_checkpoint(refined / "checkpoint.pt")
+    cam = ck["camera"]
+    assert cam["settings"]["num_frames"] == 6 and cam["settings"]["refine_focal"] is True
+    assert cam["pose_settings"]["lr"] == 0.01 and cam["pose_settings"]["warmup_steps"] == 10
+    tangent = cam["state"]["tangent"]
+    assert tangent.shape == (6, 6) and float(tangent.abs().max()) > 0  # it moved
+    # the refined cameras in the scene are the given ones times exp(tangent)
+    from toolkit.camera_opt import CameraCorrection
+
+    corr = CameraCorrection(**cam["settings"])
+    corr.load_state_dict(cam["state"])
+    assert torch.allclose(ck["scene"]["refined_c2ws"], corr.corrected(ck["scene"]["train_c2ws"]).detach(), atol=1e-6)
+    # the camera group's lr is the camera schedule's at the last step, the field's is untouched
+    groups = ck["optimizer"]["param_groups"]
+    opt = torch.optim.Adam([{"params": [torch.zeros(1, requires_grad=True)], "camera": True}])
+    expected = camera_lr(opt, cam["pose_settings"], 30, budget_fraction(30, 0.0, 30, None))
+    assert groups[-1]["lr"] == pytest.approx(expected) and groups[-1]["camera"] is True
+    assert groups[0]["lr"] == pytest.approx(load_checkpoint(plain / "checkpoint.pt")["optimizer"]["param_groups"][0]["lr"])
+    with open(refined / "cameras.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == [15, 30]
+    assert float(rows[-1]["mean_rotation_deg"]) == pytest.approx(float(corr.rotation_deg().mean()), rel=1e-5)
+    with open(refined / "corrections.csv") as fh:
+        per_frame = list(csv.DictReader(fh))
+    assert len(per_frame) == 6 and float(per_frame[2]["v3"]) == pytest.approx(float(tangent[2, 3]), rel=1e-4, abs=1e-9)
+    assert "camera" not in load_checkpoint(plain / "checkpoint.pt")
+
+
+def test_eval_align_poses_reports_the_method(refined, data):
+    plain_eval = json.loads(run_toolkit("eval", refined / "checkpoint.pt", "--data", data).stdout)
+    aligned = json.loads(run_toolkit("eval", refined / "checkpoint.pt", "--data", data, "--align-poses").stdout)
+    photo = json.loads(run_toolkit("eval", refined / "checkpoint.pt", "--data", data, "--align-poses", "--align-steps", "5").stdout)
+    assert plain_eval["pose_alignment"] == {"method": "none", "refined_model": True}
+    assert aligned["pose_alignment"]["method"] == "umeyama" and aligned["pose_alignment"]["steps"] == 0
+    assert photo["pose_alignment"]["method"] == "umeyama+photometric" and photo["pose_alignment"]["steps"] == 5
+    assert aligned["pose_alignment"]["focal_scale"] != 1.0  # the learned focal applies to the evaluated views
+    assert all(r["num_images"] == 2 for r in (plain_eval, aligned, photo))
+
+
+def test_align_poses_on_a_model_without_refinement_changes_nothing(plain, data):
+    a = json.loads(run_toolkit("eval", plain / "checkpoint.pt", "--data", data).stdout)
+    b = json.loads(run_toolkit("eval", plain / "checkpoint.pt", "--data", data, "--align-poses").stdout)
+    assert b["pose_alignment"]["scale"] == pytest.approx(1.0, abs=1e-9)
+    assert b["psnr"] == pytest.approx(a["psnr"], abs=1e-4)
+
+
+def test_render_test_poses_of_a_refined_model_are_aligned(refined, data, tmp_path):
+    run_toolkit("render", refined / "checkpoint.pt", "--out", tmp_path / "r", "--poses", "test", "--max-frames", "1", "--quiet")
+    assert len(list((tmp_path / "r" / "rgb").glob("*.png"))) == 1
+    ck = load_checkpoint(refined / "checkpoint.pt")
+    s, R, t = refined_frame_alignment(ck["scene"]["train_c2ws"], ck["scene"]["refined_c2ws"])
+    moved = align_cameras(ck["scene"]["train_c2ws"].double(), s, R, t)
+    # the fit is a least-squares one: it moves the given cameras closer to the refined ones than no move
+    before = (ck["scene"]["train_c2ws"][:, :3, 3] - ck["scene"]["refined_c2ws"][:, :3, 3]).norm(dim=-1).mean()
+    after = (moved[:, :3, 3].float() - ck["scene"]["refined_c2ws"][:, :3, 3]).norm(dim=-1).mean()
+    assert after <= before + 1e-7
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--pose-lr", "0.01"], "--pose-lr needs --refine-poses"),
+    (["--pose-weight", "1"], "--pose-weight needs --refine-poses"),
+])
+def test_pose_flags_need_refinement(data, tmp_path, args, message):
+    proc = run_toolkit("train", data, "--out", tmp_path / "x", "--steps", "1", *TINY_MODEL, *args, "--quiet", check_rc=2)
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_align_steps_need_align_poses(plain, data):
+    proc = run_toolkit("eval", plain / "checkpoint.pt", "--data", data, "--align-steps", "3", check_rc=2)
+    assert "--align-steps needs --align-poses" in proc.stderr
+
+
+def test_resume_must_keep_refinement(refined, data, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(refined, copy)
+    proc = run_toolkit("train", data, "--out", copy, "--model", "vanilla", "--steps", 40, *TINY_MODEL, "--resume", "--quiet",
+                       check_rc=2)
+    assert "with pose refinement" in proc.stderr
+
+
+def test_show_draws_given_and_refined_cameras(refined, plain, data, tmp_path):
+    png = tmp_path / "view.png"
+    run_toolkit("show", data, "--out", png, "--checkpoint", refined / "checkpoint.pt", "--window", "320,240")
+    assert png.stat().st_size > 0
+    proc = run_toolkit("show", data, "--out", tmp_path / "v2.png", "--checkpoint", plain / "checkpoint.pt", check_rc=2)
+    assert "not from a run with --refine-poses" in proc.stderr
+    assert (refined / "corrections.png").stat().st_size > 0
