@@ -63,7 +63,8 @@ def main(argv=None):
     p.add_argument("--val-every", type=int, default=50)
     p.add_argument("--val-views", type=int, default=3)
     p.add_argument("--align-steps", type=int, default=0, help="also report the per-view photometric alignment")
-    p.add_argument("--runs", default="clean,perturbed,refined")
+    p.add_argument("--runs", default="clean,perturbed,refined,clean_refined",
+                   help="clean_refined: refinement on the clean poses (it should change little)")
     p.add_argument("--tag", default="")
     p.add_argument("--work", default="/tmp/pose_refinement_runs")
     args = p.parse_args(argv)
@@ -81,21 +82,26 @@ def main(argv=None):
                            "initial_rotation_error_deg": float(initial["rotation_deg"].mean()),
                            "initial_translation_error": float(initial["translation"].mean()), "runs": {}}
     for run in args.runs.split(","):
-        ds = load_dataset(args.data) if run == "clean" else noisy_ds
+        if run.startswith("clean"):
+            ds = load_dataset(args.data)
+            ds.extras = dict(ds.extras, reference_c2ws=clean_c2w.clone())
+        else:
+            ds = noisy_ds
+        refine = run in ("refined", "clean_refined")
         out = Path(args.work) / f"{run}{suffix}"
         t0 = time.time()
         res = train_nerf(ds, {"model": args.model}, out, steps=args.steps, minutes=None if args.steps else args.seconds / 60.0, val_every=args.val_every,
                          val_views=args.val_views, checkpoint_minutes=None, overwrite=True, seed=args.seed, progress=False,
-                         refine_poses=run == "refined", pose_settings=settings if run == "refined" else None)
+                         refine_poses=refine, pose_settings=settings if refine else None)
         wall = time.time() - t0
         for row in res.history:
             if row.get("val_psnr") is not None:
                 curves.append({"run": run, "step": row["step"], "seconds": row["seconds"], "val_psnr": row["val_psnr"],
                                "rotation_error_deg": "", "translation_error": ""})
-        if run == "refined":
+        if refine:
             with open(out / "cameras.csv") as fh:
                 for r in csv.DictReader(fh):
-                    curves.append({"run": "refined_pose", "step": int(r["step"]), "seconds": float(r["seconds"]),
+                    curves.append({"run": f"{run}_pose", "step": int(r["step"]), "seconds": float(r["seconds"]),
                                    "val_psnr": "", "rotation_error_deg": float(r["rotation_error_deg"]),
                                    "translation_error": float(r["translation_error"])})
         ev = evaluate_checkpoint(out / "checkpoint.pt", args.data, "val", align_poses=True, notes=open(os.devnull, "w"))
@@ -105,12 +111,13 @@ def main(argv=None):
             ev2 = evaluate_checkpoint(out / "checkpoint.pt", args.data, "val", align_poses=True, align_steps=args.align_steps,
                                       notes=open(os.devnull, "w"))
             info["val_psnr_photometric_aligned"] = ev2["psnr"]
-        if run == "refined":
+        if refine:
             ck = torch.load(out / "checkpoint.pt", weights_only=True)
             err = pose_errors(ck["camera"]["refined_c2ws"], clean_c2w)
             info["final_rotation_error_deg"] = float(err["rotation_deg"].mean())
             info["final_translation_error"] = float(err["translation"].mean())
-            info["rotation_error_reduction"] = summary["initial_rotation_error_deg"] / max(info["final_rotation_error_deg"], 1e-12)
+            if run == "refined":
+                info["rotation_error_reduction"] = summary["initial_rotation_error_deg"] / max(info["final_rotation_error_deg"], 1e-12)
         summary["runs"][run] = info
         print(run, json.dumps(info), flush=True)
     with open(results / f"pose_refinement{suffix}.csv", "w", newline="") as fh:
@@ -129,7 +136,7 @@ def plot(curves, summary, path):
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    for run in ("clean", "perturbed", "refined"):
+    for run in ("clean", "perturbed", "refined", "clean_refined"):
         rows = [r for r in curves if r["run"] == run]
         if rows:
             a.plot([r["seconds"] for r in rows], [r["val_psnr"] for r in rows], label=run, marker=".")
@@ -138,6 +145,10 @@ def plot(curves, summary, path):
     a.legend()
     a.grid(alpha=0.3)
     rows = [r for r in curves if r["run"] == "refined_pose"]
+    clean_rows = [r for r in curves if r["run"] == "clean_refined_pose"]
+    if clean_rows:
+        b.plot([r["seconds"] for r in clean_rows], [max(r["rotation_error_deg"], 1e-4) for r in clean_rows],
+               label="clean_refined (drift)", marker=".")
     secs = [0.0] + [r["seconds"] for r in rows]
     b.plot(secs, [summary["initial_rotation_error_deg"]] + [r["rotation_error_deg"] for r in rows], label="refined", marker=".")
     b.axhline(summary["initial_rotation_error_deg"], color="gray", ls="--", label="perturbed (no refinement)")
