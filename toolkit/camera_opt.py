@@ -52,12 +52,12 @@ __all__ = [
     "perturb_poses",
 ]
 
-#: The camera optimiser's settings (measured on Lego with 3°/3 % perturbations; see
-#: ``docs/pose_refinement.md``): Adam lr for the tangent (radians and translation-scale units per
-#: step), decayed to ``lr_final`` over the run like the field's; ``warmup_steps``: the camera lr
-#: ramps linearly from 0 so the field first fits something to align to; ``weight``: the
-#: regulariser ``weight * mean |δ|²``.
-POSE_DEFAULTS = {"lr": 1e-3, "lr_final": 1e-4, "warmup_steps": 100, "weight": 0.0}
+#: The camera optimiser's settings (chosen on the generated scene, clean and perturbed by 2°/2 %;
+#: the table is in ``docs/pose_refinement.md``): Adam lr for the tangent (radians and
+#: translation-scale units per step), decayed to ``lr_final`` over the run like the field's;
+#: ``warmup_steps``: the camera lr ramps linearly from 0 so the field first fits something to align
+#: to; ``weight``: the regulariser ``weight * mean |δ|²``.
+POSE_DEFAULTS = {"lr": 5e-4, "lr_final": 5e-5, "warmup_steps": 200, "weight": 0.0}
 
 
 class CameraCorrection(nn.Module):

@@ -54,7 +54,7 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
         >>> from toolkit.cameras import orbit_poses
         >>> corr, cfg = make_camera_correction(Cameras.from_focal(10.0, orbit_poses(5, 4.0), 8, 8), settings={"lr": 2e-3})
         >>> corr.num_frames, round(corr.translation_scale, 6), cfg["lr"], cfg["warmup_steps"]
-        (5, 4.0, 0.002, 100)
+        (5, 4.0, 0.002, 200)
     """
     cfg = dict(POSE_DEFAULTS)
     unknown = set(settings or {}) - set(cfg)
