@@ -168,3 +168,16 @@ def test_refinement_on_clean_poses_costs_little(tmp_path):
     plain, (refined, err) = runs["plain"][0], runs["refined"]
     assert abs(refined - plain) < 0.5
     assert float(err["rotation_deg"].mean()) < 0.3
+
+
+def test_refinement_with_the_field_brings_perturbed_poses_back(tmp_path):
+    """The same scene with its training poses moved by 2 deg and 2 % of the camera distance (seeded).
+
+    Measured (this seed, default settings, 300 steps): val PSNR (aligned) 21.28 dB without
+    refinement, 25.83 dB with it (clean poses: 28.02 dB); mean rotation error 2.0 -> 1.04 deg.
+    Bounds: a gain of at least 3 dB and the error below 1.3 deg.
+    """
+    runs = _demo_runs(tmp_path, None, perturb=True)
+    plain, (refined, err) = runs["plain"][0], runs["refined"]
+    assert refined > plain + 3.0
+    assert float(err["rotation_deg"].mean()) < 1.3
