@@ -120,6 +120,10 @@ def main(argv=None):
                 info["rotation_error_reduction"] = summary["initial_rotation_error_deg"] / max(info["final_rotation_error_deg"], 1e-12)
         summary["runs"][run] = info
         print(run, json.dumps(info), flush=True)
+        write_outputs(curves, summary, results, suffix)  # after every run: a stopped benchmark keeps what it measured
+
+
+def write_outputs(curves, summary, results, suffix):
     with open(results / f"pose_refinement{suffix}.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["run", "step", "seconds", "val_psnr", "rotation_error_deg", "translation_error"])
         w.writeheader()
