@@ -89,6 +89,11 @@ class OccupancyGrid(nn.Module):
         early_stop_eps: transmittance below which samples are dropped (0: no early termination).
         dilate: also mark the neighbours of occupied cells (more conservative, more samples).
         chunk: points per density query during an update.
+        update_fraction: the share of the ``R^3`` cells an update evaluates once the warm-up is
+            over and every cell has been evaluated once (1: all, every time). Below 1, half of
+            them are drawn among all cells and half among the occupied ones (nerfacc's rule); a
+            cell that is not drawn keeps its stored density. For a field whose density is
+            expensive (an MLP: 262k evaluations of an 8x256 network at ``R = 64``).
 
     Call: ``grid(rays, samples, density_fn=None) -> (clipped_rays, masked_samples)`` for a flat
     ``(N,)`` bundle and ``(N, S)`` samples. ``density_fn(positions (M, 3)) -> (M,)`` enables early
@@ -120,6 +125,7 @@ class OccupancyGrid(nn.Module):
         early_stop_eps: float = 1e-4,
         dilate: bool = False,
         chunk: int = 2 ** 18,
+        update_fraction: float = 1.0,
     ):
         super().__init__()
         box = check_aabb(aabb)
@@ -133,6 +139,9 @@ class OccupancyGrid(nn.Module):
             raise ValueError(f"decay must lie in [0, 1], got {decay}")
         if not 0.0 <= early_stop_eps < 1.0:
             raise ValueError(f"early_stop_eps must lie in [0, 1), got {early_stop_eps}")
+        if not 0.0 < update_fraction <= 1.0:
+            raise ValueError(f"update_fraction must lie in (0, 1], got {update_fraction}")
+        self.update_fraction = float(update_fraction)
         cell = float((box[3:] - box[:3]).max()) / resolution
         self.step_size = float(step_size) if step_size is not None else cell / 4
         if self.step_size <= 0:
@@ -188,25 +197,49 @@ class OccupancyGrid(nn.Module):
         if not force and step % every != 0:
             return False
         decay = 0.0 if warm else self.decay
-        R, dev = self.resolution, self.occupied.device
-        lo, hi = self.aabb[:3], self.aabb[3:]
         flat_density = self.density.reshape(-1)
-        new = torch.empty_like(flat_density)
-        total = R ** 3
-        for start in range(0, total, self.chunk):
-            idx = torch.arange(start, min(start + self.chunk, total), device=dev)
-            ijk = torch.stack([idx // (R * R), (idx // R) % R, idx % R], dim=-1).float()
-            x = lo + (ijk + torch.rand_like(ijk)) / R * (hi - lo)
-            sigma = density_fn(x).float().reshape(-1)
-            new[start:start + len(idx)] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
-        merged = torch.maximum(flat_density * decay, new)
+        cells = None  # every cell
+        if not warm and self.update_fraction < 1.0 and not bool((flat_density < 0).any()):
+            cells = self._draw_cells()
+        if cells is None:
+            new = self._evaluate(None, density_fn)
+            merged = torch.maximum(flat_density * decay, new)
+        else:
+            merged = flat_density.clone()
+            merged[cells] = torch.maximum(flat_density[cells] * decay, self._evaluate(cells, density_fn))
         flat_density.copy_(merged)
         threshold = min(self.density_threshold, float(merged.mean()))
+        R = self.resolution
         occ = (merged > threshold).reshape(R, R, R)
         if self.dilate:
             occ = F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
         self.occupied.copy_(occ)
         return True
+
+    def _draw_cells(self) -> torch.Tensor:
+        """The flat indices of a partial update: half drawn among all cells, half among the occupied ones."""
+        total, dev = self.resolution ** 3, self.occupied.device
+        n = max(2, int(round(self.update_fraction * total)))
+        picks = [torch.randint(total, (n - n // 2,), device=dev)]
+        occupied = self.occupied.reshape(-1).nonzero().squeeze(1)
+        if occupied.numel():
+            picks.append(occupied[torch.randint(occupied.numel(), (n // 2,), device=dev)])
+        return torch.unique(torch.cat(picks))
+
+    def _evaluate(self, cells: Optional[torch.Tensor], density_fn) -> torch.Tensor:
+        """The density at a random point of each of ``cells`` (flat indices; ``None``: every cell), in chunks."""
+        R, dev = self.resolution, self.occupied.device
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        total = R ** 3 if cells is None else cells.numel()
+        new = torch.empty(total, dtype=self.density.dtype, device=dev)
+        for start in range(0, total, self.chunk):
+            stop = min(start + self.chunk, total)
+            idx = torch.arange(start, stop, device=dev) if cells is None else cells[start:stop]
+            ijk = torch.stack([idx // (R * R), (idx // R) % R, idx % R], dim=-1).float()
+            x = lo + (ijk + torch.rand_like(ijk)) / R * (hi - lo)
+            sigma = density_fn(x).float().reshape(-1)
+            new[start:stop] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
+        return new
 
     def forward(self, rays: RayBundle, samples: RaySamples, density_fn: Optional[Callable] = None):
         clipped, hit = intersect_aabb(rays, self.aabb)

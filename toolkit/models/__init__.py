@@ -9,10 +9,10 @@ Example:
 
 from .base import Model
 from .mlp import NERF_DEFAULTS, RadianceFieldModel, query_field
-from .registry import MODEL_PRESETS, build_model, model_config, register_model
+from .registry import MODEL_PRESETS, build_model, model_config, register_model, stored_config
 from .voxel import VOXEL_DEFAULTS, VoxelModel, build_voxel_model
 
 __all__ = [
     "Model", "RadianceFieldModel", "VoxelModel", "query_field", "build_model", "build_voxel_model", "model_config",
-    "register_model", "MODEL_PRESETS", "NERF_DEFAULTS", "VOXEL_DEFAULTS",
+    "register_model", "stored_config", "MODEL_PRESETS", "NERF_DEFAULTS", "VOXEL_DEFAULTS",
 ]

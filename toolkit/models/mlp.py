@@ -9,6 +9,16 @@ zero density.
 Presets (:data:`MLP_PRESETS`, registered in :mod:`toolkit.models.registry`): ``vanilla`` (the CS180
 reference: PE 10/4, 8x256 with a skip at 4, 64 stratified samples) and ``hierarchical`` (adds 128 PDF
 samples and a fine field).
+
+Both presets filter their samples by default with the same :class:`~toolkit.occupancy.OccupancyGrid`
+the ``fast`` preset uses (``occupancy: true``): rays are clipped to the scene box (``aabb``), samples
+in empty cells are never evaluated, and while training a no-grad density pass drops the samples
+behind which the transmittance is below ``early_stop_eps`` (early termination). The network is
+unchanged (the CS180 layers, encodings, activations and initialisation); ``occupancy: false`` gives
+the reference path (64 samples on ``[near, far]``, every one evaluated). The grid is refreshed by
+:meth:`RadianceFieldModel.before_step` from the (coarse) field's density, on a share
+(``occupancy_update_fraction``) of its cells per update: a full 64^3 refresh of an 8x256 MLP costs
+about as much as a training step.
 """
 
 from __future__ import annotations
@@ -19,13 +29,15 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .._checks import check_aabb, check_nonnegative_int
 from ..fields import FieldOutputs, NeRFField
+from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import VolumeRenderer, volume_weights
 from ..samplers import PDFSampler, RaySamples, StratifiedSampler
 from .base import Model
 
-__all__ = ["query_field", "RadianceFieldModel", "MLP_PRESETS", "NERF_DEFAULTS"]
+__all__ = ["query_field", "RadianceFieldModel", "occupancy_filter", "MLP_PRESETS", "NERF_DEFAULTS"]
 
 
 def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) -> FieldOutputs:
@@ -73,7 +85,13 @@ class RadianceFieldModel(Model):
         fine_field: optional second field for the hierarchical pass (``None``: single pass).
         num_fine_samples: PDF samples of the fine pass.
         sample_filter: optional module ``filter(rays, samples) -> (rays, samples)`` that may clip the
-            rays (``near``/``far``) and set ``samples.mask`` (empty-space skipping).
+            rays (``near``/``far``) and set ``samples.mask`` (empty-space skipping). An
+            :class:`~toolkit.occupancy.OccupancyGrid` is also refreshed by :meth:`before_step`.
+        early_termination: while gradients are on (training), call the filter with
+            ``density_fn=`` the pass's field density, so it runs a no-grad density pass and masks
+            the samples behind an opaque surface too (the filter must accept ``density_fn``). With
+            gradients off it is skipped: a density pre-pass then costs more than it saves, because
+            the density is most of an MLP's forward.
         background: default background colour ``(3,)`` or ``None`` (black).
         background_field: optional module ``directions (N, 3) -> (N, 3)`` colours of what lies
             beyond the rendered interval (e.g. :class:`~toolkit.fields.DirectionalBackground`);
@@ -101,8 +119,10 @@ class RadianceFieldModel(Model):
         sample_filter: Optional[nn.Module] = None,
         background: Optional[Iterable[float]] = None,
         background_field: Optional[nn.Module] = None,
+        early_termination: bool = False,
     ):
         super().__init__()
+        self.early_termination = bool(early_termination)
         self.field = field
         self.fine_field = fine_field
         self.sampler = StratifiedSampler(num_samples)
@@ -131,22 +151,33 @@ class RadianceFieldModel(Model):
         result["weights"] = weights
         return result
 
+    def filter_samples(self, field, rays: RayBundle, samples: RaySamples) -> tuple[RayBundle, RaySamples]:
+        """Apply the sample filter (with ``field``'s density for early termination when training)."""
+        if self.sample_filter is None:
+            return rays, samples
+        if self.early_termination and torch.is_grad_enabled():
+            return self.sample_filter(rays, samples, density_fn=field.density)
+        return self.sample_filter(rays, samples)
+
+    def before_step(self, step: int) -> None:
+        """Training hook: refresh an occupancy-grid filter on its schedule from the (coarse) field's density."""
+        if isinstance(self.sample_filter, OccupancyGrid):
+            self.sample_filter.update(step, self.field.density)
+
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
         outputs = tuple(outputs)
         rays = rays.flatten()
         if "rgb" in outputs:
             background = self.ray_background(rays, background)
         samples = self.sampler(rays, generator=generator)
-        if self.sample_filter is not None:
-            rays, samples = self.sample_filter(rays, samples)
+        rays, samples = self.filter_samples(self.field, rays, samples)
         if self.fine_field is None:
             return self.render_pass(self.field, rays, samples, outputs, background)
         # the coarse pass needs its weights (for the PDF) and, while training, its colour (for the loss)
         coarse_outputs = ("rgb",) if self.training and "rgb" in outputs else ()
         coarse = self.render_pass(self.field, rays, samples, coarse_outputs, background)
         fine_samples = self.pdf_sampler(rays, samples, coarse["weights"], generator=generator)
-        if self.sample_filter is not None:
-            rays, fine_samples = self.sample_filter(rays, fine_samples)
+        rays, fine_samples = self.filter_samples(self.fine_field, rays, fine_samples)
         result = self.render_pass(self.fine_field, rays, fine_samples, outputs, background)
         result["coarse"] = coarse
         return result
@@ -172,17 +203,45 @@ def _nerf_field(cfg: dict) -> NeRFField:
     )
 
 
+def occupancy_filter(cfg: dict) -> Optional[OccupancyGrid]:
+    """The MLP presets' sample filter from their config: an :class:`~toolkit.occupancy.OccupancyGrid`, or
+    ``None`` when ``cfg["occupancy"]`` is false (the reference path).
+
+    Its ``step_size`` (which turns ``occupancy_alpha_threshold`` into a density) is the box diagonal
+    over ``num_samples``, the longest step a clipped ray can take.
+
+    Example:
+        >>> grid = occupancy_filter(dict(NERF_DEFAULTS, occupancy_resolution=8))
+        >>> grid.resolution, grid.update_fraction, occupancy_filter(dict(NERF_DEFAULTS, occupancy=False))
+        (8, 0.125, None)
+    """
+    if not cfg.get("occupancy", False):
+        return None
+    box = check_aabb(cfg["aabb"])
+    num_samples = check_nonnegative_int("num_samples", cfg["num_samples"])
+    step = float((box[3:] - box[:3]).norm()) / max(num_samples, 1)
+    return OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
+                         alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
+                         update_every=cfg["occupancy_update_every"], warmup_steps=cfg["occupancy_warmup_steps"],
+                         early_stop_eps=cfg["early_stop_eps"], update_fraction=cfg["occupancy_update_fraction"])
+
+
 def _build_vanilla(cfg: dict) -> RadianceFieldModel:
-    return RadianceFieldModel(_nerf_field(cfg), num_samples=cfg["num_samples"], background=cfg.get("background"))
+    grid = occupancy_filter(cfg)
+    return RadianceFieldModel(_nerf_field(cfg), num_samples=cfg["num_samples"], background=cfg.get("background"),
+                              sample_filter=grid, early_termination=grid is not None and grid.early_stop_eps > 0)
 
 
 def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
+    grid = occupancy_filter(cfg)
     return RadianceFieldModel(
         _nerf_field(cfg),
         num_samples=cfg["num_samples"],
         fine_field=_nerf_field(cfg),
         num_fine_samples=cfg["num_fine_samples"],
         background=cfg.get("background"),
+        sample_filter=grid,
+        early_termination=grid is not None and grid.early_stop_eps > 0,
     )
 
 
@@ -196,11 +255,26 @@ NERF_DEFAULTS = {
     "view_dependent": True,
     "num_samples": 64,
     "background": None,
+    # the sample filter (toolkit.occupancy.OccupancyGrid, as the fast preset's); occupancy: false is
+    # the reference path, every one of the num_samples samples on [near, far] evaluated
+    "occupancy": True,
+    "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
+    "occupancy_resolution": 64,
+    "occupancy_alpha_threshold": 1e-3,
+    "occupancy_decay": 0.95,
+    "occupancy_update_every": 16,
+    "occupancy_warmup_steps": 0,
+    "occupancy_update_fraction": 0.125,
+    "early_stop_eps": 1e-4,
     # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over the run
     "batch_rays": 4096,
     "lr": 5e-4,
     "lr_final": 5e-5,
 }
+
+# what a config written before a setting existed means by its absence (a checkpoint of the reference
+# path, from before the MLP presets had a sample filter, is rebuilt without one)
+MLP_LEGACY_SETTINGS = {"occupancy": False}
 
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
     "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),

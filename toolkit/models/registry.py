@@ -14,12 +14,31 @@ from typing import Callable
 
 from torch import nn
 
-from .mlp import MLP_PRESETS
+from .mlp import MLP_LEGACY_SETTINGS, MLP_PRESETS
 from .voxel import VOXEL_PRESETS
 
-__all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model"]
+__all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model", "stored_config"]
 
 MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRESETS, **VOXEL_PRESETS}
+# per preset: settings added after checkpoints of it were written, and the value their absence means
+LEGACY_SETTINGS: dict[str, dict] = {"vanilla": MLP_LEGACY_SETTINGS, "hierarchical": MLP_LEGACY_SETTINGS}
+
+
+def stored_config(config: dict) -> dict:
+    """A model config read back from a checkpoint, with the settings it predates set as the old model had them.
+
+    A checkpoint holds the full config of its day. A setting added to the preset later (the MLP
+    presets' ``occupancy``) takes the value that rebuilds the model the checkpoint was trained as,
+    not the new default, so old checkpoints still load and render as they did.
+
+    Example:
+        >>> stored_config({"model": "vanilla", "width": 8})["occupancy"], stored_config({"model": "vanilla", "occupancy": True})["occupancy"]
+        (False, True)
+    """
+    if not isinstance(config, dict):
+        return config
+    legacy = LEGACY_SETTINGS.get(config.get("model"), {})
+    return {**{k: v for k, v in legacy.items() if k not in config}, **config}
 
 
 def register_model(name: str, defaults: dict, builder: Callable[[dict], nn.Module]) -> None:

@@ -122,7 +122,7 @@ SETTING_RANGES = {
     "sh_degree": (int, 0, 2),
     **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
                                         "occupancy_alpha_threshold")},
-    "occupancy_decay": (float, 0.0, 1.0),
+    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction")},
 }
 POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale")
 

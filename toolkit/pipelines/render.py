@@ -12,7 +12,7 @@ import torch
 from ..cameras import Cameras, orbit_poses
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
-from ..models import build_model
+from ..models import build_model, stored_config
 from ..plots import colorize, to_uint8
 
 __all__ = ["model_from_checkpoint", "scene_orbit", "render_path", "write_video", "SCENE_KEYS"]
@@ -46,7 +46,7 @@ def model_from_checkpoint(path, device="cpu"):
     if missing:
         raise ToolkitError(f"{path} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
     try:
-        model = build_model(ckpt["config"])
+        model = build_model(stored_config(ckpt["config"]))
         model.load_state_dict(ckpt["model"])
     except (ValueError, RuntimeError, KeyError) as e:
         raise ToolkitError(f"checkpoint {path} does not match its model config: {str(e).splitlines()[0]}") from None

@@ -36,7 +36,7 @@ from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
-from ..models import build_model, model_config
+from ..models import build_model, model_config, stored_config
 from ..plots import image_grid, plot_curves
 from .run_folder import guarded
 
@@ -237,7 +237,7 @@ def train_nerf(
         ckpt = load_checkpoint(ckpt_path, map_location=device)
         if ckpt.get("config", {}).get("model") != cfg["model"]:
             raise ToolkitError(f"{ckpt_path} is from a {ckpt.get('config', {}).get('model')!r} model, not {cfg['model']!r}")
-        cfg = ckpt["config"]
+        cfg = stored_config(ckpt["config"])
         model = build_model(cfg).to(device)
         try:
             model.load_state_dict(ckpt["model"])
