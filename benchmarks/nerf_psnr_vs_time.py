@@ -7,10 +7,15 @@ counted: the trainer's ``seconds`` column), the val views are rendered, and trai
 the checkpoint. Writes ``<out>/nerf_psnr_vs_time.csv`` (``model,seconds,step,val_psnr``, plus
 ``peak_rss_mib`` and the load average) and ``<out>/nerf_psnr_vs_time.png`` (log-scale seconds).
 
+A model may carry settings after a colon, as JSON values: ``vanilla:occupancy=false`` is the
+reference path of the CS180 network (every one of its 64 samples evaluated), ``vanilla`` its
+default with the occupancy filter; the name with its settings is the curve's label.
+
 Usage (from the repository root)::
 
     python benchmarks/nerf_psnr_vs_time.py --seconds 300                       # all three models
     python benchmarks/nerf_psnr_vs_time.py --models fast --seconds 900 --tag fast900
+    python benchmarks/nerf_psnr_vs_time.py --models vanilla vanilla:occupancy=false --seconds 180 --marks 60 120
 """
 
 from __future__ import annotations
@@ -28,6 +33,16 @@ ROOT = Path(__file__).resolve().parents[1]
 MARKS = [15, 30, 60, 120, 180, 300, 600, 900, 1800, 3600]
 
 
+def parse_model(spec: str) -> tuple[str, dict]:
+    """``"vanilla:occupancy=false,early_stop_eps=0"`` -> ``("vanilla", {"occupancy": False, "early_stop_eps": 0})``."""
+    name, _, rest = spec.partition(":")
+    settings = {}
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        settings[key] = json.loads(value)
+    return name, settings
+
+
 def child(args) -> None:
     sys.path.insert(0, str(ROOT))
     import torch
@@ -39,10 +54,11 @@ def child(args) -> None:
     ds = load_dataset(args.data)
     views = list(range(min(args.val_views, len(ds.val))))
     marks = [m for m in (args.marks or MARKS) if m < args.seconds] + [args.seconds]
-    run_dir = Path(args.work_dir) / args.model
+    name, settings = parse_model(args.model)
+    run_dir = Path(args.work_dir) / args.model.replace(":", "_").replace(",", "_").replace("=", "-")
     rows = []
     for i, mark in enumerate(marks):
-        res = train_nerf(ds, {"model": args.model}, run_dir, steps=None, minutes=mark / 60.0, val_every=10 ** 9,
+        res = train_nerf(ds, {"model": name, **settings}, run_dir, steps=None, minutes=mark / 60.0, val_every=10 ** 9,
                          checkpoint_every=10 ** 9, resume=i > 0, overwrite=i == 0, seed=0, progress=False, log_every=50)
         val, _, _ = validate(res.model, ds, views)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -60,9 +76,11 @@ def plot(rows, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for model in sorted({r["model"] for r in rows}):
+    for model in dict.fromkeys(r["model"] for r in rows):  # in the order they ran
         rs = [r for r in rows if r["model"] == model]
-        ax.plot([r["seconds"] for r in rs], [r["val_psnr"] for r in rs], "o-", label=model)
+        peaks = [float(r["peak_rss_mib"]) for r in rs if r.get("peak_rss_mib") not in (None, "")]
+        label = f"{model} (peak {max(peaks) / 1024:.1f} GiB)" if peaks else model
+        ax.plot([r["seconds"] for r in rs], [r["val_psnr"] for r in rs], "o-", label=label)
     for y in (23, 28, 30):
         ax.axhline(y, color="grey", lw=0.6, ls=":")
     ax.set_xscale("log")
@@ -109,7 +127,7 @@ def main() -> None:
         return
     rows = []
     for model in args.models:
-        tmp = Path(args.work_dir) / f"{model}.json"
+        tmp = Path(args.work_dir) / (model.replace(":", "_").replace(",", "_").replace("=", "-") + ".json")
         tmp.parent.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, __file__, "--model", model, "--child-out", str(tmp), "--data", args.data,
                "--seconds", str(args.seconds), "--val-views", str(args.val_views), "--threads", str(args.threads),

@@ -257,12 +257,31 @@ class OccupancyGrid(nn.Module):
         if self.skip_empty:
             positions = moved.positions
             mask = mask & self.lookup(positions)
-        if density_fn is not None and self.early_stop_eps > 0 and bool(mask.any()):
-            with torch.no_grad():
-                ray_idx, samp_idx = mask.nonzero(as_tuple=True)
-                t = moved.t_mids[ray_idx, samp_idx]
-                sigma = density_fn(clipped.origins[ray_idx] + clipped.directions[ray_idx] * t[:, None])
-                keep = transmittance_mask(sigma.float().reshape(-1), moved.deltas[ray_idx, samp_idx].float(),
-                                          self.early_stop_eps, ray_idx, mask.shape[0])
-                mask = mask.index_put((ray_idx[~keep], samp_idx[~keep]), torch.zeros((), dtype=torch.bool, device=mask.device))
-        return clipped, moved.with_mask(mask)
+        samples = moved.with_mask(mask)
+        if density_fn is not None:
+            samples = self.terminate(clipped, samples, density_fn)
+        return clipped, samples
+
+    @torch.no_grad()
+    def terminate(self, rays: RayBundle, samples: RaySamples, density_fn: Callable) -> RaySamples:
+        """Early ray termination alone: a no-grad ``density_fn`` pass over the masked samples, and the mask
+        less those behind which the transmittance is below ``early_stop_eps`` (no-op at ``eps = 0``).
+
+        Example:
+            >>> from toolkit.samplers import StratifiedSampler
+            >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=2, early_stop_eps=1e-4)
+            >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -4]]), torch.tensor([[0.0, 0, 1]]), 2.0, 6.0)
+            >>> rays, s = grid(rays, StratifiedSampler(8, jitter=False)(rays))
+            >>> grid.terminate(rays, s, lambda x: torch.full(x.shape[:-1], 1e3)).mask.sum().item()   # opaque at once
+            1
+        """
+        mask = samples.mask
+        if self.early_stop_eps <= 0 or mask is None or not bool(mask.any()):
+            return samples
+        ray_idx, samp_idx = mask.nonzero(as_tuple=True)
+        t = samples.t_mids[ray_idx, samp_idx]
+        sigma = density_fn(rays.origins[ray_idx] + rays.directions[ray_idx] * t[:, None])
+        keep = transmittance_mask(sigma.float().reshape(-1), samples.deltas[ray_idx, samp_idx].float(),
+                                  self.early_stop_eps, ray_idx, mask.shape[0])
+        mask = mask.index_put((ray_idx[~keep], samp_idx[~keep]), torch.zeros((), dtype=torch.bool, device=mask.device))
+        return samples.with_mask(mask)

@@ -31,10 +31,12 @@ def _save(plt, fig, path, title: str = "") -> Path:
     return path
 
 
-def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = "", ylabel: str = "PSNR (dB)") -> Path:
+def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = "", ylabel: str = "PSNR (dB)",
+                loss_series: Sequence[str] = ()) -> Path:
     """Plot ``series`` (keys of ``rows``) against ``step`` and against ``seconds``, side by side.
 
-    Rows whose value is missing or not finite are skipped per series.
+    Rows whose value is missing or not finite are skipped per series. ``loss_series`` (e.g. the
+    training MSE) get a third panel against ``step`` with a log-scale axis (positive values only).
 
     Example:
         >>> import tempfile, os
@@ -43,7 +45,18 @@ def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = 
         'psnr.png'
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 3 if loss_series else 2, figsize=(15 if loss_series else 10, 3.6))
+    for key in loss_series:
+        pts = [(r["step"], float(r[key])) for r in rows if r.get(key) not in (None, "") and math.isfinite(float(r[key]))
+               and float(r[key]) > 0]
+        if pts:
+            axes[2].plot(*zip(*pts), label=key, marker="." if len(pts) < 30 else None)
+    if loss_series:
+        axes[2].set_yscale("log")
+        axes[2].set_xlabel("step")
+        axes[2].set_ylabel("training loss (log)")
+        axes[2].grid(alpha=0.3, which="both")
+        axes[2].legend()
     for key in series:
         pts = [(r["step"], r["seconds"], r[key]) for r in rows if r.get(key) is not None and math.isfinite(float(r[key]))]
         if not pts:
@@ -53,7 +66,7 @@ def plot_curves(path, rows: Sequence[dict], series: Sequence[str], title: str = 
         axes[1].plot(sec, val, label=key, marker="." if len(pts) < 30 else None)
     axes[0].set_xlabel("step")
     axes[1].set_xlabel("seconds (wall clock, training)")
-    for ax in axes:
+    for ax in axes[:2]:
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend()

@@ -42,8 +42,13 @@ def test_fit_image_writes_curves_and_rises(tmp_path):
     run_toolkit("fit-image", tmp_path / "img.png", "--out", out, "--steps", 150, "--width", 64, "--batch", 512,
                 "--log-every", 10, "--snapshots", "1,50", "--quiet")
     rows = read_csv(out / "metrics.csv")
-    assert list(rows[0]) == ["step", "seconds", "psnr"]
+    assert list(rows[0]) == ["step", "seconds", "psnr", "loss"]
     psnrs = [float(r["psnr"]) for r in rows]
+    losses = [float(r["loss"]) for r in rows]
+    # the loss is the step's batch MSE: it falls, and at the end it is the image's MSE give or take
+    # the batch's sampling (512 of 1024 pixels) and one Adam step
+    assert losses[-1] < losses[0] / 3
+    assert abs(-10 * np.log10(losses[-1]) - psnrs[-1]) < 1.5, (losses[-1], psnrs[-1])
     secs = [float(r["seconds"]) for r in rows]
     assert secs == sorted(secs) and secs[-1] > 0
     # measured: ~11 dB at step 1, ~22 dB at step 150 on this 32x32 crop

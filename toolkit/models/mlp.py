@@ -28,6 +28,7 @@ from typing import Callable, Iterable, Optional
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.utils.checkpoint import checkpoint
 
 from .._checks import check_aabb, check_nonnegative_int
 from ..fields import FieldOutputs, NeRFField
@@ -40,11 +41,25 @@ from .base import Model
 __all__ = ["query_field", "RadianceFieldModel", "occupancy_filter", "MLP_PRESETS", "NERF_DEFAULTS"]
 
 
-def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) -> FieldOutputs:
+def _evaluate(field: nn.Module, positions: torch.Tensor, directions: torch.Tensor, need_rgb: bool) -> torch.Tensor:
+    """``(M, 1)`` density, or ``(M, 4)`` density and rgb, of ``field`` at flat positions/directions."""
+    if need_rgb:
+        out = field(positions, directions)
+        return torch.cat([out.density[:, None], out.rgb.to(out.density.dtype)], dim=-1)
+    return field.density(positions)[:, None]
+
+
+def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True, grad_chunk: int = 0) -> FieldOutputs:
     """Evaluate ``field`` at the samples' positions, only where ``samples.mask`` is set.
 
     Returns :class:`FieldOutputs` with ``density`` ``(N, S)`` and ``rgb`` ``(N, S, 3)`` (``rgb`` is
     ``None`` when ``need_rgb`` is False: only the density branch runs).
+
+    ``grad_chunk > 0`` bounds the memory of a masked evaluation under autograd: when more than
+    ``grad_chunk`` samples are evaluated with gradients on, the field runs on chunks of that many
+    under activation checkpointing (:func:`torch.utils.checkpoint.checkpoint`): each chunk keeps
+    only its inputs, and its activations are recomputed in the backward pass (one more forward,
+    about a third more time; same values and gradients).
 
     Example:
         >>> rays = RayBundle.from_tensors(torch.zeros(2, 3), torch.tensor([[0.0, 0, 1]]).expand(2, 3), 2.0, 6.0)
@@ -65,14 +80,20 @@ def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True) ->
     density = torch.zeros(N, S, dtype=positions.dtype, device=positions.device)
     rgb = torch.zeros(N, S, 3, dtype=positions.dtype, device=positions.device) if need_rgb else None
     if bool(mask.any()):
-        if need_rgb:
-            out = field(positions[mask], directions[mask])
-            density = density.to(out.density.dtype).index_put((mask,), out.density)
-            rgb = rgb.to(out.rgb.dtype).index_put((mask,), out.rgb)
+        p, d = positions[mask], directions[mask]
+        if grad_chunk > 0 and p.shape[0] > grad_chunk and torch.is_grad_enabled():
+            out = torch.cat([checkpoint(_evaluate, field, p[i:i + grad_chunk], d[i:i + grad_chunk], need_rgb,
+                                        use_reentrant=False, preserve_rng_state=False)
+                             for i in range(0, p.shape[0], grad_chunk)])
         else:
-            d = field.density(positions[mask])
-            density = density.to(d.dtype).index_put((mask,), d)
+            out = _evaluate(field, p, d, need_rgb)
+        density = density.to(out.dtype).index_put((mask,), out[:, 0])
+        if need_rgb:
+            rgb = rgb.to(out.dtype).index_put((mask,), out[:, 1:])
     return FieldOutputs(density, rgb)
+
+
+EARLY_STOP_RETRY = 16  # steps a pass skips a pre-pass that did not pay before measuring again
 
 
 class RadianceFieldModel(Model):
@@ -87,11 +108,18 @@ class RadianceFieldModel(Model):
         sample_filter: optional module ``filter(rays, samples) -> (rays, samples)`` that may clip the
             rays (``near``/``far``) and set ``samples.mask`` (empty-space skipping). An
             :class:`~toolkit.occupancy.OccupancyGrid` is also refreshed by :meth:`before_step`.
-        early_termination: while gradients are on (training), call the filter with
-            ``density_fn=`` the pass's field density, so it runs a no-grad density pass and masks
-            the samples behind an opaque surface too (the filter must accept ``density_fn``). With
-            gradients off it is skipped: a density pre-pass then costs more than it saves, because
+        early_termination: while gradients are on (training), also mask the samples behind an
+            opaque surface: the filter's ``terminate(rays, samples, density_fn)`` runs a no-grad
+            density pass of the pass's field (:meth:`~toolkit.occupancy.OccupancyGrid.terminate`).
+            With gradients off it is skipped: the pre-pass then costs more than it saves, because
             the density is most of an MLP's forward.
+        early_stop_min_drop: the pre-pass pays only if it drops more samples than its own cost
+            (a no-grad density pass of an 8x256 MLP costs about 0.37 of a forward and backward,
+            measured on a CPU): when a pass's pre-pass drops less than this share of its samples
+            (early in training, when nothing is opaque yet), that pass skips it for the next
+            ``EARLY_STOP_RETRY`` steps (counted by :meth:`before_step`), then measures again. 0: always.
+        grad_chunk: evaluate more than this many samples under autograd in checkpointed chunks of
+            this many (0: never), bounding training memory; see :func:`query_field`.
         background: default background colour ``(3,)`` or ``None`` (black).
         background_field: optional module ``directions (N, 3) -> (N, 3)`` colours of what lies
             beyond the rendered interval (e.g. :class:`~toolkit.fields.DirectionalBackground`);
@@ -120,9 +148,18 @@ class RadianceFieldModel(Model):
         background: Optional[Iterable[float]] = None,
         background_field: Optional[nn.Module] = None,
         early_termination: bool = False,
+        grad_chunk: int = 0,
+        early_stop_min_drop: float = 0.0,
     ):
         super().__init__()
         self.early_termination = bool(early_termination)
+        if not 0.0 <= early_stop_min_drop <= 1.0:
+            raise ValueError(f"early_stop_min_drop must lie in [0, 1], got {early_stop_min_drop}")
+        self.early_stop_min_drop = float(early_stop_min_drop)
+        self.step = 0  # the training step, as before_step last saw it
+        self._early_stop_skip_until = {"coarse": 0, "fine": 0}
+        self.early_stop_drop = {}  # per pass: the share of samples its last pre-pass dropped
+        self.grad_chunk = check_nonnegative_int("grad_chunk", grad_chunk)
         self.field = field
         self.fine_field = fine_field
         self.sampler = StratifiedSampler(num_samples)
@@ -145,22 +182,30 @@ class RadianceFieldModel(Model):
     def render_pass(self, field, rays: RayBundle, samples: RaySamples, outputs, background) -> dict:
         """Query ``field`` on ``samples`` and render ``outputs`` (weights always included)."""
         need_rgb = "rgb" in outputs
-        out = query_field(field, samples, need_rgb=need_rgb)
+        out = query_field(field, samples, need_rgb=need_rgb, grad_chunk=self.grad_chunk)
         weights = volume_weights(out.density, samples.deltas)
         result = self.renderer(out.density, out.rgb, samples, outputs=tuple(outputs), background=background, weights=weights)
         result["weights"] = weights
         return result
 
-    def filter_samples(self, field, rays: RayBundle, samples: RaySamples) -> tuple[RayBundle, RaySamples]:
-        """Apply the sample filter (with ``field``'s density for early termination when training)."""
+    def filter_samples(self, field, rays: RayBundle, samples: RaySamples, name: str = "coarse") -> tuple[RayBundle, RaySamples]:
+        """Apply the sample filter, then (training, when it pays) early termination by ``field``'s density."""
         if self.sample_filter is None:
             return rays, samples
-        if self.early_termination and torch.is_grad_enabled():
-            return self.sample_filter(rays, samples, density_fn=field.density)
-        return self.sample_filter(rays, samples)
+        rays, samples = self.sample_filter(rays, samples)
+        if self.early_termination and torch.is_grad_enabled() and self.step >= self._early_stop_skip_until[name] \
+                and samples.mask is not None:
+            before = int(samples.mask.sum())
+            samples = self.sample_filter.terminate(rays, samples, field.density)
+            drop = 1.0 - int(samples.mask.sum()) / before if before else 0.0
+            self.early_stop_drop[name] = drop
+            if drop < self.early_stop_min_drop:
+                self._early_stop_skip_until[name] = self.step + EARLY_STOP_RETRY
+        return rays, samples
 
     def before_step(self, step: int) -> None:
         """Training hook: refresh an occupancy-grid filter on its schedule from the (coarse) field's density."""
+        self.step = int(step)
         if isinstance(self.sample_filter, OccupancyGrid):
             self.sample_filter.update(step, self.field.density)
 
@@ -177,7 +222,7 @@ class RadianceFieldModel(Model):
         coarse_outputs = ("rgb",) if self.training and "rgb" in outputs else ()
         coarse = self.render_pass(self.field, rays, samples, coarse_outputs, background)
         fine_samples = self.pdf_sampler(rays, samples, coarse["weights"], generator=generator)
-        rays, fine_samples = self.filter_samples(self.fine_field, rays, fine_samples)
+        rays, fine_samples = self.filter_samples(self.fine_field, rays, fine_samples, "fine")
         result = self.render_pass(self.fine_field, rays, fine_samples, outputs, background)
         result["coarse"] = coarse
         return result
@@ -226,10 +271,18 @@ def occupancy_filter(cfg: dict) -> Optional[OccupancyGrid]:
                          early_stop_eps=cfg["early_stop_eps"], update_fraction=cfg["occupancy_update_fraction"])
 
 
+def _filter_settings(cfg: dict, grid: Optional[OccupancyGrid]) -> dict:
+    # the reference path (no grid) evaluates as the seeds do: no early termination, no checkpointing
+    if grid is None:
+        return {}
+    return {"sample_filter": grid, "early_termination": grid.early_stop_eps > 0, "grad_chunk": cfg["grad_chunk"],
+            "early_stop_min_drop": cfg["early_stop_min_drop"]}
+
+
 def _build_vanilla(cfg: dict) -> RadianceFieldModel:
     grid = occupancy_filter(cfg)
     return RadianceFieldModel(_nerf_field(cfg), num_samples=cfg["num_samples"], background=cfg.get("background"),
-                              sample_filter=grid, early_termination=grid is not None and grid.early_stop_eps > 0)
+                              **_filter_settings(cfg, grid))
 
 
 def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
@@ -240,8 +293,7 @@ def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
         fine_field=_nerf_field(cfg),
         num_fine_samples=cfg["num_fine_samples"],
         background=cfg.get("background"),
-        sample_filter=grid,
-        early_termination=grid is not None and grid.early_stop_eps > 0,
+        **_filter_settings(cfg, grid),
     )
 
 
@@ -266,6 +318,10 @@ NERF_DEFAULTS = {
     "occupancy_warmup_steps": 0,
     "occupancy_update_fraction": 0.125,
     "early_stop_eps": 1e-4,
+    "early_stop_min_drop": 0.35,
+    # with the filter on, more samples than this under autograd are evaluated in checkpointed chunks
+    # (bounds training memory while the grid is still all occupied; 0: never)
+    "grad_chunk": 0,
     # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over the run
     "batch_rays": 4096,
     "lr": 5e-4,
@@ -278,5 +334,5 @@ MLP_LEGACY_SETTINGS = {"occupancy": False}
 
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
     "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),
-    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128), _build_hierarchical),
+    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128, grad_chunk=131072), _build_hierarchical),
 }

@@ -118,11 +118,11 @@ SETTING_RANGES = {
                                     "occupancy_update_every")},
     **{k: (int, 1, 512) for k in ("resolution", "occupancy_resolution")},
     **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
-                                    "warmup_samples")},
+                                    "warmup_samples", "grad_chunk")},
     "sh_degree": (int, 0, 2),
     **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
                                         "occupancy_alpha_threshold")},
-    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction")},
+    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction", "early_stop_min_drop")},
 }
 POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale")
 

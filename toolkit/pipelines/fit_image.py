@@ -30,7 +30,7 @@ __all__ = ["FitResult", "fit_image", "load_image", "default_image", "image_coord
 
 @dataclass
 class FitResult:
-    """What :func:`fit_image` returns: the model, ``history`` rows (``step``, ``seconds``, ``psnr``), the final
+    """What :func:`fit_image` returns: the model, ``history`` rows (``step``, ``seconds``, ``psnr``, ``loss``: the batch MSE), the final
     ``(H, W, 3)`` prediction, its PSNR and the training seconds.
 
     Example:
@@ -40,7 +40,7 @@ class FitResult:
     """
 
     model: torch.nn.Module
-    history: list = field(default_factory=list)  # rows of step, seconds, psnr
+    history: list = field(default_factory=list)  # rows of step, seconds, psnr, loss
     final: Optional[torch.Tensor] = None  # (H, W, 3)
     psnr: float = float("nan")
     seconds: float = 0.0
@@ -188,7 +188,8 @@ def fit_image(
         seconds += time.perf_counter() - t0
         if step % log_every == 0 or step == steps or step == 1 or step in snapshots:
             pred = _predict(model, coords, H, W)
-            history.append({"step": step, "seconds": round(seconds, 4), "psnr": round(psnr(pred, target.to(device)), 4)})
+            history.append({"step": step, "seconds": round(seconds, 4), "psnr": round(psnr(pred, target.to(device)), 4),
+                            "loss": float(f"{loss.item():.6g}")})
             bar.set_postfix(psnr=history[-1]["psnr"])
             if step in snapshots or step == steps:
                 snaps[step] = pred.cpu()
@@ -198,10 +199,10 @@ def fit_image(
         import imageio.v3 as iio
 
         with open(out / "metrics.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["step", "seconds", "psnr"])
+            w = csv.DictWriter(fh, fieldnames=["step", "seconds", "psnr", "loss"])
             w.writeheader()
             w.writerows(history)
-        plot_curves(out / "psnr.png", history, ["psnr"], title=f"2D field ({encoding}), {H}x{W}")
+        plot_curves(out / "psnr.png", history, ["psnr"], title=f"2D field ({encoding}), {H}x{W}", loss_series=["loss"])
         for s, im in snaps.items():
             iio.imwrite(out / f"step_{s:05d}.png", to_uint8(im))
         iio.imwrite(out / "final.png", to_uint8(final))

@@ -15,7 +15,9 @@ Written to ``out_dir``:
   clock, whichever comes first (atomic; ``weights_only`` loadable; model
   config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
   exactly from it;
-* ``val/step_XXXXXX.png`` (prediction beside ground truth) at each validation; ``psnr.png`` curves.
+* ``val/step_XXXXXX.png`` (prediction, ground truth, depth on ``[near, far]`` and opacity of the
+  first val view) at each validation; ``psnr.png``: PSNR against steps and seconds, and the
+  training loss and colour MSE (log scale) against steps.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config, stored_config
-from ..plots import image_grid, plot_curves
+from ..plots import colorize, image_grid, plot_curves
 from .run_folder import guarded
 
 __all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
@@ -65,8 +67,12 @@ class TrainResult:
     interrupted: bool = False
 
 
-def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192) -> tuple[float, list, list]:
+def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192,
+             extras: Optional[dict] = None) -> tuple[float, list, list]:
     """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``.
+
+    Given a dict ``extras``, the first view's ``depth`` and ``opacity`` ``(H, W, 1)`` are rendered in
+    the same pass as its colour and stored in it.
 
 
     Example:
@@ -83,8 +89,11 @@ def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 
     if val.images is None:
         raise ToolkitError("the val split has no images")
     psnrs, renders = [], []
-    for i in views:
-        out = model.render_image(val.cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+    for n, i in enumerate(views):
+        outputs = ("rgb", "depth", "opacity") if extras is not None and n == 0 else ("rgb",)
+        out = model.render_image(val.cameras, i, dataset.near, dataset.far, outputs, chunk, background)
+        if len(outputs) > 1:
+            extras.update(depth=out["depth"], opacity=out["opacity"])
         renders.append(out["rgb"])
         psnrs.append(psnr(out["rgb"], val.images[i]))
     return float(sum(psnrs) / len(psnrs)), psnrs, renders
@@ -315,11 +324,16 @@ def train_nerf(
                 row = {"step": step, "seconds": round(seconds, 3), "loss": loss.item(), "train_psnr": round(mse_to_psnr(mse.item()), 3),
                        "val_psnr": None, "lr": float(f"{lr:.6g}")}
                 if is_val:
-                    last_val, _, renders = validate(model, dataset, views, background)
+                    extras: dict = {}
+                    last_val, _, renders = validate(model, dataset, views, background, extras=extras)
                     row["val_psnr"] = round(last_val, 3)
                     (out_dir / "val").mkdir(exist_ok=True)
-                    image_grid(out_dir / "val" / f"step_{step:06d}.png", [renders[0], dataset.val.images[views[0]]],
-                               [f"step {step}: {psnr(renders[0], dataset.val.images[views[0]]):.2f} dB", "ground truth"])
+                    image_grid(out_dir / "val" / f"step_{step:06d}.png",
+                               [renders[0], dataset.val.images[views[0]],
+                                colorize(extras["depth"][..., 0], dataset.near, dataset.far, mask=extras["opacity"][..., 0] > 0.3),
+                                extras["opacity"].expand(-1, -1, 3)],
+                               [f"step {step}: {psnr(renders[0], dataset.val.images[views[0]]):.2f} dB", "ground truth",
+                                f"depth ({dataset.near:g} to {dataset.far:g}; opacity > 0.3)", "opacity"])
                     model.train()
                 history.append(row)
                 _append_metrics(metrics_path, row)
@@ -339,5 +353,7 @@ def train_nerf(
             signal.signal(signal.SIGTERM, previous)
     checkpoint(step)
     if history:
-        plot_curves(out_dir / "psnr.png", history, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF")
+        curves = [dict(r, rgb_mse=10.0 ** (-float(r["train_psnr"]) / 10.0)) for r in history]
+        plot_curves(out_dir / "psnr.png", curves, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF",
+                    loss_series=["loss", "rgb_mse"])
     return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted)
