@@ -8,7 +8,9 @@ own (so ``ru_maxrss`` is its own peak) trains ``--steps`` steps the way the trai
 * ``seconds`` (the whole step), ``update_seconds`` (the occupancy refresh inside ``before_step``);
 * ``grad_samples_per_ray``: field evaluations under autograd per ray (coarse + fine for
   ``hierarchical``; activation-checkpointing recomputations in the backward pass not counted);
-* ``prepass_samples_per_ray``: the no-grad density evaluations of early termination per ray;
+* ``prepass_samples_per_ray``: the no-grad density evaluations of early termination per ray
+  (for ``fast``, whose early termination reuses the density: the samples whose density is read,
+  while ``grad_samples_per_ray`` counts the colours read; "off" for ``fast`` keeps its box clipping);
 * ``update_points``: density evaluations of the grid refresh; ``occupied_fraction``; ``train_psnr``;
 * ``peak_rss_mib`` (so far) and the 1-minute load average.
 
@@ -54,10 +56,13 @@ def child(args) -> None:
     torch.set_num_threads(args.threads)
     ds = load_dataset(args.data)
     on = args.occupancy == "on"
-    overrides = dict(json.loads(args.settings or "{}"), occupancy=on)
+    voxel = args.model == "fast"  # always clipped to its box; "off" keeps only the clipping
+    overrides = dict(json.loads(args.settings or "{}"), **({} if voxel else {"occupancy": on}))
     cfg = model_config(args.model, **{**ds.scene_config(), **overrides})
     torch.manual_seed(0)
     model = build_model(cfg)
+    if voxel and not on:
+        model.sample_filter.skip_empty, model.sample_filter.early_stop_eps = False, 0.0
     start = 0
     if args.init:
         ckpt = load_checkpoint(Path(args.init) / "checkpoint.pt")
@@ -67,6 +72,22 @@ def child(args) -> None:
     counts = {"grad": 0, "nograd": 0}
     counting = [False]
     fields = [model.field] + ([model.fine_field] if model.fine_field is not None else [])
+    if voxel:  # the voxel path reads density for the occupied samples, colour for the kept ones
+        f = model.field
+        dens, col = f.density_at, f.rgb_at
+
+        def density_at(idx, w, inside, _f=dens):
+            if counting[0]:
+                counts["nograd"] += idx.shape[0]  # reported as the pre-pass: what early termination looks at
+            return _f(idx, w, inside)
+
+        def rgb_at(idx, w, d, _f=col):
+            if counting[0]:
+                counts["grad"] += idx.shape[0]
+            return _f(idx, w, d)
+
+        f.density_at, f.rgb_at = density_at, rgb_at
+        fields = []
     for f in fields:  # count the rows each field evaluates, by whether autograd records them
         fwd, den = f.forward, f.density
 

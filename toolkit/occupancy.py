@@ -89,11 +89,12 @@ class OccupancyGrid(nn.Module):
         early_stop_eps: transmittance below which samples are dropped (0: no early termination).
         dilate: also mark the neighbours of occupied cells (more conservative, more samples).
         chunk: points per density query during an update.
-        update_fraction: the share of the ``R^3`` cells an update evaluates once the warm-up is
-            over and every cell has been evaluated once (1: all, every time). Below 1, half of
-            them are drawn among all cells and half among the occupied ones (nerfacc's rule); a
-            cell that is not drawn keeps its stored density. For a field whose density is
-            expensive (an MLP: 262k evaluations of an 8x256 network at ``R = 64``).
+        update_fraction: the share of the *empty* cells an update evaluates (drawn at random; 1:
+            every cell, every time). Every occupied cell is evaluated at each update, so a cell
+            the field has emptied is released as fast as with a full update, while an empty cell
+            that fills is found after ``1 / update_fraction`` updates on average; a cell not drawn
+            keeps its stored density. For a field whose density is expensive (an MLP: 262k
+            evaluations of an 8x256 network at ``R = 64``, about one training step's cost).
 
     Call: ``grid(rays, samples, density_fn=None) -> (clipped_rays, masked_samples)`` for a flat
     ``(N,)`` bundle and ``(N, S)`` samples. ``density_fn(positions (M, 3)) -> (M,)`` enables early
@@ -199,7 +200,7 @@ class OccupancyGrid(nn.Module):
         decay = 0.0 if warm else self.decay
         flat_density = self.density.reshape(-1)
         cells = None  # every cell
-        if not warm and self.update_fraction < 1.0 and not bool((flat_density < 0).any()):
+        if self.update_fraction < 1.0 and not bool((flat_density < 0).any()):
             cells = self._draw_cells()
         if cells is None:
             new = self._evaluate(None, density_fn)
@@ -216,15 +217,14 @@ class OccupancyGrid(nn.Module):
         self.occupied.copy_(occ)
         return True
 
-    def _draw_cells(self) -> torch.Tensor:
-        """The flat indices of a partial update: half drawn among all cells, half among the occupied ones."""
-        total, dev = self.resolution ** 3, self.occupied.device
-        n = max(2, int(round(self.update_fraction * total)))
-        picks = [torch.randint(total, (n - n // 2,), device=dev)]
-        occupied = self.occupied.reshape(-1).nonzero().squeeze(1)
-        if occupied.numel():
-            picks.append(occupied[torch.randint(occupied.numel(), (n // 2,), device=dev)])
-        return torch.unique(torch.cat(picks))
+    def _draw_cells(self) -> Optional[torch.Tensor]:
+        """The flat indices of a partial update: every occupied cell and ``update_fraction`` of the empty ones."""
+        occupied = self.occupied.reshape(-1)
+        empty = (~occupied).nonzero().squeeze(1)
+        if empty.numel() == 0:
+            return None  # all occupied: a full update
+        draw = torch.rand(empty.numel(), device=empty.device) < self.update_fraction
+        return torch.cat([occupied.nonzero().squeeze(1), empty[draw]])
 
     def _evaluate(self, cells: Optional[torch.Tensor], density_fn) -> torch.Tensor:
         """The density at a random point of each of ``cells`` (flat indices; ``None``: every cell), in chunks."""

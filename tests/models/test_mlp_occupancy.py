@@ -125,9 +125,9 @@ def test_skipping_and_early_termination_keep_the_colour_and_evaluate_a_fraction(
         assert field.counts["grad"] == 0
 
 
-def test_before_step_refreshes_the_grid_from_the_coarse_field_on_a_share_of_its_cells():
+def test_before_step_refreshes_the_grid_from_the_coarse_field():
     model = build_model({"model": "hierarchical", **TINY, "num_fine_samples": 8, "occupancy_resolution": 8,
-                         "occupancy_update_every": 4})
+                         "occupancy_update_every": 4, "occupancy_warmup_steps": 0})
     grid = model.sample_filter
     calls = []
     real = model.field.density
@@ -136,13 +136,33 @@ def test_before_step_refreshes_the_grid_from_the_coarse_field_on_a_share_of_its_
     assert calls == [] and bool((grid.density < 0).all())
     model.before_step(4)
     assert sum(calls) == 8 ** 3 and bool((grid.density >= 0).all())  # the first refresh sees every cell
-    calls.clear()
+    assert model.step == 4
+
+
+def test_a_partial_update_sees_every_occupied_cell_and_a_share_of_the_empty_ones():
+    torch.manual_seed(0)
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=1, decay=0.5, update_fraction=0.125)
+    cube = lambda x: 100.0 * (x.abs().amax(dim=-1) < 0.5).float()  # the central 4^3 = 64 cells of 512
+    seen = []
+    counted = lambda f: (lambda x: (seen.append(x.clone()), f(x))[1])
+    grid.update(1, counted(cube))
+    assert len(seen[0]) == 512 and grid.occupied_fraction == pytest.approx(64 / 512)
+    seen.clear()
     before = grid.density.clone()
-    model.before_step(8)
-    n = round(0.125 * 8 ** 3)
-    assert n // 2 <= sum(calls) <= n  # the share (less the duplicates drawn twice)
-    changed = (grid.density != before).sum().item()
-    assert changed <= sum(calls)  # cells not drawn keep their density
+    grid.update(2, counted(lambda x: torch.zeros(x.shape[0])))  # the field empties
+    pts = torch.cat(seen)
+    idx, _ = grid.cell_indices(pts)
+    occupied_before = (before.reshape(-1) > 1.0).nonzero().squeeze(1)
+    assert set(occupied_before.tolist()) <= set(idx.tolist())  # every occupied cell was evaluated
+    drawn_empty = len(pts) - 64
+    assert 20 <= drawn_empty <= 100  # Binomial(448, 1/8): mean 56, sd 7
+    flat = grid.density.reshape(-1)
+    untouched = torch.ones(512, dtype=torch.bool)
+    untouched[idx] = False
+    assert torch.equal(flat[untouched], before.reshape(-1)[untouched])  # cells not drawn keep their density
+    torch.testing.assert_close(flat[occupied_before], before.reshape(-1)[occupied_before] * 0.5)  # the moving maximum
+    with pytest.raises(ValueError, match="update_fraction"):
+        OccupancyGrid([-1, -1, -1, 1, 1, 1], update_fraction=0.0)
 
 
 def test_grad_chunk_bounds_saved_activations_with_the_same_gradients():

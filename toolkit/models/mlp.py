@@ -17,8 +17,8 @@ behind which the transmittance is below ``early_stop_eps`` (early termination). 
 unchanged (the CS180 layers, encodings, activations and initialisation); ``occupancy: false`` gives
 the reference path (64 samples on ``[near, far]``, every one evaluated). The grid is refreshed by
 :meth:`RadianceFieldModel.before_step` from the (coarse) field's density, on a share
-(``occupancy_update_fraction``) of its cells per update: a full 64^3 refresh of an 8x256 MLP costs
-about as much as a training step.
+(``occupancy_update_fraction``) of its empty cells per update and all of its occupied ones: a full
+64^3 refresh of an 8x256 MLP costs about as much as a training step.
 """
 
 from __future__ import annotations
@@ -315,7 +315,7 @@ NERF_DEFAULTS = {
     "occupancy_alpha_threshold": 1e-3,
     "occupancy_decay": 0.95,
     "occupancy_update_every": 16,
-    "occupancy_warmup_steps": 0,
+    "occupancy_warmup_steps": 128,
     "occupancy_update_fraction": 0.125,
     "early_stop_eps": 1e-4,
     "early_stop_min_drop": 0.35,

@@ -334,7 +334,8 @@ def register(subparsers) -> None:
                               "--minutes, whichever comes first; --resume continues from DIR/checkpoint.pt.")
     p.add_argument("data", help="CS180-layout .npz or a folder with transforms_*.json")
     p.add_argument("--out", required=True)
-    p.add_argument("--model", default="vanilla", help="vanilla (CS180 reference), hierarchical (coarse+fine) or fast")
+    p.add_argument("--model", default="vanilla", help="vanilla (the CS180 network), hierarchical (coarse+fine) or fast; the MLP presets skip empty "
+                   "space by default, --set occupancy=false is the reference path")
     p.add_argument("--steps", type=nonnegative_int)
     p.add_argument("--minutes", type=positive_float)
     p.add_argument("--val-every", type=positive_int, default=250)
