@@ -66,7 +66,8 @@ def child(args) -> None:
     start = 0
     if args.init:
         ckpt = load_checkpoint(Path(args.init) / "checkpoint.pt")
-        model.load_state_dict(ckpt["model"])
+        own = model.state_dict()  # "off" has no grid: it takes the weights alone
+        model.load_state_dict({k: v for k, v in ckpt["model"].items() if k in own})
         start = int(ckpt["step"])
     model.train()
     counts = {"grad": 0, "nograd": 0}

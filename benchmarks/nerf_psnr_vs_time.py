@@ -59,8 +59,11 @@ def child(args) -> None:
     rows = []
     for i, mark in enumerate(marks):
         res = train_nerf(ds, {"model": name, **settings}, run_dir, steps=None, minutes=mark / 60.0, val_every=10 ** 9,
-                         checkpoint_every=10 ** 9, resume=i > 0, overwrite=i == 0, seed=0, progress=False, log_every=50)
-        val, _, _ = validate(res.model, ds, views)
+                         lr_decay_minutes=args.seconds / 60.0 if args.one_schedule else None,
+                         checkpoint_every=10 ** 9, resume=i > 0, overwrite=i == 0, seed=0, progress=False, log_every=50,
+                         val_views=len(views))
+        # the trainer validates its last step on the first len(views) val views: the mark's figure
+        val = res.val_psnr if res.val_psnr is not None else validate(res.model, ds, views)[0]
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         row = {"model": args.model, "seconds": round(res.seconds, 2), "step": res.step, "val_psnr": round(val, 3),
                "peak_rss_mib": round(peak, 1), "loadavg_1m": os.getloadavg()[0]}
@@ -105,6 +108,9 @@ def main() -> None:
     p.add_argument("--work-dir", default="/tmp/toolkit_bench_nerf", help="checkpoints (large; not kept in the repo)")
     p.add_argument("--tag", default="nerf_psnr_vs_time", help="output file stem")
     p.add_argument("--merge", nargs="+", metavar="CSV", help="combine earlier result CSVs into <out>/<tag>.csv/.png (no training)")
+    p.add_argument("--one-schedule", action="store_true",
+                   help="the lr decays over the whole --seconds (as in one `toolkit train --minutes` run); "
+                        "default: over each mark's budget, restarting at each resume")
     p.add_argument("--model", help=argparse.SUPPRESS)
     p.add_argument("--child-out", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -131,7 +137,8 @@ def main() -> None:
         tmp.parent.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, __file__, "--model", model, "--child-out", str(tmp), "--data", args.data,
                "--seconds", str(args.seconds), "--val-views", str(args.val_views), "--threads", str(args.threads),
-               "--work-dir", args.work_dir] + (["--marks", *map(str, args.marks)] if args.marks else [])
+               "--work-dir", args.work_dir] + (["--marks", *map(str, args.marks)] if args.marks else []) \
+            + (["--one-schedule"] if args.one_schedule else [])
         subprocess.run(cmd, check=True)
         rows += json.loads(tmp.read_text())
         with open(out / f"{args.tag}.csv", "w", newline="") as fh:

@@ -12,8 +12,9 @@ from toolkit.cameras import Cameras, orbit_poses
 from toolkit.data import SceneDataset, Split
 from toolkit.pipelines.train_nerf import budget_fraction, lr_at, train_nerf
 
+# the reference path: a 64^3 occupancy refresh would cost this tiny model more than its steps do
 TINY = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "batch_rays": 16,
-        "lr": 1e-2, "lr_final": 1e-4}
+        "lr": 1e-2, "lr_final": 1e-4, "occupancy": False}
 
 
 def _dataset():
@@ -70,3 +71,16 @@ def test_the_dataset_box_travels_into_the_model_unless_set(tmp_path):
     assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["scene"]["aabb"] == pytest.approx(list(ds.aabb))
     r = train_nerf(ds, dict(fast, aabb=[-1, -1, -1, 1, 1, 1]), tmp_path / "b", steps=1, progress=False)
     assert r.model.field.aabb.tolist() == [-1, -1, -1, 1, 1, 1]
+
+
+def test_lr_decay_minutes_keeps_one_schedule_across_a_stop_and_resume(tmp_path):
+    # 0.01 then 0.02 minutes of a 0.04-minute schedule: the lr follows seconds / 2.4 throughout, no restart
+    first = train_nerf(_dataset(), TINY, tmp_path, steps=None, minutes=0.01, lr_decay_minutes=0.04, log_every=1,
+                       progress=False)
+    assert _decayed(first.history[-1]["lr"]) == pytest.approx(first.history[-2]["seconds"] / 2.4, abs=0.02)
+    second = train_nerf(_dataset(), TINY, tmp_path, steps=None, minutes=0.02, lr_decay_minutes=0.04, log_every=1,
+                        resume=True, progress=False)
+    rows = second.history
+    assert [r["lr"] for r in rows] == sorted((r["lr"] for r in rows), reverse=True)  # no jump back up at the resume
+    assert _decayed(rows[-1]["lr"]) == pytest.approx(rows[-2]["seconds"] / 2.4, abs=0.02)
+    assert 0.35 < _decayed(rows[-1]["lr"]) < 0.55

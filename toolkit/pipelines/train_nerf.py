@@ -176,6 +176,7 @@ def train_nerf(
     data_path: Optional[str] = None,
     lr_decay_steps: Optional[int] = None,
     overwrite: bool = False,
+    lr_decay_minutes: Optional[float] = None,
 ) -> TrainResult:
     """Train ``config``'s model on ``dataset``; stop after ``steps`` or ``minutes``, whichever first.
 
@@ -199,6 +200,8 @@ def train_nerf(
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
         lr_decay_steps: steps over which the lr decays to ``lr_final`` (default: the budget,
             ``steps`` and/or ``minutes``, whichever ends first).
+        lr_decay_minutes: or the training minutes over which it decays (a run stopped and resumed
+            at marks of a longer budget keeps the one schedule of that budget).
 
     Example:
         >>> import tempfile, os
@@ -270,6 +273,8 @@ def train_nerf(
     if has_val and val_views is not None:
         views = views[: max(1, val_views)]
     schedule_steps, schedule_minutes = (lr_decay_steps, None) if lr_decay_steps else (steps, minutes)
+    if lr_decay_minutes:
+        schedule_steps, schedule_minutes = lr_decay_steps, lr_decay_minutes
     batch = int(cfg["batch_rays"])
     scene = {
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
