@@ -10,7 +10,7 @@ its own error. Your own presets join with :func:`register_model`.
 from __future__ import annotations
 
 import copy
-from typing import Callable
+from typing import Callable, Optional
 
 from torch import nn
 
@@ -24,20 +24,26 @@ MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRES
 LEGACY_SETTINGS: dict[str, dict] = {"vanilla": MLP_LEGACY_SETTINGS, "hierarchical": MLP_LEGACY_SETTINGS}
 
 
-def stored_config(config: dict) -> dict:
+def stored_config(config: dict, state: Optional[dict] = None) -> dict:
     """A model config read back from a checkpoint, with the settings it predates set as the old model had them.
 
     A checkpoint holds the full config of its day. A setting added to the preset later (the MLP
     presets' ``occupancy``) takes the value that rebuilds the model the checkpoint was trained as,
-    not the new default, so old checkpoints still load and render as they did.
+    not the new default, so old checkpoints still load and render as they did. Given the
+    checkpoint's ``state`` (its model state dict), ``occupancy`` is read from it (whether it holds
+    a sample filter's buffers); without it, the absence means the reference path.
 
     Example:
         >>> stored_config({"model": "vanilla", "width": 8})["occupancy"], stored_config({"model": "vanilla", "occupancy": True})["occupancy"]
         (False, True)
+        >>> stored_config({"model": "vanilla"}, {"sample_filter.occupied": None})["occupancy"]
+        True
     """
     if not isinstance(config, dict):
         return config
-    legacy = LEGACY_SETTINGS.get(config.get("model"), {})
+    legacy = dict(LEGACY_SETTINGS.get(config.get("model"), {}))
+    if "occupancy" in legacy and isinstance(state, dict):
+        legacy["occupancy"] = any(str(k).startswith("sample_filter.") for k in state)
     return {**{k: v for k, v in legacy.items() if k not in config}, **config}
 
 

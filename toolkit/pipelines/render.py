@@ -46,7 +46,7 @@ def model_from_checkpoint(path, device="cpu"):
     if missing:
         raise ToolkitError(f"{path} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
     try:
-        model = build_model(stored_config(ckpt["config"]))
+        model = build_model(stored_config(ckpt["config"], ckpt["model"]))
         model.load_state_dict(ckpt["model"])
     except (ValueError, RuntimeError, KeyError) as e:
         raise ToolkitError(f"checkpoint {path} does not match its model config: {str(e).splitlines()[0]}") from None

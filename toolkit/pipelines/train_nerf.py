@@ -249,7 +249,7 @@ def train_nerf(
         ckpt = load_checkpoint(ckpt_path, map_location=device)
         if ckpt.get("config", {}).get("model") != cfg["model"]:
             raise ToolkitError(f"{ckpt_path} is from a {ckpt.get('config', {}).get('model')!r} model, not {cfg['model']!r}")
-        cfg = stored_config(ckpt["config"])
+        cfg = stored_config(ckpt["config"], ckpt.get("model"))
         model = build_model(cfg).to(device)
         try:
             model.load_state_dict(ckpt["model"])
