@@ -89,6 +89,12 @@ class OccupancyGrid(nn.Module):
         early_stop_eps: transmittance below which samples are dropped (0: no early termination).
         dilate: also mark the neighbours of occupied cells (more conservative, more samples).
         chunk: points per density query during an update.
+        update_fraction: the share of the *empty* cells an update evaluates (drawn at random; 1:
+            every cell, every time). Every occupied cell is evaluated at each update, so a cell
+            the field has emptied is released as fast as with a full update, while an empty cell
+            that fills is found after ``1 / update_fraction`` updates on average; a cell not drawn
+            keeps its stored density. For a field whose density is expensive (an MLP: 262k
+            evaluations of an 8x256 network at ``R = 64``, about one training step's cost).
 
     Call: ``grid(rays, samples, density_fn=None) -> (clipped_rays, masked_samples)`` for a flat
     ``(N,)`` bundle and ``(N, S)`` samples. ``density_fn(positions (M, 3)) -> (M,)`` enables early
@@ -120,6 +126,7 @@ class OccupancyGrid(nn.Module):
         early_stop_eps: float = 1e-4,
         dilate: bool = False,
         chunk: int = 2 ** 18,
+        update_fraction: float = 1.0,
     ):
         super().__init__()
         box = check_aabb(aabb)
@@ -133,6 +140,9 @@ class OccupancyGrid(nn.Module):
             raise ValueError(f"decay must lie in [0, 1], got {decay}")
         if not 0.0 <= early_stop_eps < 1.0:
             raise ValueError(f"early_stop_eps must lie in [0, 1), got {early_stop_eps}")
+        if not 0.0 < update_fraction <= 1.0:
+            raise ValueError(f"update_fraction must lie in (0, 1], got {update_fraction}")
+        self.update_fraction = float(update_fraction)
         cell = float((box[3:] - box[:3]).max()) / resolution
         self.step_size = float(step_size) if step_size is not None else cell / 4
         if self.step_size <= 0:
@@ -188,25 +198,48 @@ class OccupancyGrid(nn.Module):
         if not force and step % every != 0:
             return False
         decay = 0.0 if warm else self.decay
-        R, dev = self.resolution, self.occupied.device
-        lo, hi = self.aabb[:3], self.aabb[3:]
         flat_density = self.density.reshape(-1)
-        new = torch.empty_like(flat_density)
-        total = R ** 3
-        for start in range(0, total, self.chunk):
-            idx = torch.arange(start, min(start + self.chunk, total), device=dev)
-            ijk = torch.stack([idx // (R * R), (idx // R) % R, idx % R], dim=-1).float()
-            x = lo + (ijk + torch.rand_like(ijk)) / R * (hi - lo)
-            sigma = density_fn(x).float().reshape(-1)
-            new[start:start + len(idx)] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
-        merged = torch.maximum(flat_density * decay, new)
+        cells = None  # every cell
+        if self.update_fraction < 1.0 and not bool((flat_density < 0).any()):
+            cells = self._draw_cells()
+        if cells is None:
+            new = self._evaluate(None, density_fn)
+            merged = torch.maximum(flat_density * decay, new)
+        else:
+            merged = flat_density.clone()
+            merged[cells] = torch.maximum(flat_density[cells] * decay, self._evaluate(cells, density_fn))
         flat_density.copy_(merged)
         threshold = min(self.density_threshold, float(merged.mean()))
+        R = self.resolution
         occ = (merged > threshold).reshape(R, R, R)
         if self.dilate:
             occ = F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
         self.occupied.copy_(occ)
         return True
+
+    def _draw_cells(self) -> Optional[torch.Tensor]:
+        """The flat indices of a partial update: every occupied cell and ``update_fraction`` of the empty ones."""
+        occupied = self.occupied.reshape(-1)
+        empty = (~occupied).nonzero().squeeze(1)
+        if empty.numel() == 0:
+            return None  # all occupied: a full update
+        draw = torch.rand(empty.numel(), device=empty.device) < self.update_fraction
+        return torch.cat([occupied.nonzero().squeeze(1), empty[draw]])
+
+    def _evaluate(self, cells: Optional[torch.Tensor], density_fn) -> torch.Tensor:
+        """The density at a random point of each of ``cells`` (flat indices; ``None``: every cell), in chunks."""
+        R, dev = self.resolution, self.occupied.device
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        total = R ** 3 if cells is None else cells.numel()
+        new = torch.empty(total, dtype=self.density.dtype, device=dev)
+        for start in range(0, total, self.chunk):
+            stop = min(start + self.chunk, total)
+            idx = torch.arange(start, stop, device=dev) if cells is None else cells[start:stop]
+            ijk = torch.stack([idx // (R * R), (idx // R) % R, idx % R], dim=-1).float()
+            x = lo + (ijk + torch.rand_like(ijk)) / R * (hi - lo)
+            sigma = density_fn(x).float().reshape(-1)
+            new[start:stop] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
+        return new
 
     def forward(self, rays: RayBundle, samples: RaySamples, density_fn: Optional[Callable] = None):
         clipped, hit = intersect_aabb(rays, self.aabb)
@@ -224,12 +257,31 @@ class OccupancyGrid(nn.Module):
         if self.skip_empty:
             positions = moved.positions
             mask = mask & self.lookup(positions)
-        if density_fn is not None and self.early_stop_eps > 0 and bool(mask.any()):
-            with torch.no_grad():
-                ray_idx, samp_idx = mask.nonzero(as_tuple=True)
-                t = moved.t_mids[ray_idx, samp_idx]
-                sigma = density_fn(clipped.origins[ray_idx] + clipped.directions[ray_idx] * t[:, None])
-                keep = transmittance_mask(sigma.float().reshape(-1), moved.deltas[ray_idx, samp_idx].float(),
-                                          self.early_stop_eps, ray_idx, mask.shape[0])
-                mask = mask.index_put((ray_idx[~keep], samp_idx[~keep]), torch.zeros((), dtype=torch.bool, device=mask.device))
-        return clipped, moved.with_mask(mask)
+        samples = moved.with_mask(mask)
+        if density_fn is not None:
+            samples = self.terminate(clipped, samples, density_fn)
+        return clipped, samples
+
+    @torch.no_grad()
+    def terminate(self, rays: RayBundle, samples: RaySamples, density_fn: Callable) -> RaySamples:
+        """Early ray termination alone: a no-grad ``density_fn`` pass over the masked samples, and the mask
+        less those behind which the transmittance is below ``early_stop_eps`` (no-op at ``eps = 0``).
+
+        Example:
+            >>> from toolkit.samplers import StratifiedSampler
+            >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=2, early_stop_eps=1e-4)
+            >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0, -4]]), torch.tensor([[0.0, 0, 1]]), 2.0, 6.0)
+            >>> rays, s = grid(rays, StratifiedSampler(8, jitter=False)(rays))
+            >>> grid.terminate(rays, s, lambda x: torch.full(x.shape[:-1], 1e3)).mask.sum().item()   # opaque at once
+            1
+        """
+        mask = samples.mask
+        if self.early_stop_eps <= 0 or mask is None or not bool(mask.any()):
+            return samples
+        ray_idx, samp_idx = mask.nonzero(as_tuple=True)
+        t = samples.t_mids[ray_idx, samp_idx]
+        sigma = density_fn(rays.origins[ray_idx] + rays.directions[ray_idx] * t[:, None])
+        keep = transmittance_mask(sigma.float().reshape(-1), samples.deltas[ray_idx, samp_idx].float(),
+                                  self.early_stop_eps, ray_idx, mask.shape[0])
+        mask = mask.index_put((ray_idx[~keep], samp_idx[~keep]), torch.zeros((), dtype=torch.bool, device=mask.device))
+        return samples.with_mask(mask)

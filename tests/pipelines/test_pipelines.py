@@ -42,8 +42,13 @@ def test_fit_image_writes_curves_and_rises(tmp_path):
     run_toolkit("fit-image", tmp_path / "img.png", "--out", out, "--steps", 150, "--width", 64, "--batch", 512,
                 "--log-every", 10, "--snapshots", "1,50", "--quiet")
     rows = read_csv(out / "metrics.csv")
-    assert list(rows[0]) == ["step", "seconds", "psnr"]
+    assert list(rows[0]) == ["step", "seconds", "psnr", "loss"]
     psnrs = [float(r["psnr"]) for r in rows]
+    losses = [float(r["loss"]) for r in rows]
+    # the loss is the step's batch MSE: it falls, and at the end it is the image's MSE give or take
+    # the batch's sampling (512 of 1024 pixels) and one Adam step
+    assert losses[-1] < losses[0] / 3
+    assert abs(-10 * np.log10(losses[-1]) - psnrs[-1]) < 1.5, (losses[-1], psnrs[-1])
     secs = [float(r["seconds"]) for r in rows]
     assert secs == sorted(secs) and secs[-1] > 0
     # measured: ~11 dB at step 1, ~22 dB at step 150 on this 32x32 crop
@@ -85,10 +90,11 @@ def test_training_raises_psnr(tmp_path, data):
                 "--num-samples", "16", "--batch-rays", "256", "--lr", "3e-3", "--lr-final", "3e-4", "--quiet")
     rows = read_csv(out / "metrics.csv")
     first, last = float(rows[0]["train_psnr"]), float(rows[-1]["train_psnr"])
-    # measured (seed 0): 12.3 dB at step 1, 18.3 dB at step 200; val 15.7 dB
+    # measured (seed 0): 12.3 dB at step 1, 18.3 dB at step 200; val 15.7 dB on the reference path
+    # (--set occupancy=false); with the occupancy filter val is 16.0 dB at steps 100 and 200 already
     assert last > first + 4, (first, last)
     val = [float(r["val_psnr"]) for r in rows if r["val_psnr"]]
-    assert val[-1] > val[0], val
+    assert min(val) > 15.0, val
 
 
 def test_hierarchical_trains(tmp_path, data):

@@ -118,11 +118,11 @@ SETTING_RANGES = {
                                     "occupancy_update_every")},
     **{k: (int, 1, 512) for k in ("resolution", "occupancy_resolution")},
     **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
-                                    "warmup_samples")},
+                                    "warmup_samples", "grad_chunk")},
     "sh_degree": (int, 0, 2),
     **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
                                         "occupancy_alpha_threshold")},
-    "occupancy_decay": (float, 0.0, 1.0),
+    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction", "early_stop_min_drop")},
 }
 POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale")
 
@@ -361,7 +361,8 @@ def register(subparsers) -> None:
                               "--minutes, whichever comes first; --resume continues from DIR/checkpoint.pt.")
     p.add_argument("data", help="CS180-layout .npz or a folder with transforms_*.json")
     p.add_argument("--out", required=True)
-    p.add_argument("--model", default="vanilla", help="vanilla (CS180 reference), hierarchical (coarse+fine) or fast")
+    p.add_argument("--model", default="vanilla", help="vanilla (the CS180 network), hierarchical (coarse+fine) or fast; the MLP presets skip empty "
+                   "space by default, --set occupancy=false is the reference path")
     p.add_argument("--steps", type=nonnegative_int)
     p.add_argument("--minutes", type=positive_float)
     p.add_argument("--val-every", type=positive_int, default=250)

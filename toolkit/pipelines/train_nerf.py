@@ -15,7 +15,9 @@ Written to ``out_dir``:
   clock, whichever comes first (atomic; ``weights_only`` loadable; model
   config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
   exactly from it;
-* ``val/step_XXXXXX.png`` (prediction beside ground truth) at each validation; ``psnr.png`` curves.
+* ``val/step_XXXXXX.png`` (prediction, ground truth, depth on ``[near, far]`` and opacity of the
+  first val view) at each validation; ``psnr.png``: PSNR against steps and seconds, and the
+  training loss and colour MSE (log scale) against steps.
 
 Under ``torchrun`` (a process group of several ranks, :mod:`toolkit.distributed`) every rank trains
 on its own ``batch_rays`` rays from its own generator, the gradients are averaged over the ranks
@@ -42,8 +44,8 @@ from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
-from ..models import build_model, model_config
-from ..plots import image_grid, plot_curves
+from ..models import build_model, model_config, stored_config
+from ..plots import colorize, image_grid, plot_curves
 from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, log_corrections,
                             make_camera_correction, refined_scene)
 from .run_folder import guarded
@@ -73,11 +75,13 @@ class TrainResult:
     interrupted: bool = False
 
 
-def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192, cameras=None) -> tuple[float, list, list]:
+def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192, cameras=None,
+             extras: Optional[dict] = None) -> tuple[float, list, list]:
     """Render the given val views; returns ``(mean PSNR, per-image PSNRs, rendered images)``.
 
     ``cameras``: the val cameras to render from (default the dataset's; a pose-refined run passes
-    them moved into its refined frame).
+    them moved into its refined frame). Given a dict ``extras``, the first view's ``depth`` and
+    ``opacity`` ``(H, W, 1)`` are rendered in the same pass as its colour and stored in it.
 
 
     Example:
@@ -95,8 +99,11 @@ def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 
         raise ToolkitError("the val split has no images")
     psnrs, renders = [], []
     cameras = val.cameras if cameras is None else cameras
-    for i in views:
-        out = model.render_image(cameras, i, dataset.near, dataset.far, ("rgb",), chunk, background)
+    for n, i in enumerate(views):
+        outputs = ("rgb", "depth", "opacity") if extras is not None and n == 0 else ("rgb",)
+        out = model.render_image(cameras, i, dataset.near, dataset.far, outputs, chunk, background)
+        if len(outputs) > 1:
+            extras.update(depth=out["depth"], opacity=out["opacity"])
         renders.append(out["rgb"])
         psnrs.append(psnr(out["rgb"], val.images[i]))
     return float(sum(psnrs) / len(psnrs)), psnrs, renders
@@ -179,6 +186,7 @@ def train_nerf(
     data_path: Optional[str] = None,
     lr_decay_steps: Optional[int] = None,
     overwrite: bool = False,
+    lr_decay_minutes: Optional[float] = None,
     refine_poses: bool = False,
     refine_focal: bool = False,
     pose_settings: Optional[dict] = None,
@@ -205,6 +213,8 @@ def train_nerf(
         data_path: recorded in the checkpoint so ``toolkit render --poses test`` finds the poses.
         lr_decay_steps: steps over which the lr decays to ``lr_final`` (default: the budget,
             ``steps`` and/or ``minutes``, whichever ends first).
+        lr_decay_minutes: or the training minutes over which it decays (a run stopped and resumed
+            at marks of a longer budget keeps the one schedule of that budget).
         refine_poses, refine_focal: learn a per-frame pose correction (and a shared focal scale)
             with the field (:mod:`toolkit.camera_opt`); ``pose_settings`` overrides
             :data:`~toolkit.camera_opt.POSE_DEFAULTS`. The checkpoint then holds the correction and
@@ -266,7 +276,7 @@ def train_nerf(
     if ckpt is not None:
         if ckpt.get("config", {}).get("model") != cfg["model"]:
             raise ToolkitError(f"{ckpt_path} is from a {ckpt.get('config', {}).get('model')!r} model, not {cfg['model']!r}")
-        cfg = ckpt["config"]
+        cfg = stored_config(ckpt["config"], ckpt.get("model"))
         model = build_model(cfg).to(device)
         try:
             model.load_state_dict(ckpt["model"])
@@ -306,6 +316,8 @@ def train_nerf(
     if has_val and val_views is not None:
         views = views[: max(1, val_views)]
     schedule_steps, schedule_minutes = (lr_decay_steps, None) if lr_decay_steps else (steps, minutes)
+    if lr_decay_minutes:
+        schedule_steps, schedule_minutes = lr_decay_steps, lr_decay_minutes
     batch = int(cfg["batch_rays"])
     scene = {
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
@@ -383,13 +395,18 @@ def train_nerf(
                        "val_psnr": None, "lr": float(f"{lr:.6g}")}
                 if is_val:
                     val_cams = None if correction is None else aligned_val_cameras(correction, train.cameras, dataset)
-                    last_val, _, renders = validate(model, dataset, views, background, cameras=val_cams)
+                    extras: dict = {}
+                    last_val, _, renders = validate(model, dataset, views, background, cameras=val_cams, extras=extras)
                     if correction is not None:
                         log_corrections(out_dir / "cameras.csv", correction, step, seconds, dataset)
                     row["val_psnr"] = round(last_val, 3)
                     (out_dir / "val").mkdir(exist_ok=True)
-                    image_grid(out_dir / "val" / f"step_{step:06d}.png", [renders[0], dataset.val.images[views[0]]],
-                               [f"step {step}: {psnr(renders[0], dataset.val.images[views[0]]):.2f} dB", "ground truth"])
+                    image_grid(out_dir / "val" / f"step_{step:06d}.png",
+                               [renders[0], dataset.val.images[views[0]],
+                                colorize(extras["depth"][..., 0], dataset.near, dataset.far, mask=extras["opacity"][..., 0] > 0.3),
+                                extras["opacity"].expand(-1, -1, 3)],
+                               [f"step {step}: {psnr(renders[0], dataset.val.images[views[0]]):.2f} dB", "ground truth",
+                                f"depth ({dataset.near:g} to {dataset.far:g}; opacity > 0.3)", "opacity"])
                     model.train()
                 history.append(row)
                 _append_metrics(metrics_path, row)
@@ -408,5 +425,7 @@ def train_nerf(
             signal.signal(signal.SIGTERM, previous)
     checkpoint(step, gather=not interrupted)
     if history and dist.is_main():
-        plot_curves(out_dir / "psnr.png", history, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF")
+        curves = [dict(r, rgb_mse=10.0 ** (-float(r["train_psnr"]) / 10.0)) for r in history]
+        plot_curves(out_dir / "psnr.png", curves, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF",
+                    loss_series=["loss", "rgb_mse"])
     return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted)
