@@ -84,3 +84,29 @@ def test_lr_decay_minutes_keeps_one_schedule_across_a_stop_and_resume(tmp_path):
     assert [r["lr"] for r in rows] == sorted((r["lr"] for r in rows), reverse=True)  # no jump back up at the resume
     assert _decayed(rows[-1]["lr"]) == pytest.approx(rows[-2]["seconds"] / 2.4, abs=0.02)
     assert 0.35 < _decayed(rows[-1]["lr"]) < 0.55
+
+
+def test_an_interrupt_inside_a_step_checkpoints_the_last_applied_step(tmp_path):
+    """Ctrl-C in the middle of step k saves step k - 1 with its weights, so --resume redoes step k."""
+    from toolkit.checkpoints import load_checkpoint
+    from toolkit.models.mlp import RadianceFieldModel
+
+    cams = Cameras.from_focal(5.0, orbit_poses(3, 4.0), 4, 4)
+    ds = SceneDataset(train=Split(cams, torch.rand(3, 4, 4, 3)), val=Split(cams[:1], torch.rand(1, 4, 4, 3)))
+    cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "batch_rays": 16, "occupancy": False}
+    calls = {"n": 0}
+    original = RadianceFieldModel.loss_dict
+
+    def interrupt_on_third(self, outputs, target):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return original(self, outputs, target)
+
+    RadianceFieldModel.loss_dict = interrupt_on_third
+    try:
+        r = train_nerf(ds, cfg, tmp_path / "run", steps=10, val_every=100, progress=False)
+    finally:
+        RadianceFieldModel.loss_dict = original
+    assert r.interrupted and r.step == 2
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 2

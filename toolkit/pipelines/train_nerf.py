@@ -352,6 +352,7 @@ def train_nerf(
     bar = tqdm(total=steps, initial=start_step, disable=not progress or not dist.is_main(), unit="step", dynamic_ncols=True,
                desc=f"train {cfg['model']}")
     step, last_val, interrupted = start_step, None, False
+    completed = start_step  # the last step whose update was applied (what an interrupt checkpoints)
     model.train()
     # SIGTERM (a stopped job) is turned into KeyboardInterrupt so the last state is saved
     try:
@@ -382,6 +383,7 @@ def train_nerf(
             loss.backward()
             reduce_grads()  # the mean gradient over the ranks (no-op in one process)
             optimizer.step()
+            completed = step
             seconds += time.perf_counter() - t0
             due = checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes
             if dist.is_distributed():  # rank 0's clock decides the budget, the schedule and timed checkpoints
@@ -419,6 +421,7 @@ def train_nerf(
             bar.update(1)
     except KeyboardInterrupt:
         interrupted = True
+        step = completed  # stopped inside a step: its update was not applied
     finally:
         bar.close()
         if previous is not None:
