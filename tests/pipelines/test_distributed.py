@@ -168,7 +168,7 @@ def test_a_run_resumed_by_as_many_ranks_continues_bit_identically(two_rank_runs)
 def test_a_time_budget_ends_on_the_same_step_on_every_rank(two_rank_runs):
     folder, _ = two_rank_runs
     ends = [torch.load(folder / f"minutes-rank{r}.pt", weights_only=True) for r in range(RANKS)]
-    assert ends[0]["step"] == ends[1]["step"] > 10  # rank 0's clock, broadcast, decided for both
+    assert ends[0]["step"] == ends[1]["step"] >= 2  # rank 0's clock, broadcast, decided for both (how many: the load's)
     assert ends[0]["seconds"] == ends[1]["seconds"] >= 0.02 * 60
     ckpt = torch.load(folder / "run-minutes" / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == ends[0]["step"]

@@ -80,7 +80,7 @@ def test_torchrun_render_and_eval_match_one_process(tmp_path):
     multi = json.loads(out[0])
     assert multi.keys() == single.keys()
     for k in single:
-        if isinstance(single[k], str):
+        if isinstance(single[k], (str, dict, bool)) or single[k] is None:  # e.g. pose_alignment
             assert multi[k] == single[k], k
         elif k != "seconds_per_frame":
             assert multi[k] == pytest.approx(single[k], rel=1e-6), k
