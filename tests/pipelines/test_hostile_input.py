@@ -411,7 +411,9 @@ def test_second_run_into_the_same_folder_is_told_who_holds_it(F, tmp_path, capsy
     proc = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 60
-        while time.time() < deadline and not (out / "metrics.csv").exists():
+        # until step 1 is done (its metrics row written): an interrupt inside a step saves the step before it
+        while time.time() < deadline and not ((out / "metrics.csv").exists()
+                                              and len((out / "metrics.csv").read_text().splitlines()) >= 2):
             assert proc.poll() is None, proc.stderr.read()
             time.sleep(0.1)
         assert (out / ".lock").read_text().strip() == str(proc.pid)
