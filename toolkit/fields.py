@@ -328,6 +328,16 @@ class VoxelField(nn.Module):
         return FieldOutputs(sigma.reshape(lead), rgb.reshape(*lead, 3))
 
 
+def _flat_rays(directions: torch.Tensor, origins: Optional[torch.Tensor], who: str):
+    """``(lead shape, (N, 3) float directions, (N, 3) float origins)`` of a background field's rays."""
+    check_last_dims("directions", directions, (3,))
+    if origins is None:
+        raise ValueError(f"{who} needs the rays' origins")
+    check_last_dims("origins", origins, (3,))
+    d = directions.reshape(-1, 3).float()
+    return directions.shape[:-1], d, origins.reshape(-1, 3).float().expand_as(d)
+
+
 class DirectionalBackground(nn.Module):
     """What lies outside the scene box, as a colour by view direction: a learned environment map.
 
@@ -418,10 +428,9 @@ class GroundBackground(nn.Module):
 
     def hits_floor(self, directions: torch.Tensor, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether each ray meets the floor in front of its origin (``(...)`` bool) and where: ``(..., 2)`` xy."""
-        dz = directions[..., 2]
-        t = (self.height - origins[..., 2]) / torch.where(dz.abs() > 1e-6, dz, torch.full_like(dz, -1e-6))
-        hit = (dz < -1e-6) & (t > 0)
-        xy = origins[..., :2] + t.clamp(0.0, 1e6)[..., None] * directions[..., :2]
+        t = self.floor_distance(directions, origins)
+        hit = torch.isfinite(t)
+        xy = origins[..., :2] + torch.where(hit, t, torch.zeros_like(t)).clamp(max=1e6)[..., None] * directions[..., :2]
         return hit, xy
 
     def floor_distance(self, directions: torch.Tensor, origins: torch.Tensor) -> torch.Tensor:
@@ -431,13 +440,7 @@ class GroundBackground(nn.Module):
         return torch.where((dz < -1e-6) & (t > 0), t, torch.full_like(t, float("inf")))
 
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
-        check_last_dims("directions", directions, (3,))
-        if origins is None:
-            raise ValueError("GroundBackground needs the rays' origins")
-        check_last_dims("origins", origins, (3,))
-        lead = directions.shape[:-1]
-        d = directions.reshape(-1, 3).float()
-        o = origins.reshape(-1, 3).float().expand_as(d)
+        lead, d, o = _flat_rays(directions, origins, "GroundBackground")
         hit, xy = self.hits_floor(d, o)
         return torch.where(hit[:, None], self.floor_colour(xy), self.sky(d)).reshape(*lead, 3)
 
@@ -533,13 +536,7 @@ class ContractedBackground(nn.Module):
         return torch.where(hit, t_exit, t_closest)
 
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
-        check_last_dims("directions", directions, (3,))
-        if origins is None:
-            raise ValueError("ContractedBackground needs the rays' origins")
-        check_last_dims("origins", origins, (3,))
-        lead = directions.shape[:-1]
-        d = directions.reshape(-1, 3).float()
-        o = origins.reshape(-1, 3).float().expand_as(d)
+        lead, d, o = _flat_rays(directions, origins, "ContractedBackground")
         n, s = d.shape[0], self.num_samples
         scale = self.half_extent.max()
         t0 = self.start_distance(d, o)

@@ -56,6 +56,18 @@ def check_camera(camera: dict, path) -> dict:
     return camera
 
 
+def _board_arg(path):
+    """The ``--board`` layout (``None`` without one); a bad file is a :class:`ToolkitError`."""
+    if not path:
+        return None
+    from .board import load_board
+
+    try:
+        return load_board(path)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+
+
 def _parser():
     import argparse
 
@@ -78,7 +90,6 @@ def calibrate_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: photos: no image files given
     """
-    from .board import load_board
     from .calibrate import calibrate_photos
     from .camera_io import save_camera
     from .photos import IMAGE_EXTENSIONS
@@ -86,12 +97,7 @@ def calibrate_command(args) -> int:
     check_output_file(args.out, (".json",), [*args.photos, args.board], reads=IMAGE_EXTENSIONS)
     if args.tag_size is not None and not args.tag_size > 0:
         raise ToolkitError(f"--tag-size must be positive metres, got {args.tag_size}")
-    board = None
-    if args.board:
-        try:
-            board = load_board(args.board)
-        except ValueError as exc:
-            raise ToolkitError(str(exc)) from None
+    board = _board_arg(args.board)
     if board is None and args.tag_size is None:
         raise ToolkitError("--tag-size is required (or give --board with the layout)")
     t0 = time.perf_counter()
@@ -150,15 +156,8 @@ def capture_command(args) -> int:
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     check_camera(camera, args.camera)
-    board = None
-    if args.board:
-        from .board import load_board
-
-        try:
-            board = load_board(args.board)
-        except ValueError as exc:
-            raise ToolkitError(str(exc)) from None
-    elif args.tag_size is None:
+    board = _board_arg(args.board)
+    if board is None and args.tag_size is None:
         raise ToolkitError("give --tag-size (the tag's side in metres), or --board (a sheet's layout)")
     center = args.center
     t0 = time.perf_counter()
