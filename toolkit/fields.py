@@ -557,8 +557,11 @@ class ContractedBackground(nn.Module):
         x = torch.cat([x, contract(d[:, None, :] / self.half_extent * 1e9)], dim=1)
         deltas = torch.cat([(x[:, 1:-1] - x[:, :-2]).norm(dim=-1), (x[:, -2] - x[:, -3]).norm(dim=-1)[:, None]], dim=1)
         idx, w, _ = self.field.lookup(x.reshape(-1, 3))
-        sigma = self.field.density_at(idx, w, torch.ones(idx.shape[0], dtype=torch.bool, device=d.device)).view(n, s + 1)
-        weights = volume_weights(sigma[:, :-1], deltas)
+        # densities of the interior samples only: the last one is opaque whatever its density
+        inner_idx = idx.view(n, s + 1, -1)[:, :-1].reshape(n * s, -1)
+        inner_w = w.view(n, s + 1, -1)[:, :-1].reshape(n * s, -1)
+        sigma = self.field.density_at(inner_idx, inner_w, torch.ones(n * s, dtype=torch.bool, device=d.device))
+        weights = volume_weights(sigma.view(n, s), deltas)
         weights = torch.cat([weights, (1 - weights.sum(dim=1, keepdim=True)).clamp_min(0.0)], dim=1)
         rgb = self.field.rgb_at(idx, w, None).view(n, s + 1, 3)
         if self.floor is not None:
