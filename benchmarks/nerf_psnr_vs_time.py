@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import os
 import resource
 import subprocess
@@ -34,10 +35,13 @@ MARKS = [15, 30, 60, 120, 180, 300, 600, 900, 1800, 3600]
 
 
 def parse_model(spec: str) -> tuple[str, dict]:
-    """``"vanilla:occupancy=false,early_stop_eps=0"`` -> ``("vanilla", {"occupancy": False, "early_stop_eps": 0})``."""
+    """``"vanilla:occupancy=false,early_stop_eps=0"`` -> ``("vanilla", {"occupancy": False, "early_stop_eps": 0})``.
+
+    Settings are split at the commas that start a ``key=``, so lists work: ``fast:aabb=[-1,-1,-1,1,1,1],resolution=96``.
+    """
     name, _, rest = spec.partition(":")
     settings = {}
-    for item in filter(None, rest.split(",")):
+    for item in filter(None, re.split(r",(?=[A-Za-z_]\w*=)", rest)):
         key, _, value = item.partition("=")
         settings[key] = json.loads(value)
     return name, settings

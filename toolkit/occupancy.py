@@ -241,22 +241,44 @@ class OccupancyGrid(nn.Module):
             new[start:stop] = torch.nan_to_num(sigma, nan=0.0, posinf=1e10, neginf=0.0).clamp_min(0.0)
         return new
 
+    def occupied_along(self, rays: RayBundle, t: torch.Tensor) -> torch.Tensor:
+        """Whether the points ``o + t d`` of a flat ``(N,)`` bundle lie in occupied cells: ``(N, S)`` bool.
+
+        For points inside the box (samples of clipped rays): a point outside is counted in the cell
+        it is clamped onto (use :meth:`lookup` for arbitrary points). The rays are moved into
+        cell units once (``(N, 3)``), so each sample costs one multiply-add, a floor and a gather,
+        and no world position is formed.
+
+        Example:
+            >>> grid = OccupancyGrid([0, 0, 0, 1, 1, 1], resolution=2)
+            >>> _ = grid.occupied.zero_(); grid.occupied[1, 0, 0] = True
+            >>> rays = RayBundle.from_tensors(torch.tensor([[0.0, 0.25, 0.25]]), torch.tensor([[1.0, 0, 0]]), 0.0, 1.0)
+            >>> grid.occupied_along(rays, torch.tensor([[0.25, 0.75]])).tolist()
+            [[False, True]]
+        """
+        R = self.resolution
+        lo, hi = self.aabb[:3].to(rays.origins), self.aabb[3:].to(rays.origins)
+        scale = R / (hi - lo)
+        q = torch.addcmul(((rays.origins - lo) * scale)[:, None, :], (rays.directions * scale)[:, None, :], t[..., None])
+        q = q.floor_().clamp_(0, R - 1)
+        strides = torch.tensor([float(R * R), float(R), 1.0], dtype=q.dtype, device=q.device)
+        return self.occupied.reshape(-1)[(q @ strides).long()]
+
     def forward(self, rays: RayBundle, samples: RaySamples, density_fn: Optional[Callable] = None):
         clipped, hit = intersect_aabb(rays, self.aabb)
-        # move the samples into the clipped interval, keeping their relative placement
-        edges = samples.edges
+        # move the samples into the clipped interval, keeping their relative placement: one affine
+        # map a ray (a ray of zero length maps every edge onto its clipped near)
         span = rays.far - rays.near
-        u = torch.where(span > 0, (edges - rays.near) / torch.where(span > 0, span, torch.ones_like(span)),
-                        torch.linspace(0, 1, edges.shape[-1], dtype=edges.dtype, device=edges.device).expand_as(edges))
-        new_edges = clipped.near + (clipped.far - clipped.near) * u.clamp(0.0, 1.0)
+        scale = torch.where(span > 0, (clipped.far - clipped.near) / torch.where(span > 0, span, torch.ones_like(span)),
+                            torch.zeros_like(span))
+        new_edges = torch.addcmul(clipped.near, samples.edges - rays.near, scale)
+        new_edges = torch.clamp(new_edges, min=clipped.near, max=clipped.far)
         moved = RaySamples.from_edges(clipped, new_edges)
         mask = hit & (moved.deltas > 0)
         if samples.mask is not None:
             mask = mask & samples.mask
-        positions = None
         if self.skip_empty:
-            positions = moved.positions
-            mask = mask & self.lookup(positions)
+            mask = mask & self.occupied_along(clipped, moved.t_mids)
         samples = moved.with_mask(mask)
         if density_fn is not None:
             samples = self.terminate(clipped, samples, density_fn)

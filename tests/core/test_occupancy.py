@@ -31,6 +31,28 @@ def test_clip_moves_samples_into_the_box_and_masks_misses():
     assert s.mask[0].all() and not s.mask[1].any()
 
 
+
+def test_moved_samples_keep_their_relative_place_and_masks_match_a_world_lookup():
+    """The cell-unit test of the samples of clipped rays agrees with :meth:`lookup` on their world positions."""
+    gen = torch.Generator().manual_seed(3)
+    grid = OccupancyGrid([-1.0, -0.5, -1.5, 1.0, 1.5, 0.5], resolution=16)
+    grid.occupied.copy_(torch.rand(16, 16, 16, generator=gen) < 0.3)
+    N = 512
+    origins = F.normalize(torch.randn(N, 3, generator=gen), dim=-1) * 4.0
+    dirs = F.normalize(-origins + 1.5 * torch.randn(N, 3, generator=gen), dim=-1)
+    rays = RayBundle.from_tensors(origins, dirs, 2.0, 6.0)
+    samples = StratifiedSampler(64).train()(rays, generator=gen)
+    clipped, s = grid(rays, samples)
+    hit = (clipped.far > clipped.near)[:, 0]
+    assert 100 < int(hit.sum()) < N  # some rays miss the box
+    # relative placement: (t' - near') / (far' - near') == (t - near) / (far - near) on every hit ray
+    u_old = (samples.edges - rays.near) / (rays.far - rays.near)
+    u_new = (s.edges - clipped.near) / (clipped.far - clipped.near).clamp_min(1e-12)
+    assert torch.allclose(u_new[hit], u_old[hit], atol=1e-4)
+    expected = grid.lookup(s.positions) & hit[:, None] & (s.deltas > 0)
+    assert int(expected.sum()) > 1000
+    assert torch.equal(s.mask, expected)
+
 def test_update_marks_a_cube_and_decays_slowly():
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=4)
     cube = lambda x: 100.0 * (x.abs().amax(dim=-1) < 0.5).float()

@@ -19,6 +19,7 @@ from typing import Iterable, Optional
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int
 from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField
@@ -99,25 +100,30 @@ class VoxelModel(RadianceFieldModel):
         field: VoxelField = self.field
         if "rgb" in outputs:
             background = self.ray_background(rays, background)
-        samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
-        clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
-        N, S = samples.mask.shape
-        ray_idx, samp_idx = samples.mask.nonzero(as_tuple=True)
-        t_mid = samples.t_mids[ray_idx, samp_idx]
-        delta = _real(samples.deltas[ray_idx, samp_idx])
-        d = clipped.directions[ray_idx]
-        idx, w, inside = field.lookup(clipped.origins[ray_idx] + d * t_mid[:, None])
-        sigma = field.density_at(idx, w, inside)
+        with record_function("voxel.sample_filter"):
+            samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
+            clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
+            N, S = samples.mask.shape
+            ray_idx, samp_idx = samples.mask.nonzero(as_tuple=True)
+            t_mid = samples.t_mids[ray_idx, samp_idx]
+            delta = _real(samples.deltas[ray_idx, samp_idx])
+            d = clipped.directions[ray_idx]
+        with record_function("voxel.density"):
+            idx, w, inside = field.lookup(clipped.origins[ray_idx] + d * t_mid[:, None])
+            sigma = field.density_at(idx, w, inside)
         if occ.early_stop_eps > 0 and sigma.numel():
-            keep = transmittance_mask(sigma, delta, occ.early_stop_eps, ray_idx, N)
-            if not bool(keep.all()):
-                sel = keep.nonzero(as_tuple=True)[0]
-                ray_idx, samp_idx, t_mid, delta, d = ray_idx[sel], samp_idx[sel], t_mid[sel], delta[sel], d[sel]
-                idx, w, sigma = idx[sel], w[sel], sigma[sel]
-        weights = volume_weights(_real(sigma), delta, ray_idx, N)
-        rgb = _real(field.rgb_at(idx, w, d)) if "rgb" in outputs else None
-        result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights"], background,
-                                      ray_indices=ray_idx, num_rays=N)
+            with record_function("voxel.early_stop"):
+                keep = transmittance_mask(sigma, delta, occ.early_stop_eps, ray_idx, N)
+                if not bool(keep.all()):
+                    sel = keep.nonzero(as_tuple=True)[0]
+                    ray_idx, samp_idx, t_mid, delta, d = ray_idx[sel], samp_idx[sel], t_mid[sel], delta[sel], d[sel]
+                    idx, w, sigma = idx[sel], w[sel], sigma[sel]
+        with record_function("voxel.colour"):
+            rgb = _real(field.rgb_at(idx, w, d)) if "rgb" in outputs else None
+        with record_function("voxel.render"):
+            weights = volume_weights(_real(sigma), delta, ray_idx, N)
+            result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights"], background,
+                                          ray_indices=ray_idx, num_rays=N)
         if "weights" in outputs:
             result["weights"] = weights.new_zeros(N, S).index_put((ray_idx, samp_idx), weights)
         if self.training and self.sparsity_weight > 0:
