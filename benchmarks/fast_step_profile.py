@@ -86,7 +86,7 @@ def main(argv=None) -> None:
     def step(n: int, timed: bool) -> None:
         scope = record_function if timed else _null
         with scope("before_step"):
-            model.before_step(n)
+            model.before_step(n, optimizer)
         with scope("rays"), value_checks(False):
             rays, target = sampler.sample(batch)
         with scope("forward"):

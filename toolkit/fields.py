@@ -25,7 +25,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._checks import check_aabb, check_last_dims, check_positive_int
-from .encodings import _C0, DenseGrid, SinusoidalEncoding, spherical_harmonics
+from .encodings import _C0, DenseGrid, SinusoidalEncoding, grid_corners, spherical_harmonics
 from .rendering import volume_weights
 
 __all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground",
@@ -274,6 +274,78 @@ class VoxelField(nn.Module):
         raw0 = math.log(math.expm1(initial_density / density_scale))
         self.density_grid = DenseGrid(self.resolution, 1, init_value=raw0)
         self.color_grid = DenseGrid(self.resolution, 3 * self.num_sh)
+        # the grids' vertex counts, in the state dict: a checkpoint of a resampled field loads into a
+        # field built at its starting box and resolution (see _load_from_state_dict)
+        self.register_buffer("grid_resolution", torch.tensor(self.resolution))
+
+    @torch.no_grad()
+    def resample(self, aabb: Optional[Sequence[float]] = None, resolution: Union[int, Sequence[int], None] = None,
+                 chunk: int = 2 ** 18):
+        """Move the grids onto a new box and/or resolution, keeping the field they hold (trilinear).
+
+        Coarse-to-fine training (DVGO, Plenoxels) and shrinking the box onto the occupied region
+        are both this one operation. The parameters stay the same objects (an optimiser keeps
+        holding them); their contents are swapped for the new tables. Raw values are interpolated, so a vertex of the new
+        grid gets the field's raw density and colour coefficients at its place (outside the old box:
+        those of the nearest boundary point).
+
+        Returns:
+            ``remap(table) -> table``: the same resampling for any ``(T_old, C)`` tensor laid out
+            like the old grids, e.g. an optimiser's moments.
+
+        Example:
+            >>> f = VoxelField([-1, -1, -1, 1, 1, 1], resolution=5)
+            >>> with torch.no_grad():
+            ...     _ = f.density_grid.table.copy_(torch.linspace(-1, 1, 5).repeat_interleave(25)[:, None])  # raw = x
+            >>> remap = f.resample([0, -1, -1, 1, 1, 1], (3, 4, 4))
+            >>> f.resolution, f.density_grid.table.shape, f.density_grid.table[::16, 0].tolist()
+            ((3, 4, 4), torch.Size([48, 1]), [0.0, 0.5, 1.0])
+        """
+        box = self.aabb if aabb is None else check_aabb(aabb).to(self.aabb)
+        res = self.resolution if resolution is None else _resolution3(resolution)
+        old_lo, old_hi, old_res = self.aabb[:3].clone(), self.aabb[3:].clone(), self.resolution
+        axes = [torch.linspace(float(box[i]), float(box[i + 3]), res[i], dtype=torch.float64, device=box.device) for i in range(3)]
+
+        def remap(table: torch.Tensor) -> torch.Tensor:
+            if table.shape[0] != math.prod(old_res):
+                raise ValueError(f"remap takes ({math.prod(old_res)}, C) tables, got {tuple(table.shape)}")
+            out = table.new_empty(math.prod(res), table.shape[1])
+            flat = torch.arange(math.prod(res), device=table.device)
+            for start in range(0, flat.numel(), chunk):
+                ids = flat[start:start + chunk]
+                ijk = torch.stack([ids // (res[1] * res[2]), (ids // res[2]) % res[1], ids % res[2]], dim=-1)
+                world = torch.stack([axes[a][ijk[:, a]] for a in range(3)], dim=-1)
+                x = (world - old_lo.double()) / (old_hi - old_lo).double()
+                idx, w = grid_corners(x, old_res)
+                rows = table.index_select(0, idx.reshape(-1)).view(*idx.shape, table.shape[1])
+                out[start:start + chunk] = (w.to(table.dtype)[..., None] * rows).sum(1)
+            return out
+
+        for grid in (self.density_grid, self.color_grid):
+            # swapped, not .data-assigned: the parameter stays the object an optimiser holds, while
+            # autograd sees a new leaf (a graph still alive keeps the old shape's gradient node)
+            new = nn.Parameter(remap(grid.table.detach()), grid.table.requires_grad)
+            try:
+                torch.utils.swap_tensors(grid.table, new)
+            except RuntimeError as e:
+                raise RuntimeError("VoxelField.resample: the tables are still held elsewhere (an autograd graph "
+                                   "not yet back-propagated, or a reference of your own); drop it first") from e
+            grid.resolution = res
+        self.resolution = res
+        self.grid_resolution = torch.tensor(res, device=self.grid_resolution.device)
+        self.aabb.copy_(box)
+        return remap
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        # a resampled field's checkpoint: take its box and resolution first, then load its tables
+        key = prefix + "grid_resolution"
+        if key not in state_dict:  # written before grids could be resampled: the build's resolution
+            state_dict[key] = self.grid_resolution.clone()
+        res = tuple(int(r) for r in state_dict[key].tolist())
+        box = state_dict.get(prefix + "aabb")
+        if res != self.resolution or (box is not None and not torch.equal(box.to(self.aabb), self.aabb)):
+            self.resample(box, res)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     def _normalize(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_last_dims("positions", positions, (3,))

@@ -143,20 +143,41 @@ class OccupancyGrid(nn.Module):
         if not 0.0 < update_fraction <= 1.0:
             raise ValueError(f"update_fraction must lie in (0, 1], got {update_fraction}")
         self.update_fraction = float(update_fraction)
-        cell = float((box[3:] - box[:3]).max()) / resolution
-        self.step_size = float(step_size) if step_size is not None else cell / 4
-        if self.step_size <= 0:
-            raise ValueError(f"step_size must be positive, got {step_size}")
         self.alpha_threshold = float(alpha_threshold)
-        self.density_threshold = -math.log1p(-self.alpha_threshold) / self.step_size
         self.decay = float(decay)
         self.early_stop_eps = float(early_stop_eps)
         self.dilate = bool(dilate)
         self.skip_empty = True  # set False to keep only the box clipping (a reference render)
-        self.register_buffer("aabb", box)
+        self.register_buffer("aabb", box.clone())
         R = resolution
         self.register_buffer("density", torch.full((R, R, R), -1.0))  # -1: never evaluated
         self.register_buffer("occupied", torch.ones(R, R, R, dtype=torch.bool))
+        self.set_box(box, step_size)  # the step size and density threshold
+
+    def set_box(self, aabb: Sequence[float], step_size: Optional[float] = None) -> None:
+        """Move the grid onto a new box (a shrunk scene box): every cell occupied and unevaluated again.
+
+        ``step_size``: the renderer's sample spacing in the new box (default: a quarter cell).
+        The next :meth:`update` evaluates every cell, with nothing of the old box kept.
+
+        Example:
+            >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=4)
+            >>> grid.set_box([0, 0, 0, 1, 1, 1]); grid.aabb.tolist(), grid.occupied_fraction
+            ([0.0, 0.0, 0.0, 1.0, 1.0, 1.0], 1.0)
+        """
+        box = check_aabb(aabb).to(self.aabb)
+        self.aabb.copy_(box)
+        self.set_step_size(step_size)
+        self.density.fill_(-1.0)
+        self.occupied.fill_(True)
+
+    def set_step_size(self, step_size: Optional[float] = None) -> None:
+        """The renderer's sample spacing (default a quarter cell), which sets the occupied density threshold."""
+        cell = float((self.aabb[3:] - self.aabb[:3]).max()) / self.resolution
+        self.step_size = float(step_size) if step_size is not None else cell / 4
+        if self.step_size <= 0:
+            raise ValueError(f"step_size must be positive, got {step_size}")
+        self.density_threshold = -math.log1p(-self.alpha_threshold) / self.step_size
 
     @property
     def occupied_fraction(self) -> float:

@@ -13,7 +13,7 @@ never by probing attributes:
 ``model.density(positions)``                            ``(..., 3) -> (...)`` density of the final
                                                         pass's field (exporters, occupancy updates)
 ``model.param_groups(lr)``                              optimiser groups (``lr`` is the schedule's)
-``model.before_step(step)``                             called before each training step (1-based)
+``model.before_step(step, optimizer)``                  called before each training step (1-based)
 ``model.loss_dict(outputs, target)``                    named scalar losses; the trainer sums them
 ``model.render_rays(rays, outputs, chunk)``             no-grad chunked render of any bundle shape
 ``model.render_image(cameras, index, near, far, ...)``  one camera's ``(H, W, C)`` images
@@ -66,8 +66,11 @@ class Model(nn.Module):
         """Optimiser groups: every trainable parameter at ``lr``."""
         return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
 
-    def before_step(self, step: int) -> None:
-        """Training hook, called before step ``step`` (1-based). Nothing by default."""
+    def before_step(self, step: int, optimizer=None) -> None:
+        """Training hook, called before step ``step`` (1-based). Nothing by default.
+
+        ``optimizer``: the trainer's, for a model that resizes its parameters (and so their moments).
+        """
 
     def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
         """Named scalar losses of a training forward pass; ``"rgb"`` is the colour MSE (reported as PSNR)."""

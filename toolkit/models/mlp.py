@@ -203,7 +203,7 @@ class RadianceFieldModel(Model):
                 self._early_stop_skip_until[name] = self.step + EARLY_STOP_RETRY
         return rays, samples
 
-    def before_step(self, step: int) -> None:
+    def before_step(self, step: int, optimizer=None) -> None:
         """Training hook: refresh an occupancy-grid filter on its schedule from the (coarse) field's density."""
         self.step = int(step)
         if isinstance(self.sample_filter, OccupancyGrid):

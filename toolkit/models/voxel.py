@@ -6,7 +6,8 @@
 occupied samples' grid corners and densities once, uses the densities for early ray termination
 (:func:`~toolkit.rendering.transmittance_mask`), reads colours only for the samples that are kept,
 and renders them packed with the one rendering kernel (:mod:`toolkit.rendering`). Training hooks:
-``before_step`` (the occupancy update, and coarse sampling while the grid warms up),
+``before_step`` (coarse-to-fine resampling of the grids and the box, the occupancy update, and
+coarse sampling while the grid warms up),
 ``param_groups`` (fused Adam for the big tables) and ``loss_dict`` (colour MSE and a small sparsity
 regulariser: without it, black haze in front of the black background keeps cells occupied; and
 optionally total variation of the tables).
@@ -14,7 +15,8 @@ optionally total variation of the tables).
 
 from __future__ import annotations
 
-from typing import Iterable, Optional
+import math
+from typing import Iterable, Optional, Sequence
 
 import torch
 from torch import nn
@@ -22,19 +24,31 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField
+from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField, _resolution3
 from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
 from .mlp import RadianceFieldModel
 
-__all__ = ["VoxelModel", "build_voxel_model", "background_field", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
+__all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
 
 
 
 def _real(x: torch.Tensor) -> torch.Tensor:
     """float32 for rendering, except float64 stays float64 (a float64 model checks its gradients exactly)."""
     return x if x.dtype == torch.float64 else x.float()
+
+def resolution_for(vertices: int, aabb: torch.Tensor) -> tuple[int, int, int]:
+    """Vertices per axis for about ``vertices`` grid vertices over ``aabb`` with cubic voxels.
+
+    Example:
+        >>> resolution_for(128 ** 3, torch.tensor([-1.5, -1.5, -1.5, 1.5, 1.5, 1.5])), resolution_for(1000, torch.tensor([0, 0, 0, 1, 2, 4.0]))
+        ((128, 128, 128), (5, 10, 20))
+    """
+    sides = (aabb[3:] - aabb[:3]).double()
+    voxel = float((sides.prod() / vertices) ** (1.0 / 3.0))
+    return tuple(max(2, round(float(side) / voxel)) for side in sides)
+
 
 class VoxelModel(RadianceFieldModel):
     """A single-pass voxel radiance field whose samples are filtered by an occupancy grid.
@@ -52,6 +66,13 @@ class VoxelModel(RadianceFieldModel):
         background_field: optional learned background by view direction (see
             :class:`~toolkit.fields.DirectionalBackground`) for what lies outside the box.
         grid_lr_scale: lr of the grid tables relative to the trainer's lr.
+        density_lr_scale: the density table's lr relative to the other tables'.
+        sparse_adam: the grid tables' Adam skips the rows no sample of a step touched.
+        final_resolution: coarse-to-fine: the grids grow from the field's resolution to about
+            ``prod(final_resolution)`` vertices (cubic voxels over the current box) at ``upsample_steps``.
+        shrink_step: the step at which the box shrinks onto the occupied region (:meth:`shrink_box`; 0: never).
+        shrink_alpha, shrink_margin: what counts as occupied there (one voxel at least this opaque)
+            and the padding in occupancy cells.
 
     Example:
         >>> model = build_voxel_model(dict(VOXEL_DEFAULTS, resolution=16, occupancy_resolution=8, num_samples=32))
@@ -64,7 +85,9 @@ class VoxelModel(RadianceFieldModel):
     def __init__(self, field: VoxelField, occupancy: OccupancyGrid, num_samples: int = 256,
                  background: Optional[Iterable[float]] = None, grid_lr_scale: float = 1.0, warmup_samples: int = 0,
                  sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None,
-                 tv_weight: float = 0.0, tv_color_weight: float = 0.0, tv_vertices: int = 65536):
+                 tv_weight: float = 0.0, tv_color_weight: float = 0.0, tv_vertices: int = 65536,
+                 final_resolution=None, upsample_steps: Sequence[int] = (), shrink_step: int = 0,
+                 shrink_alpha: float = 0.1, shrink_margin: int = 2, density_lr_scale: float = 1.0, sparse_adam: bool = False):
         if not isinstance(field, VoxelField):
             raise TypeError(f"VoxelModel needs a VoxelField, got {type(field).__name__}; "
                             "use RadianceFieldModel(field, sample_filter=OccupancyGrid(...)) for other fields")
@@ -81,6 +104,25 @@ class VoxelModel(RadianceFieldModel):
         self.tv_weight, self.tv_color_weight = float(tv_weight), float(tv_color_weight)
         self.tv_vertices = check_nonnegative_int("tv_vertices", tv_vertices)
         self.grid_lr_scale = float(grid_lr_scale)
+        if not density_lr_scale > 0:
+            raise ValueError(f"density_lr_scale must be positive, got {density_lr_scale}")
+        self.density_lr_scale = float(density_lr_scale)
+        self.sparse_adam = bool(sparse_adam)
+        # coarse-to-fine: the grids' vertex count grows geometrically from the field's start to
+        # prod(final_resolution) at the upsample steps; the box may shrink once onto the occupied region
+        self.start_vertices = math.prod(field.resolution)
+        self.final_vertices = math.prod(_resolution3(final_resolution)) if final_resolution is not None else self.start_vertices
+        self.upsample_steps = sorted(check_nonnegative_int("upsample_steps", int(t)) for t in upsample_steps)
+        if len(set(self.upsample_steps)) != len(self.upsample_steps) or 0 in self.upsample_steps:
+            raise ValueError(f"upsample_steps must be distinct steps >= 1, got {list(upsample_steps)}")
+        if self.final_vertices != self.start_vertices and not self.upsample_steps:
+            raise ValueError("a final_resolution other than the field's needs upsample_steps")
+        self.shrink_step = check_nonnegative_int("shrink_step", shrink_step)
+        if not 0.0 < shrink_alpha < 1.0:
+            raise ValueError(f"shrink_alpha must lie in (0, 1), got {shrink_alpha}")
+        self.shrink_alpha = float(shrink_alpha)
+        self.shrink_margin = check_nonnegative_int("shrink_margin", shrink_margin)
+        self.register_load_state_dict_post_hook(lambda module, keys: module._fit_occupancy_to_box())
 
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
         """Clip, sample, skip empty cells, terminate early and render, touching each sample once.
@@ -148,17 +190,97 @@ class VoxelModel(RadianceFieldModel):
             losses["tv_color"] = self.tv_color_weight * self.field.color_grid.total_variation(self.tv_vertices or None)
         return losses
 
-    def before_step(self, step: int) -> None:
-        """Training hook: refresh the occupancy grid on its schedule; coarse sampling during its warm-up."""
+    def before_step(self, step: int, optimizer: Optional[torch.optim.Optimizer] = None) -> None:
+        """Training hook: the coarse-to-fine events of ``step``, then the occupancy refresh on its schedule.
+
+        At ``shrink_step`` the box shrinks onto the occupied region (:meth:`shrink_box`); at each of
+        ``upsample_steps`` the grids get more vertices (:meth:`upsample`). Both resample the tables
+        in place; given the ``optimizer``, its state of the two tables is dropped (Adam restarts on them).
+        Coarse sampling during the occupancy grid's warm-up.
+        """
+        if step == self.shrink_step:
+            self.shrink_box(optimizer)
+        if step in self.upsample_steps:
+            self.upsample(self.upsample_steps.index(step) + 1, optimizer)
         warm = step <= self.sample_filter.warmup_steps
         self.sampler.num_samples = self.warmup_samples if warm and self.warmup_samples else self.num_samples
         self.sample_filter.update(step, self.field.density)
 
+    def vertices_after(self, upsamples: int) -> int:
+        """The grids' vertex count after ``upsamples`` of the upsample steps (geometric from start to final)."""
+        k, K = upsamples, len(self.upsample_steps)
+        if K == 0 or k >= K:
+            return self.final_vertices
+        return round(self.start_vertices * (self.final_vertices / self.start_vertices) ** (k / K))
+
+    def upsample(self, k: int, optimizer: Optional[torch.optim.Optimizer] = None) -> tuple[int, int, int]:
+        """Resample the grids to :meth:`vertices_after` ``(k)`` vertices over the current box (cubic voxels)."""
+        res = resolution_for(self.vertices_after(k), self.field.aabb)
+        self._resample(None, res, optimizer)
+        return res
+
+    @torch.no_grad()
+    def shrink_box(self, optimizer: Optional[torch.optim.Optimizer] = None) -> Optional[list]:
+        """Shrink the box onto the occupied region and keep the vertex count there (finer voxels).
+
+        The region: the occupancy cells whose stored density makes one voxel of the current grid at
+        least ``shrink_alpha`` opaque (haze stays out), padded by ``shrink_margin`` cells and cut to
+        the box. Nothing happens if the grid has not been evaluated, finds nothing, or the region
+        is not at least 10 % smaller. Returns the new box or ``None``.
+        """
+        occ: OccupancyGrid = self.sample_filter
+        box = self.field.aabb
+        voxel = float(((box[3:] - box[:3]) / (torch.tensor(self.field.resolution, device=box.device) - 1)).mean())
+        sigma = -math.log1p(-self.shrink_alpha) / voxel
+        cells = (occ.density > sigma).nonzero()
+        if bool((occ.density < 0).all()) or cells.numel() == 0:
+            return None
+        R = occ.resolution
+        lo_cell = (cells.min(0).values - self.shrink_margin).clamp(0, R)
+        hi_cell = (cells.max(0).values + 1 + self.shrink_margin).clamp(0, R)
+        cell = (occ.aabb[3:] - occ.aabb[:3]) / R
+        new = torch.cat([occ.aabb[:3] + lo_cell * cell, occ.aabb[:3] + hi_cell * cell])
+        new = torch.cat([torch.maximum(new[:3], box[:3]), torch.minimum(new[3:], box[3:])])
+        if float((new[3:] - new[:3]).prod()) > 0.9 * float((box[3:] - box[:3]).prod()):
+            return None
+        res = resolution_for(math.prod(self.field.resolution), new)
+        self._resample(new, res, optimizer)
+        self._fit_occupancy_to_box()
+        return new.tolist()
+
+    def _resample(self, aabb, resolution, optimizer) -> None:
+        self.field.resample(aabb, resolution)
+        if optimizer is not None:
+            # Adam starts afresh on the new tables (as DVGO does): moments carried over from larger
+            # voxels, whose gradients summed more samples, would hold the finer grid's steps far
+            # below the lr for hundreds of steps (measured: docs/performance.md)
+            for p in (self.field.density_grid.table, self.field.color_grid.table):
+                optimizer.state.pop(p, None)
+
+    def _fit_occupancy_to_box(self) -> None:
+        """The occupancy grid over the field's box, its step size the box diagonal over the samples."""
+        occ: OccupancyGrid = self.sample_filter
+        box = self.field.aabb
+        step = float((box[3:] - box[:3]).norm()) / max(self.num_samples, 1)
+        if torch.equal(occ.aabb, box):
+            occ.set_step_size(step)  # a resumed shrunk model: its buffers were loaded, its threshold was not
+        else:
+            occ.set_box(box, step)
+
     def param_groups(self, lr: float) -> list[dict]:
-        """Adam parameter groups: every table at ``lr * grid_lr_scale``, fused on CPU/CUDA."""
+        """Adam parameter groups: every table at ``lr * grid_lr_scale`` (the density table times
+        ``density_lr_scale`` more), fused on CPU/CUDA; with ``sparse_adam`` the two grid tables
+        update only the rows a step touched (:class:`toolkit.optim.RowSparseAdam`)."""
         params = [p for p in self.parameters() if p.requires_grad]
-        fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
-        return [{"params": params, "lr": lr * self.grid_lr_scale, "fused": fused or None}]
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params) or None
+        tables = [t for t in (self.field.density_grid.table, self.field.color_grid.table) if t.requires_grad]
+        rest = [p for p in params if not any(p is t for t in tables)]
+        sparse = {"skip_zero_rows": True} if self.sparse_adam else {}
+        groups = [{"params": [t], "lr": lr * self.grid_lr_scale * (self.density_lr_scale if i == 0 else 1.0),
+                   "fused": fused, **sparse} for i, t in enumerate(tables)]
+        if rest:
+            groups.append({"params": rest, "lr": lr * self.grid_lr_scale, "fused": fused})
+        return groups
 
 
 VOXEL_DEFAULTS = {
@@ -166,6 +288,15 @@ VOXEL_DEFAULTS = {
     "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
     "resolution": 128,
     "sh_degree": 0,
+    # coarse-to-fine (DVGO, Plenoxels): the grids start at coarse_resolution^3 vertices (0: at
+    # resolution^3) and grow geometrically to resolution^3 at the upsample_steps; at shrink_step (0:
+    # never) the box shrinks onto the occupied region (cells where one voxel is >= shrink_alpha
+    # opaque, padded by shrink_margin occupancy cells) with as many vertices as before
+    "coarse_resolution": 0,
+    "upsample_steps": [],
+    "shrink_step": 0,
+    "shrink_alpha": 0.1,
+    "shrink_margin": 2,
     # densities per box side (divided by the box's longest side): the same opacities whatever the
     # scene's units (Lego's 3-unit box: 25 and 0.01 per unit; a 0.3 m capture: 250 and 0.1 per metre)
     "box_density_scale": 75.0,
@@ -199,6 +330,8 @@ VOXEL_DEFAULTS = {
     "batch_rays": 4096,
     "lr": 0.1,
     "lr_final": 0.01,
+    "density_lr_scale": 1.0,  # the density table's lr relative to lr
+    "sparse_adam": False,  # Adam moves only the table rows a step's samples touched (toolkit.optim)
 }
 
 
@@ -218,8 +351,8 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     check_nonnegative_int("num_samples", cfg["num_samples"])
     box = check_aabb(cfg["aabb"])
     side = float((box[3:] - box[:3]).max())
-    field = VoxelField(cfg["aabb"], cfg["resolution"], cfg["sh_degree"], cfg["box_density_scale"] / side,
-                       cfg["box_initial_density"] / side)
+    start = cfg["coarse_resolution"] or cfg["resolution"]
+    field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side)
     # the typical sample spacing: the box diagonal over the samples (an upper bound on a ray's step)
     step = float((box[3:] - box[:3]).norm()) / max(cfg["num_samples"], 1)
     occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
@@ -229,7 +362,10 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
                       warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
                       background_field=background_field(cfg), tv_weight=cfg["tv_weight"],
-                      tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"])
+                      tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
+                      final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if cfg["coarse_resolution"] else (),
+                      shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
+                      density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"])
 
 
 def background_field(cfg: dict) -> Optional[nn.Module]:

@@ -117,14 +117,15 @@ SETTING_RANGES = {
     **{k: (int, 1, None) for k in ("width", "depth", "num_samples", "num_fine_samples", "batch_rays",
                                     "occupancy_update_every")},
     **{k: (int, 1, 512) for k in ("resolution", "occupancy_resolution")},
+    "coarse_resolution": (int, 0, 512),
     **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
-                                    "warmup_samples", "grad_chunk")},
+                                    "warmup_samples", "grad_chunk", "shrink_step", "shrink_margin")},
     "sh_degree": (int, 0, 2),
     **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
                                         "occupancy_alpha_threshold")},
-    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction", "early_stop_min_drop")},
+    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction", "early_stop_min_drop", "shrink_alpha")},
 }
-POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale")
+POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale", "density_lr_scale")
 
 
 def validate_config(cfg: dict) -> dict:
@@ -169,6 +170,12 @@ def validate_config(cfg: dict) -> dict:
             if v is not None and not (isinstance(v, list) and len(v) == 3 and all(
                     isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in v)):
                 raise ToolkitError(f"--set background must be [r, g, b] in [0, 1] or null, got {v!r}")
+        elif k == "upsample_steps":
+            if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)
+                    and len(set(v)) == len(v)):
+                raise ToolkitError(f"--set upsample_steps must be a list of distinct steps (integers >= 1), got {v!r}")
+            if v and not cfg.get("coarse_resolution"):
+                raise ToolkitError("--set upsample_steps needs a coarse_resolution to start from (e.g. --set coarse_resolution=64)")
         elif k == "skips":
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
                 raise ToolkitError(f"--set skips must be a list of layer indices (integers >= 0), got {v!r}")

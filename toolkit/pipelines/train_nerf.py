@@ -45,6 +45,7 @@ from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config, stored_config
+from ..optim import RowSparseAdam
 from ..plots import colorize, image_grid, plot_curves
 from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, log_corrections,
                             make_camera_correction, refined_scene)
@@ -136,7 +137,8 @@ def lr_at(cfg: dict, fraction: float) -> float:
 
 
 def _make_optimizer(model, lr0: float) -> torch.optim.Adam:
-    """Adam over ``model.param_groups(lr0)``.
+    """Adam over ``model.param_groups(lr0)`` (:class:`~toolkit.optim.RowSparseAdam`: torch's Adam, and
+    row-sparse steps for the groups that ask for them).
 
     Each group remembers its lr relative to ``lr0`` so the schedule scales all groups together.
     """
@@ -144,7 +146,7 @@ def _make_optimizer(model, lr0: float) -> torch.optim.Adam:
     for g in groups:
         g.setdefault("lr", lr0)
         g["base_lr_scale"] = g["lr"] / lr0
-    return torch.optim.Adam(groups, lr=lr0)
+    return RowSparseAdam(groups, lr=lr0)
 
 
 def _raise_interrupt(signum, frame):
@@ -368,7 +370,7 @@ def train_nerf(
                 g["lr"] = lr * g.get("base_lr_scale", 1.0)
             if correction is not None:
                 camera_lr(optimizer, pose_cfg, step, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
-            model.before_step(step)
+            model.before_step(step, optimizer)
             with value_checks(False):  # the sampler's images and cameras were checked when it was built
                 rays, target = sampler.sample(batch)
                 if correction is not None:  # the same pixels through the corrected cameras
