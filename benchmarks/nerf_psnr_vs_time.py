@@ -82,12 +82,15 @@ def plot(rows, path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for model in dict.fromkeys(r["model"] for r in rows):  # in the order they ran
+    models = list(dict.fromkeys(r["model"] for r in rows))  # in the order they ran
+    many = len(models) > 4  # the legend goes below the axes, where it hides no curve
+    fig, ax = plt.subplots(figsize=(7.5, 4.2 + (0.22 * len(models) if many else 0.0)))
+    colours = plt.cm.tab20.colors if len(models) > 10 else plt.cm.tab10.colors
+    for i, model in enumerate(models):
         rs = [r for r in rows if r["model"] == model]
         peaks = [float(r["peak_rss_mib"]) for r in rs if r.get("peak_rss_mib") not in (None, "")]
         label = f"{model} (peak {max(peaks) / 1024:.1f} GiB)" if peaks else model
-        ax.plot([r["seconds"] for r in rs], [r["val_psnr"] for r in rs], "o-", label=label)
+        ax.plot([r["seconds"] for r in rs], [r["val_psnr"] for r in rs], "o-", label=label, color=colours[i % len(colours)])
     for y in (23, 28, 30):
         ax.axhline(y, color="grey", lw=0.6, ls=":")
     ax.set_xscale("log")
@@ -95,7 +98,10 @@ def plot(rows, path: Path, title: str) -> None:
     ax.set_ylabel("val PSNR (dB)")
     ax.set_title(title, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    if many:
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=1, frameon=False)
+    else:
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

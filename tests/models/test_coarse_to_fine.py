@@ -143,3 +143,13 @@ def test_a_shrunk_model_loads_into_a_fresh_build_with_its_optimizer():
     rays = _rays(64)
     with torch.no_grad():
         assert torch.equal(fresh.eval()(rays)["rgb"], model.eval()(rays)["rgb"])
+
+
+def test_the_preset_starts_coarse_unless_its_resolution_is_already_coarse():
+    model = build_model({"model": "fast"})
+    assert model.field.resolution == (64, 64, 64) and model.upsample_steps == [150]
+    assert model.final_vertices == 128 ** 3
+    small = build_model(TINY)  # 16^3 is below the 64^3 start: no coarse stage
+    assert small.field.resolution == (16, 16, 16) and small.upsample_steps == []
+    groups = small.param_groups(0.1)
+    assert groups[0]["params"][0] is small.field.density_grid.table and groups[0]["lr"] == pytest.approx(0.3)

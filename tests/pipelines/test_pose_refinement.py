@@ -138,8 +138,10 @@ def _demo_runs(tmp_path, settings, perturb):
     from toolkit.pipelines.train_nerf import train_nerf
 
     path = make_demo_dataset(tmp_path / "demo.npz", size=32, n_train=20, n_val=3, n_test=2, seed=0)
+    # the density lr these bounds were measured with: at the preset's 3x (a sharper field sooner) the
+    # perturbed run still gains > 3 dB but ends at 1.40 deg instead of 1.04 (docs/pose_refinement.md)
     cfg = {"model": "fast", "resolution": 48, "occupancy_resolution": 16, "num_samples": 96, "batch_rays": 1024,
-           "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5]}
+           "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5], "density_lr_scale": 1.0}
     out = {}
     for name, refine in (("plain", False), ("refined", True)):
         ds = load_dataset(path)

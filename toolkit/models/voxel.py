@@ -95,6 +95,7 @@ class VoxelModel(RadianceFieldModel):
                          background_field=background_field)
         self.num_samples = num_samples
         self.warmup_samples = check_nonnegative_int("warmup_samples", warmup_samples)
+        self.train_samples = num_samples  # samples a ray in training (before_step: fewer in the warm-up)
         if not sparsity_weight >= 0:
             raise ValueError(f"sparsity_weight must be >= 0, got {sparsity_weight}")
         self.sparsity_weight = float(sparsity_weight)
@@ -143,6 +144,8 @@ class VoxelModel(RadianceFieldModel):
         if "rgb" in outputs:
             background = self.ray_background(rays, background)
         with record_function("voxel.sample_filter"):
+            # the warm-up's coarse sampling is for training only: a render always takes num_samples
+            self.sampler.num_samples = self.train_samples if self.training else self.num_samples
             samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
             clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
             N, S = samples.mask.shape
@@ -203,7 +206,7 @@ class VoxelModel(RadianceFieldModel):
         if step in self.upsample_steps:
             self.upsample(self.upsample_steps.index(step) + 1, optimizer)
         warm = step <= self.sample_filter.warmup_steps
-        self.sampler.num_samples = self.warmup_samples if warm and self.warmup_samples else self.num_samples
+        self.train_samples = self.warmup_samples if warm and self.warmup_samples else self.num_samples
         self.sample_filter.update(step, self.field.density)
 
     def vertices_after(self, upsamples: int) -> int:
@@ -288,13 +291,15 @@ VOXEL_DEFAULTS = {
     "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
     "resolution": 128,
     "sh_degree": 0,
-    # coarse-to-fine (DVGO, Plenoxels): the grids start at coarse_resolution^3 vertices (0: at
-    # resolution^3) and grow geometrically to resolution^3 at the upsample_steps; at shrink_step (0:
+    # coarse-to-fine (DVGO, Plenoxels): the grids start at coarse_resolution^3 vertices (0, or not
+    # below resolution^3: no coarse start) and grow geometrically to resolution^3 at the
+    # upsample_steps (measured: +1.8 dB at 30 s, +0.8 dB at 5 min on Lego); at shrink_step (0:
     # never) the box shrinks onto the occupied region (cells where one voxel is >= shrink_alpha
-    # opaque, padded by shrink_margin occupancy cells) with as many vertices as before
-    "coarse_resolution": 0,
-    "upsample_steps": [],
-    "shrink_step": 0,
+    # opaque, padded by shrink_margin occupancy cells) with as many vertices as before: finer
+    # voxels once the surfaces have settled (+0.6 dB at 5 min; at step 150 it cost 2.4 dB)
+    "coarse_resolution": 64,
+    "upsample_steps": [150],
+    "shrink_step": 600,
     "shrink_alpha": 0.1,
     "shrink_margin": 2,
     # densities per box side (divided by the box's longest side): the same opacities whatever the
@@ -330,7 +335,10 @@ VOXEL_DEFAULTS = {
     "batch_rays": 4096,
     "lr": 0.1,
     "lr_final": 0.01,
-    "density_lr_scale": 1.0,  # the density table's lr relative to lr
+    # the density table's lr relative to lr: the raw density starts near softplus^-1(1e-4), and
+    # Adam moves it about one lr a step, so at 1x the first ~80 steps only climb towards surfaces
+    # (measured: 3x gives +2.8 dB at 30 s and +1.6 dB at 5 min on Lego; docs/performance.md)
+    "density_lr_scale": 3.0,
     "sparse_adam": False,  # Adam moves only the table rows a step's samples touched (toolkit.optim)
 }
 
@@ -351,7 +359,8 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     check_nonnegative_int("num_samples", cfg["num_samples"])
     box = check_aabb(cfg["aabb"])
     side = float((box[3:] - box[:3]).max())
-    start = cfg["coarse_resolution"] or cfg["resolution"]
+    coarse = cfg["coarse_resolution"] and cfg["coarse_resolution"] ** 3 < math.prod(_resolution3(cfg["resolution"]))
+    start = cfg["coarse_resolution"] if coarse else cfg["resolution"]
     field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side)
     # the typical sample spacing: the box diagonal over the samples (an upper bound on a ray's step)
     step = float((box[3:] - box[:3]).norm()) / max(cfg["num_samples"], 1)
@@ -363,7 +372,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                       warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
                       background_field=background_field(cfg), tv_weight=cfg["tv_weight"],
                       tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
-                      final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if cfg["coarse_resolution"] else (),
+                      final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
                       density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"])
 

@@ -174,8 +174,9 @@ def validate_config(cfg: dict) -> dict:
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)
                     and len(set(v)) == len(v)):
                 raise ToolkitError(f"--set upsample_steps must be a list of distinct steps (integers >= 1), got {v!r}")
-            if v and not cfg.get("coarse_resolution"):
-                raise ToolkitError("--set upsample_steps needs a coarse_resolution to start from (e.g. --set coarse_resolution=64)")
+            if not v and cfg.get("coarse_resolution") and cfg["coarse_resolution"] ** 3 < math.prod(
+                    [cfg["resolution"]] * 3 if isinstance(cfg["resolution"], int) else cfg["resolution"]):
+                raise ToolkitError("--set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
         elif k == "skips":
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
                 raise ToolkitError(f"--set skips must be a list of layer indices (integers >= 0), got {v!r}")
