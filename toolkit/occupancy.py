@@ -32,7 +32,7 @@ from .rays import RayBundle
 from .rendering import transmittance_mask
 from .samplers import RaySamples
 
-__all__ = ["OccupancyGrid", "intersect_aabb"]
+__all__ = ["OccupancyGrid", "intersect_aabb", "sample_spacing"]
 
 
 def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torch.Tensor]:
@@ -71,6 +71,11 @@ def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torc
     near = torch.where(hit, near, rays.far)
     far = torch.where(hit, far, rays.far)
     return rays.with_bounds(near, far), hit
+
+
+def sample_spacing(aabb: torch.Tensor, num_samples: int) -> float:
+    """The box diagonal over the samples: the longest step of a ray clipped to the box (the occupancy step size)."""
+    return float((aabb[3:] - aabb[:3]).norm()) / max(num_samples, 1)
 
 
 class OccupancyGrid(nn.Module):

@@ -32,7 +32,7 @@ from torch.utils.checkpoint import checkpoint
 
 from .._checks import check_aabb, check_nonnegative_int
 from ..fields import FieldOutputs, NeRFField
-from ..occupancy import OccupancyGrid
+from ..occupancy import OccupancyGrid, sample_spacing
 from ..rays import RayBundle
 from ..rendering import VolumeRenderer, volume_weights
 from ..samplers import PDFSampler, RaySamples, StratifiedSampler
@@ -264,7 +264,7 @@ def occupancy_filter(cfg: dict) -> Optional[OccupancyGrid]:
         return None
     box = check_aabb(cfg["aabb"])
     num_samples = check_nonnegative_int("num_samples", cfg["num_samples"])
-    step = float((box[3:] - box[:3]).norm()) / max(num_samples, 1)
+    step = sample_spacing(box, num_samples)
     return OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
                          alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
                          update_every=cfg["occupancy_update_every"], warmup_steps=cfg["occupancy_warmup_steps"],

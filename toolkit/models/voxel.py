@@ -25,7 +25,7 @@ from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int
 from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField, _resolution3
-from ..occupancy import OccupancyGrid
+from ..occupancy import OccupancyGrid, sample_spacing
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
 from .mlp import RadianceFieldModel
@@ -235,8 +235,8 @@ class VoxelModel(RadianceFieldModel):
         box = self.field.aabb
         voxel = float(((box[3:] - box[:3]) / (torch.tensor(self.field.resolution, device=box.device) - 1)).mean())
         sigma = -math.log1p(-self.shrink_alpha) / voxel
-        cells = (occ.density > sigma).nonzero()
-        if bool((occ.density < 0).all()) or cells.numel() == 0:
+        cells = (occ.density > sigma).nonzero()  # none before the first update (density -1)
+        if cells.numel() == 0:
             return None
         R = occ.resolution
         lo_cell = (cells.min(0).values - self.shrink_margin).clamp(0, R)
@@ -264,7 +264,7 @@ class VoxelModel(RadianceFieldModel):
         """The occupancy grid over the field's box, its step size the box diagonal over the samples."""
         occ: OccupancyGrid = self.sample_filter
         box = self.field.aabb
-        step = float((box[3:] - box[:3]).norm()) / max(self.num_samples, 1)
+        step = sample_spacing(box, self.num_samples)
         if torch.equal(occ.aabb, box):
             occ.set_step_size(step)  # a resumed shrunk model: its buffers were loaded, its threshold was not
         else:
@@ -362,9 +362,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     coarse = cfg["coarse_resolution"] and cfg["coarse_resolution"] ** 3 < math.prod(_resolution3(cfg["resolution"]))
     start = cfg["coarse_resolution"] if coarse else cfg["resolution"]
     field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side)
-    # the typical sample spacing: the box diagonal over the samples (an upper bound on a ray's step)
-    step = float((box[3:] - box[:3]).norm()) / max(cfg["num_samples"], 1)
-    occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
+    occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=sample_spacing(box, cfg["num_samples"]),
                         alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
                         update_every=cfg["occupancy_update_every"],
                         warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
