@@ -31,6 +31,27 @@ __all__ = [
 ]
 
 
+def broadcast_shapes(*shapes) -> torch.Size:
+    """NumPy broadcasting of shapes, in plain Python.
+
+    ``torch.broadcast_shapes`` imports sympy (via ``torch.fx``) on its first call: about 0.6 s that
+    the first rendered frame of a session would pay.
+
+    Example:
+        >>> broadcast_shapes((5, 1), (3,)), broadcast_shapes((), (2, 2))
+        (torch.Size([5, 3]), torch.Size([2, 2]))
+    """
+    ndim = max((len(s) for s in shapes), default=0)
+    out = [1] * ndim
+    for shape in shapes:
+        for i, n in enumerate(shape, ndim - len(shape)):
+            if n != 1:
+                if out[i] not in (1, n):
+                    raise ValueError(f"shapes {[tuple(s) for s in shapes]} do not broadcast")
+                out[i] = n
+    return torch.Size(out)
+
+
 def transform(c2w: torch.Tensor, x_c: torch.Tensor) -> torch.Tensor:
     """Transform camera-space points to world space: ``x_w = R x_c + t`` (kornia ``transform_points``).
 
@@ -48,7 +69,7 @@ def transform(c2w: torch.Tensor, x_c: torch.Tensor) -> torch.Tensor:
     """
     check_last_dims("c2w", c2w, (4, 4))
     check_last_dims("x_c", x_c, (3,))
-    lead = torch.broadcast_shapes(c2w.shape[:-2], x_c.shape[:-1])
+    lead = broadcast_shapes(c2w.shape[:-2], x_c.shape[:-1])
     T = c2w.expand(*lead, 4, 4).reshape(-1, 4, 4)
     p = x_c.expand(*lead, 3).reshape(-1, 1, 3)
     return transform_points(T, p).reshape(*lead, 3)
@@ -73,7 +94,7 @@ def pixel_to_camera(K: torch.Tensor, uv: torch.Tensor, s) -> torch.Tensor:
     """
     check_last_dims("K", K, (3, 3))
     check_last_dims("uv", uv, (2,))
-    lead = torch.broadcast_shapes(K.shape[:-2], uv.shape[:-1])
+    lead = broadcast_shapes(K.shape[:-2], uv.shape[:-1])
     s = torch.as_tensor(s, dtype=uv.dtype, device=uv.device)
     Kf = K.to(uv.dtype).expand(*lead, 3, 3).reshape(-1, 3, 3)
     uvf = uv.expand(*lead, 2).reshape(-1, 1, 2)
@@ -106,7 +127,7 @@ def pixel_to_ray(K: torch.Tensor, c2w: torch.Tensor, uv: torch.Tensor) -> tuple[
     check_last_dims("c2w", c2w, (4, 4))
     check_last_dims("uv", uv, (2,))
     x_c = pixel_to_camera(K, uv, 1.0)
-    lead = torch.broadcast_shapes(c2w.shape[:-2], x_c.shape[:-1])
+    lead = broadcast_shapes(c2w.shape[:-2], x_c.shape[:-1])
     R = c2w[..., :3, :3].to(x_c.dtype)
     d = (R @ x_c[..., None])[..., 0].expand(*lead, 3)
     d = d / d.norm(dim=-1, keepdim=True)

@@ -14,6 +14,7 @@ from toolkit.cameras import Cameras, orbit_poses
 from toolkit.data import PixelRaySampler
 from toolkit.occupancy import intersect_aabb
 from toolkit.rays import (
+    broadcast_shapes,
     RayBundle,
     camera_rays,
     pixel_to_camera,
@@ -300,3 +301,13 @@ def test_pixel_ray_sampler_on_lego(lego_npz):
     torch.testing.assert_close(rgb, raw, rtol=0, atol=0)
     torch.testing.assert_close(rays.origins, c2w[cam, :3, 3])
     assert set(cam.tolist()) == {0, 1, 2, 3, 4}
+
+
+@pytest.mark.parametrize("shapes", [((5, 1), (3,)), ((), (2, 2)), ((2, 1, 4), (3, 1), (1,)), ((0,), (1,)), ((7,),)])
+def test_broadcast_shapes_matches_torch(shapes):
+    assert broadcast_shapes(*shapes) == torch.broadcast_shapes(*shapes)
+
+
+def test_broadcast_shapes_rejects_mismatch():
+    with pytest.raises(ValueError, match="do not broadcast"):
+        broadcast_shapes((2, 3), (4,))
