@@ -14,7 +14,7 @@
 
 Why not ``torch.nn.functional.grid_sample``: on a CPU its backward (a dense scatter through a
 generic kernel) is the bottleneck. Here interpolation is one gather of the ``2^d`` corner rows of a
-channels-last table and the backward one ``index_add_`` into it (:func:`grid_interpolate`), 2-6x
+channels-last table and the backward one 1-D ``scatter_add_`` into it (:func:`grid_interpolate`), 2-6x
 faster on 2 CPU cores (see ``benchmarks/encoding_throughput.py`` and ``docs/performance.md``); the
 same code runs on CUDA. Interpolation always runs in float32 (also under bf16/fp16 autocast).
 Gradients flow to the tables and to the coordinates (through the interpolation weights).
@@ -121,12 +121,17 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
     p = x.to(dtype).clamp(0.0, 1.0) * (res - 1).to(dtype)
     i0 = torch.minimum(p.floor().long(), res - 2)
     frac = p - i0
-    strides = torch.ones(d, dtype=torch.long, device=x.device)
+    strides = [1] * d
     for i in range(d - 2, -1, -1):
-        strides[i] = strides[i + 1] * res[i + 1]
-    offs = _corner_offsets(d, x.device)
-    idx = (i0 * strides).sum(-1, keepdim=True) + (offs * strides).sum(-1)
-    w = torch.where(offs.bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)
+        strides[i] = strides[i + 1] * int(resolution[i + 1])
+    strides = torch.tensor(strides, device=x.device)
+    idx = (i0 * strides).sum(-1, keepdim=True) + (_corner_offsets(d, x.device) * strides).sum(-1)
+    # the weights as an outer product of the axes' (1 - f, f) pairs, first axis most significant
+    # like the corner offsets: the same products as a where/prod over (M, 2^d, d), at half the cost
+    w = None
+    for i in range(d):
+        pair = torch.cat([1.0 - frac[:, i:i + 1], frac[:, i:i + 1]], dim=1)
+        w = pair if w is None else (w[:, :, None] * pair[:, None, :]).reshape(x.shape[0], 2 ** (i + 1))
     return idx, w
 
 
@@ -145,9 +150,13 @@ class _Interp(torch.autograd.Function):
         table, idx, w = ctx.saved_tensors
         grad_table = grad_w = None
         if ctx.needs_input_grad[0]:
-            src = (w[..., None] * grad[:, None, :].to(w.dtype)).reshape(-1, grad.shape[-1])
-            grad_table = torch.zeros(table.shape[0], grad.shape[-1], dtype=w.dtype, device=w.device)
-            grad_table.index_add_(0, idx.reshape(-1), src)
+            # one 1-D scatter-add over the flat table (element index row * C + channel): on a CPU
+            # 2-3x faster for one channel than index_add_ of rows, and faster for 3-4 channels too
+            C = grad.shape[-1]
+            src = (w[..., None] * grad[:, None, :].to(w.dtype)).reshape(-1)
+            flat = idx.reshape(-1) if C == 1 else (idx.reshape(-1, 1) * C + torch.arange(C, device=idx.device)).reshape(-1)
+            grad_table = torch.zeros(table.shape[0] * C, dtype=w.dtype, device=w.device).scatter_add_(0, flat, src)
+            grad_table = grad_table.view(table.shape[0], C)
         if ctx.needs_input_grad[2]:  # only when the coordinates need a gradient (e.g. pose refinement)
             M, K = idx.shape
             rows = table.index_select(0, idx.reshape(-1)).view(M, K, table.shape[1])
@@ -158,7 +167,7 @@ class _Interp(torch.autograd.Function):
 def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted gather of table rows: ``(T, C)`` table, ``(M, K)`` indices and weights -> ``(M, C)``.
 
-    Differentiable in ``table`` (its gradient is an ``index_add_``) and in ``w`` (a second gather,
+    Differentiable in ``table`` (its gradient is a scatter-add) and in ``w`` (a second gather,
     run only when ``w`` requires a gradient, so the coordinates behind it get one too).
     Runs in float32 whatever the autocast state (float64 when table and weights are float64).
 

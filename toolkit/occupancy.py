@@ -285,10 +285,12 @@ class OccupancyGrid(nn.Module):
         R = self.resolution
         lo, hi = self.aabb[:3].to(rays.origins), self.aabb[3:].to(rays.origins)
         scale = R / (hi - lo)
-        q = torch.addcmul(((rays.origins - lo) * scale)[:, None, :], (rays.directions * scale)[:, None, :], t[..., None])
-        q = q.floor_().clamp_(0, R - 1)
-        strides = torch.tensor([float(R * R), float(R), 1.0], dtype=q.dtype, device=q.device)
-        return self.occupied.reshape(-1)[(q @ strides).long()]
+        a, b = (rays.origins - lo) * scale, rays.directions * scale
+        cell = None  # the flat cell index, built an axis at a time ((N, S) tensors, no (N, S, 3) one)
+        for axis, stride in enumerate((R * R, R, 1)):
+            q = torch.addcmul(a[:, axis:axis + 1], b[:, axis:axis + 1], t).floor_().clamp_(0, R - 1)
+            cell = q.mul_(stride) if cell is None else cell.add_(q, alpha=stride)
+        return self.occupied.reshape(-1)[cell.long()]
 
     def forward(self, rays: RayBundle, samples: RaySamples, density_fn: Optional[Callable] = None):
         clipped, hit = intersect_aabb(rays, self.aabb)

@@ -29,6 +29,7 @@ from ._checks import check_tensor
 __all__ = [
     "volume_weights",
     "transmittance_mask",
+    "weights_and_termination",
     "accumulate",
     "pack_offsets",
     "render_rgb",
@@ -153,6 +154,29 @@ def transmittance_mask(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float, r
     with torch.no_grad():
         excl = _exclusive_cumsum(_optical_depth(sigmas.detach(), deltas.detach()), ray_indices, num_rays)
         return excl <= -math.log(eps)
+
+
+def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float,
+                            ray_indices: Optional[torch.Tensor] = None, num_rays: Optional[int] = None):
+    r""":func:`volume_weights` and :func:`transmittance_mask` from one exclusive cumulative sum.
+
+    Returns ``(weights, keep)``. The kept samples are a prefix of each ray's (the optical depth in
+    front of a sample never decreases along the ray), so their weights are exactly what
+    :func:`volume_weights` gives for the kept samples alone: a renderer may evaluate colour for
+    those only and select their weights from ``weights``.
+
+    Example:
+        >>> w, keep = weights_and_termination(torch.tensor([[1.0, 1e10, 1.0, 1.0]]), torch.ones(1, 4), 1e-4)
+        >>> keep.tolist(), [round(float(x), 4) for x in w[0]]
+        ([[True, True, False, False]], [0.6321, 0.3679, 0.0, 0.0])
+    """
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"eps must lie in (0, 1), got {eps}")
+    _check_samples(sigmas, deltas, ray_indices, num_rays)
+    tau = _optical_depth(sigmas, deltas)
+    excl = _exclusive_cumsum(tau, ray_indices, num_rays)
+    keep = excl.detach() <= -math.log(eps)
+    return torch.exp(-excl) * -torch.expm1(-tau), keep
 
 
 def accumulate(weights: torch.Tensor, values: Optional[torch.Tensor] = None, ray_indices: Optional[torch.Tensor] = None,

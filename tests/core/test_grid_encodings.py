@@ -102,3 +102,25 @@ def test_total_variation_matches_forward_differences():
     tv = c.total_variation()
     tv.backward()
     assert float(tv) == 0.0 and float(c.table.grad.abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("res", [(5,), (4, 7), (3, 5, 6)])
+def test_grid_corners_match_a_corner_by_corner_reference(res):
+    """Indices and weights against the definition: corner bits, first axis most significant; empty input too."""
+    d = len(res)
+    x = torch.rand(50, d, generator=torch.Generator().manual_seed(d), dtype=torch.float64)
+    idx, w = grid_corners(x, res)
+    p = x * (torch.tensor(res, dtype=torch.float64) - 1)
+    i0 = torch.minimum(p.floor().long(), torch.tensor(res) - 2)
+    f = p - i0
+    for k in range(2 ** d):
+        bits = [(k >> (d - 1 - i)) & 1 for i in range(d)]
+        flat = torch.zeros(50, dtype=torch.long)
+        weight = torch.ones(50, dtype=torch.float64)
+        for i, b in enumerate(bits):
+            flat = flat * res[i] + i0[:, i] + b
+            weight = weight * (f[:, i] if b else 1 - f[:, i])
+        assert torch.equal(idx[:, k], flat)
+        torch.testing.assert_close(w[:, k], weight, rtol=0, atol=1e-15)
+    empty_idx, empty_w = grid_corners(torch.zeros(0, d), res)
+    assert empty_idx.shape == empty_w.shape == (0, 2 ** d)

@@ -256,3 +256,27 @@ def test_fully_transparent_ray_normalised_depth_is_finite():
     w = volume_weights(torch.zeros(1, 8, dtype=D64), samples.deltas)
     d = render_depth(w, samples.t_mids, normalize=True)
     assert bool(torch.isfinite(d).all()) and float(d) == 0.0
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_weights_and_termination_agree_with_the_two_kernels(packed):
+    """One cumulative sum gives volume_weights and transmittance_mask; the kept weights are those of the kept samples alone."""
+    g = torch.Generator().manual_seed(5)
+    sig = torch.rand(6, 20, generator=g, dtype=torch.float64) * 8
+    sig[2] = 0.0  # a ray that never terminates
+    sig[3, 4] = 1e10  # one that stops at its 5th sample
+    dl = torch.rand(6, 20, generator=g, dtype=torch.float64) * 0.3
+    if packed:
+        ray_idx = torch.arange(6).repeat_interleave(20)
+        args = (sig.reshape(-1), dl.reshape(-1), 1e-3, ray_idx, 6)
+    else:
+        args = (sig, dl, 1e-3)
+    w, keep = rendering.weights_and_termination(*args)
+    torch.testing.assert_close(w, volume_weights(args[0], args[1], *args[3:]), rtol=0, atol=0)
+    assert torch.equal(keep, rendering.transmittance_mask(*args))
+    assert 0 < int(keep.sum()) < keep.numel() and bool(keep.view(6, 20)[2].all()) and int(keep.view(6, 20)[3].sum()) == 5
+    for r in range(6):  # a prefix per ray, whose weights do not depend on what was dropped behind it
+        k = keep.view(6, 20)[r]
+        n = int(k.sum())
+        assert bool(k[:n].all())
+        torch.testing.assert_close(w.view(6, 20)[r, :n], volume_weights(sig[r, :n], dl[r, :n]), rtol=1e-12, atol=1e-15)

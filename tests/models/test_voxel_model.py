@@ -64,6 +64,29 @@ def test_matches_the_generic_path():
         torch.testing.assert_close(fused[k], generic[k], atol=1e-5, rtol=1e-4)
 
 
+def test_matches_the_generic_path_when_some_rays_miss_the_box():
+    """Rays that miss the box are left out of sampling: the others render (weights included) as the generic path does."""
+    torch.manual_seed(1)
+    model = build_model(dict(TINY, aabb=[-0.6, -0.6, -0.6, 0.6, 0.6, 0.6])).eval()
+    with torch.no_grad():
+        model.field.density_grid.table.normal_(0.0, 3.0)
+        model.field.color_grid.table.normal_(0.0, 1.0)
+    g = torch.Generator().manual_seed(3)
+    d = F.normalize(torch.randn(48, 3, generator=g) * 0.25 + torch.tensor([0.0, 0.0, 1.0]), dim=-1)
+    rays = RayBundle.from_tensors(torch.tensor([0.0, 0.0, -4.0]).expand(48, 3), d, 2.0, 6.0)
+    from toolkit.occupancy import intersect_aabb
+    hit = intersect_aabb(rays, model.sample_filter.aabb)[1][:, 0]
+    assert 5 < int(hit.sum()) < 43  # a real mixture
+    outputs = ("rgb", "depth", "opacity", "weights")
+    fused = model(rays, outputs=outputs, background=torch.tensor([0.2, 0.4, 0.6]))
+    samples = model.sampler(rays)
+    clipped, samples = model.sample_filter(rays, samples, density_fn=model.field.density)
+    generic = model.render_pass(model.field, clipped, samples, outputs, torch.tensor([0.2, 0.4, 0.6]))
+    for k in outputs:
+        torch.testing.assert_close(fused[k], generic[k], atol=1e-5, rtol=1e-4)
+    assert torch.allclose(fused["rgb"][~hit], torch.tensor([0.2, 0.4, 0.6]))
+
+
 @pytest.mark.parametrize("raw", [-1e4, 0.0, 60.0, 1e4, 1e30])
 def test_stiff_densities_give_finite_outputs_and_gradients(raw):
     model = build_model(TINY)

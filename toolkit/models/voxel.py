@@ -4,7 +4,7 @@
 :class:`~toolkit.fields.VoxelField` and whose sample filter is an
 :class:`~toolkit.occupancy.OccupancyGrid` (box clipping and empty-space skipping). It computes the
 occupied samples' grid corners and densities once, uses the densities for early ray termination
-(:func:`~toolkit.rendering.transmittance_mask`), reads colours only for the samples that are kept,
+(:func:`~toolkit.rendering.weights_and_termination`), reads colours only for the samples that are kept,
 and renders them packed with the one rendering kernel (:mod:`toolkit.rendering`). Training hooks:
 ``before_step`` (coarse-to-fine resampling of the grids and the box, the occupancy update, and
 coarse sampling while the grid warms up),
@@ -25,9 +25,9 @@ from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int
 from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField, _resolution3
-from ..occupancy import OccupancyGrid, sample_spacing
+from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
-from ..rendering import RENDER_OUTPUTS, transmittance_mask, volume_weights
+from ..rendering import RENDER_OUTPUTS, volume_weights, weights_and_termination
 from .mlp import RadianceFieldModel
 
 __all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
@@ -145,28 +145,40 @@ class VoxelModel(RadianceFieldModel):
             background = self.ray_background(rays, background)
         with record_function("voxel.sample_filter"):
             # the warm-up's coarse sampling is for training only: a render always takes num_samples
-            self.sampler.num_samples = self.train_samples if self.training else self.num_samples
-            samples = self.sampler(rays, generator=generator)  # (N, S) on [near, far]
-            clipped, samples = occ(rays, samples, density_fn=None)  # clip to the box, mask empty cells
-            N, S = samples.mask.shape
-            ray_idx, samp_idx = samples.mask.nonzero(as_tuple=True)
-            t_mid = samples.t_mids[ray_idx, samp_idx]
-            delta = _real(samples.deltas[ray_idx, samp_idx])
-            d = clipped.directions[ray_idx]
+            self.sampler.num_samples = S = self.train_samples if self.training else self.num_samples
+            N = rays.shape[0]
+            # only the rays that cross the box are sampled (a render's background rays cost nothing)
+            hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
+            crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
+            sub = rays if crossing is None else rays[crossing]
+            samples = self.sampler(sub, generator=generator)  # (n, S) on [near, far]
+            clipped, samples = occ(sub, samples, density_fn=None)  # clip to the box, mask empty cells
+            # the kept samples as flat indices: 1-D gathers (a 2-D advanced index costs twice as much)
+            flat = samples.mask.reshape(-1).nonzero().squeeze(1)
+            sub_idx = flat.div(S, rounding_mode="floor")
+            samp_idx = flat - sub_idx * S
+            edges = samples.edges.reshape(-1)  # (n, S + 1): a sample's ends are edges flat + row, + 1
+            t0, t1 = edges.index_select(0, flat + sub_idx), edges.index_select(0, flat + sub_idx + 1)
+            t_mid, delta = 0.5 * (t0 + t1), _real(t1 - t0)
+            d = clipped.directions.index_select(0, sub_idx)
+            o = clipped.origins.index_select(0, sub_idx)
+            ray_idx = sub_idx if crossing is None else crossing.index_select(0, sub_idx)
         with record_function("voxel.density"):
-            idx, w, inside = field.lookup(clipped.origins[ray_idx] + d * t_mid[:, None])
+            idx, w, inside = field.lookup(torch.addcmul(o, d, t_mid[:, None]))
             sigma = field.density_at(idx, w, inside)
-        if occ.early_stop_eps > 0 and sigma.numel():
-            with record_function("voxel.early_stop"):
-                keep = transmittance_mask(sigma, delta, occ.early_stop_eps, ray_idx, N)
+        with record_function("voxel.weights"):
+            # weights and early termination from one cumulative sum; colour only for the kept samples
+            if occ.early_stop_eps > 0 and sigma.numel():
+                weights, keep = weights_and_termination(_real(sigma), delta, occ.early_stop_eps, ray_idx, N)
                 if not bool(keep.all()):
-                    sel = keep.nonzero(as_tuple=True)[0]
-                    ray_idx, samp_idx, t_mid, delta, d = ray_idx[sel], samp_idx[sel], t_mid[sel], delta[sel], d[sel]
-                    idx, w, sigma = idx[sel], w[sel], sigma[sel]
+                    sel = keep.nonzero().squeeze(1)
+                    ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights = (
+                        x.index_select(0, sel) for x in (ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights))
+            else:
+                weights = volume_weights(_real(sigma), delta, ray_idx, N)
         with record_function("voxel.colour"):
             rgb = _real(field.rgb_at(idx, w, d)) if "rgb" in outputs else None
         with record_function("voxel.render"):
-            weights = volume_weights(_real(sigma), delta, ray_idx, N)
             result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights"], background,
                                           ray_indices=ray_idx, num_rays=N)
         if "weights" in outputs:
