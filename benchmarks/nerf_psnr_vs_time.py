@@ -5,7 +5,10 @@ what ``toolkit train`` runs) in a child process of its own (so its peak memory i
 same wall-clock budget. Training is paused at fixed training-time marks (validation time is not
 counted: the trainer's ``seconds`` column), the val views are rendered, and training resumes from
 the checkpoint. Writes ``<out>/nerf_psnr_vs_time.csv`` (``model,seconds,step,val_psnr``, plus
-``peak_rss_mib`` and the load average) and ``<out>/nerf_psnr_vs_time.png`` (log-scale seconds).
+``peak_rss_mib`` and the load average), ``<out>/nerf_psnr_vs_time.png`` (log-scale seconds) and
+``<out>/nerf_psnr_vs_time_reference.json``: the machine's reference throughputs
+(``benchmarks/reference_throughput.py``) before and after the runs, also printed, so that figures
+from two machines can be compared (the file stem is ``--tag``).
 
 A model may carry settings after a colon, as JSON values: ``vanilla:occupancy=false`` is the
 reference path of the CS180 network (every one of its 64 samples evaluated), ``vanilla`` its
@@ -141,6 +144,12 @@ def main() -> None:
         plot(rows, out / f"{args.tag}.png", "Lego 200x200, val PSNR vs training time, 2-core CPU (merged runs)")
         print(f"wrote {out / (args.tag + '.csv')} and .png")
         return
+    # the machine's reference throughputs before and after the runs (a machine's speed drifts)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference_throughput import format_reference, reference_throughputs
+
+    reference = {"before": reference_throughputs(args.threads)}
+    print(format_reference(reference["before"]), flush=True)
     rows = []
     for model in args.models:
         tmp = Path(args.work_dir) / (model.replace(":", "_").replace(",", "_").replace("=", "-") + ".json")
@@ -157,7 +166,10 @@ def main() -> None:
             w.writerows(rows)
         plot(rows, out / f"{args.tag}.png", f"Lego 200x200, val PSNR ({args.val_views} views) vs training time, "
              f"{args.threads} CPU threads")
-    print(f"wrote {out / (args.tag + '.csv')} and .png")
+    reference["after"] = reference_throughputs(args.threads)
+    print(format_reference(reference["after"]), flush=True)
+    (out / f"{args.tag}_reference.json").write_text(json.dumps(reference, indent=1) + "\n")
+    print(f"wrote {out / (args.tag + '.csv')}, .png and _reference.json")
 
 
 def torch_threads_default() -> int:

@@ -64,6 +64,31 @@ def test_matches_the_generic_path():
         torch.testing.assert_close(fused[k], generic[k], atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("raw", [-2.0, 0.0])  # early termination drops 3 % / 81 % of the samples
+def test_matches_the_generic_path_whether_few_or_many_samples_terminate(raw):
+    """Colour is read for the samples early termination keeps: the same render, and the sparsity term over them."""
+    model = build_model(dict(TINY, sh_degree=1))
+    with torch.no_grad():
+        model.field.density_grid.table.fill_(raw).add_(torch.randn_like(model.field.density_grid.table) * 0.1)
+        model.field.color_grid.table.normal_(0.0, 1.0)
+    rays = _rays(32)
+    outputs = ("rgb", "depth", "opacity", "weights")
+    model.eval()
+    fused = model(rays, outputs=outputs)
+    samples = model.sampler(rays)
+    clipped, samples = model.sample_filter(rays, samples, density_fn=model.field.density)
+    generic = model.render_pass(model.field, clipped, samples, outputs, None)
+    for k in outputs:
+        torch.testing.assert_close(fused[k], generic[k], atol=1e-5, rtol=1e-4)
+    # the sparsity term: the mean opacity of the samples early termination keeps
+    model.train()
+    model.sampler.jitter = False
+    out = model(rays, outputs=("rgb",))
+    tau = model.field.density(clipped.origins[:, None] + clipped.directions[:, None] * samples.t_mids[..., None]) * samples.deltas
+    alpha = -torch.expm1(-tau)[samples.mask]
+    torch.testing.assert_close(out["sparsity"], alpha.mean(), atol=1e-6, rtol=1e-5)
+
+
 def test_matches_the_generic_path_when_some_rays_miss_the_box():
     """Rays that miss the box are left out of sampling: the others render (weights included) as the generic path does."""
     torch.manual_seed(1)
