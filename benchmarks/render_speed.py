@@ -2,7 +2,8 @@
 the occupied fraction of the scene; and field throughput (samples per second, forward+backward).
 
 Each model renders val view 0 of Lego with :meth:`toolkit.models.Model.render_image` (what
-``toolkit render`` runs) in a child process of its own, so ``peak_rss_mib`` (``ru_maxrss``) is that
+``toolkit render`` runs) in a child process of its own (``first_frame_s``: the first frame after
+loading the checkpoint; ``seconds_per_frame``: the median of ``--repeats``), so ``peak_rss_mib`` (``ru_maxrss``) is that
 model's. Trained weights come from the checkpoints that ``nerf_psnr_vs_time.py`` leaves in its
 ``--work-dir`` (an untrained model is timed otherwise, and flagged: for ``fast`` that means an
 all-occupied grid, the worst case). Writes ``<out>/render_speed.csv`` and
@@ -61,7 +62,8 @@ def child(args) -> None:
             t = time.perf_counter()
             out = model.render_image(val.cameras, 0, ds.near, ds.far, ("rgb",), 8192)
             times.append(time.perf_counter() - t)
-    row = {"model": args.model, "trained": trained, "seconds_per_frame": round(statistics.median(times), 3),
+    row = {"model": args.model, "trained": trained, "first_frame_s": round(times[0], 3),
+           "seconds_per_frame": round(statistics.median(times), 3),
            "val0_psnr": round(psnr(out["rgb"], val.images[0]), 2),
            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "loadavg_1m": round(os.getloadavg()[0], 2)}
