@@ -87,6 +87,16 @@ def _exclusive_cumsum(tau, ray_indices=None, num_rays=None):
     return torch.cumsum(padded.view(num_rays, K + 1), dim=-1).view(-1).index_select(0, at)
 
 
+def _weights(tau, excl):
+    """``w_i = T_i (1 - e^{-tau_i})`` with ``T_i = e^{-excl_i}``; ``expm1`` is exact for tiny ``tau``."""
+    return torch.exp(-excl) * -torch.expm1(-tau)
+
+
+def _still_visible(excl, eps: float):
+    """The samples in front of which the transmittance ``e^{-excl}`` is still at least ``eps``."""
+    return excl <= -math.log(eps)
+
+
 def _check_samples(sigmas, deltas, ray_indices, num_rays):
     check_tensor("sigmas", sigmas)
     check_tensor("deltas", deltas)
@@ -129,8 +139,7 @@ def volume_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: Opti
     """
     _check_samples(sigmas, deltas, ray_indices, num_rays)
     tau = _optical_depth(sigmas, deltas)
-    excl = _exclusive_cumsum(tau, ray_indices, num_rays)
-    return torch.exp(-excl) * -torch.expm1(-tau)
+    return _weights(tau, _exclusive_cumsum(tau, ray_indices, num_rays))
 
 
 def transmittance_mask(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float, ray_indices: Optional[torch.Tensor] = None,
@@ -152,8 +161,7 @@ def transmittance_mask(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float, r
         raise ValueError(f"eps must lie in (0, 1), got {eps}")
     _check_samples(sigmas, deltas, ray_indices, num_rays)
     with torch.no_grad():
-        excl = _exclusive_cumsum(_optical_depth(sigmas.detach(), deltas.detach()), ray_indices, num_rays)
-        return excl <= -math.log(eps)
+        return _still_visible(_exclusive_cumsum(_optical_depth(sigmas.detach(), deltas.detach()), ray_indices, num_rays), eps)
 
 
 def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float,
@@ -175,8 +183,7 @@ def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: flo
     _check_samples(sigmas, deltas, ray_indices, num_rays)
     tau = _optical_depth(sigmas, deltas)
     excl = _exclusive_cumsum(tau, ray_indices, num_rays)
-    keep = excl.detach() <= -math.log(eps)
-    return torch.exp(-excl) * -torch.expm1(-tau), keep
+    return _weights(tau, excl), _still_visible(excl.detach(), eps)
 
 
 def accumulate(weights: torch.Tensor, values: Optional[torch.Tensor] = None, ray_indices: Optional[torch.Tensor] = None,
