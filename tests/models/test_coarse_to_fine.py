@@ -153,3 +153,19 @@ def test_the_preset_starts_coarse_unless_its_resolution_is_already_coarse():
     assert small.field.resolution == (16, 16, 16) and small.upsample_steps == []
     groups = small.param_groups(0.1)
     assert groups[0]["params"][0] is small.field.density_grid.table and groups[0]["lr"] == pytest.approx(0.3)
+
+
+def test_the_command_line_rejects_a_coarse_start_that_never_grows():
+    """`--set upsample_steps=[]` with a coarse start below the final grid is a clear error; without one it is fine."""
+    from toolkit.errors import ToolkitError
+    from toolkit.models import model_config
+    from toolkit.models.voxel import starts_coarse
+    from toolkit.pipelines.commands import validate_config
+
+    with pytest.raises(ToolkitError, match="coarse_resolution=0"):
+        validate_config(model_config("fast", upsample_steps=[]))
+    for ok in ({"coarse_resolution": 0}, {"coarse_resolution": 128}, {"resolution": 64}):
+        cfg = model_config("fast", upsample_steps=[], **ok)
+        assert not starts_coarse(cfg)
+        validate_config(cfg)
+    assert starts_coarse(model_config("fast"))

@@ -30,7 +30,8 @@ from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, volume_weights, weights_and_termination
 from .mlp import RadianceFieldModel
 
-__all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "VOXEL_DEFAULTS", "VOXEL_PRESETS"]
+__all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "starts_coarse", "VOXEL_DEFAULTS",
+           "VOXEL_PRESETS"]
 
 
 
@@ -48,6 +49,17 @@ def resolution_for(vertices: int, aabb: torch.Tensor) -> tuple[int, int, int]:
     sides = (aabb[3:] - aabb[:3]).double()
     voxel = float((sides.prod() / vertices) ** (1.0 / 3.0))
     return tuple(max(2, round(float(side) / voxel)) for side in sides)
+
+
+def starts_coarse(cfg: dict) -> bool:
+    """Whether a config's grids start at ``coarse_resolution^3`` vertices: it is set and below ``resolution``'s count.
+
+    Example:
+        >>> starts_coarse({"coarse_resolution": 64, "resolution": 128}), starts_coarse({"coarse_resolution": 128, "resolution": [64, 64, 512]})
+        (True, False)
+    """
+    coarse, res = cfg.get("coarse_resolution") or 0, cfg["resolution"]
+    return bool(coarse) and coarse ** 3 < (res ** 3 if isinstance(res, int) else math.prod(res))
 
 
 class VoxelModel(RadianceFieldModel):
@@ -371,7 +383,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     check_nonnegative_int("num_samples", cfg["num_samples"])
     box = check_aabb(cfg["aabb"])
     side = float((box[3:] - box[:3]).max())
-    coarse = cfg["coarse_resolution"] and cfg["coarse_resolution"] ** 3 < math.prod(_resolution3(cfg["resolution"]))
+    coarse = starts_coarse(cfg)
     start = cfg["coarse_resolution"] if coarse else cfg["resolution"]
     field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side)
     occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=sample_spacing(box, cfg["num_samples"]),

@@ -147,6 +147,7 @@ def validate_config(cfg: dict) -> dict:
 
     from .._checks import check_aabb
     from ..models import MODEL_PRESETS, build_model
+    from ..models.voxel import starts_coarse
 
     defaults = MODEL_PRESETS[cfg["model"]][0]
     for k, v in cfg.items():
@@ -174,8 +175,7 @@ def validate_config(cfg: dict) -> dict:
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)
                     and len(set(v)) == len(v)):
                 raise ToolkitError(f"--set upsample_steps must be a list of distinct steps (integers >= 1), got {v!r}")
-            if not v and cfg.get("coarse_resolution") and cfg["coarse_resolution"] ** 3 < math.prod(
-                    [cfg["resolution"]] * 3 if isinstance(cfg["resolution"], int) else cfg["resolution"]):
+            if not v and starts_coarse(cfg):
                 raise ToolkitError("--set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
         elif k == "skips":
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
