@@ -142,12 +142,13 @@ class _Interp(torch.autograd.Function):
     def forward(ctx, table, idx, w):
         M, K = idx.shape
         rows = table.index_select(0, idx.reshape(-1)).view(M, K, table.shape[1])
-        ctx.save_for_backward(table, idx, w)
+        # the coordinates' gradient needs the gathered rows again: keep them rather than gather twice
+        ctx.save_for_backward(table, idx, w, rows if ctx.needs_input_grad[2] else None)
         return torch.bmm(w[:, None, :], rows)[:, 0]
 
     @staticmethod
     def backward(ctx, grad):
-        table, idx, w = ctx.saved_tensors
+        table, idx, w, rows = ctx.saved_tensors
         grad_table = grad_w = None
         if ctx.needs_input_grad[0]:
             # one 1-D scatter-add over the flat table (element index row * C + channel): on a CPU
@@ -158,8 +159,6 @@ class _Interp(torch.autograd.Function):
             grad_table = torch.zeros(table.shape[0] * C, dtype=w.dtype, device=w.device).scatter_add_(0, flat, src)
             grad_table = grad_table.view(table.shape[0], C)
         if ctx.needs_input_grad[2]:  # only when the coordinates need a gradient (e.g. pose refinement)
-            M, K = idx.shape
-            rows = table.index_select(0, idx.reshape(-1)).view(M, K, table.shape[1])
             grad_w = torch.bmm(rows, grad[:, :, None].to(rows.dtype))[..., 0]
         return grad_table, None, grad_w
 
