@@ -3,18 +3,21 @@
 :class:`CameraCorrection` holds one se(3) tangent vector per training frame (zero at the start)
 and, optionally, one shared focal scale. A frame's corrected pose is
 
-    ``c2w' = c2w · exp(δ)``
+    ``c2w' = c2w · P exp(δ) P⁻¹``
 
-(kornia's :class:`~kornia.geometry.liegroup.Se3` exponential). The correction multiplies on the
-**right**, so it is expressed in the camera's own frame: its rotation turns the camera about its
-own centre and its translation moves the centre along the camera's axes. With the left product
-``exp(δ) · c2w`` a rotation turns the camera about the *world* origin, so a small rotation also
-moves a camera at distance ``r`` by ``r |ω|``: rotation and translation are coupled, and the
-coupling grows with the scene's size. On the right the two are decoupled and every frame's
-tangent means the same thing whatever its place (nerfstudio's camera optimiser makes the same
-choice). The translation part is measured in units of ``translation_scale`` (the trainer passes
-the cameras' mean distance to the scene centre), so one learning rate fits Lego's units and a
-capture in metres.
+(kornia's :class:`~kornia.geometry.liegroup.Se3` exponential; ``P`` the translation to the frame's
+pivot ``(0, 0, d)`` on its optical axis). The correction multiplies on the **right**, so it is
+expressed in the camera's own frame: its translation moves the camera along the camera's axes and
+its rotation turns the camera about the pivot. With the left product ``exp(δ) · c2w`` a rotation
+turns the camera about the *world* origin, and what a tangent means depends on where the camera
+is; on the right every frame's tangent means the same thing (nerfstudio's camera optimiser makes
+the same choice). With the pivot at the scene centre's depth (``pivot_depths``, which the trainer
+sets by default), a rotation orbits the camera about the object and barely moves its image while
+a translation shifts it: each coordinate has its own effect, where about the camera's own centre
+(depth 0) a small turn and a sideways shift move the image alike and the loss tells them apart by
+parallax alone. The translation part is measured in units of ``translation_scale`` (the trainer
+passes the cameras' mean distance to the scene centre), so one learning rate fits Lego's units
+and a capture in metres.
 
 :func:`align_umeyama` solves the similarity ``dst ≈ s R src + t`` (Umeyama 1991);
 :func:`align_cameras` moves cameras by it. A model trained with refinement lives in its refined
@@ -31,7 +34,7 @@ the samples' positions and directions.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import torch
 from kornia.geometry.liegroup import Se3, So3
@@ -44,6 +47,7 @@ from .rays import RayBundle, pixel_to_ray
 __all__ = [
     "CameraCorrection",
     "POSE_DEFAULTS",
+    "PIVOTS",
     "align_umeyama",
     "align_cameras",
     "refined_frame_alignment",
@@ -52,12 +56,18 @@ __all__ = [
     "perturb_poses",
 ]
 
-#: The camera optimiser's settings (chosen on the generated scene, clean and perturbed by 2°/2 %;
-#: the table is in ``docs/pose_refinement.md``): Adam lr for the tangent (radians and
-#: translation-scale units per step), decayed to ``lr_final`` over the run like the field's;
-#: ``warmup_steps``: the camera lr ramps linearly from 0 so the field first fits something to align
-#: to; ``weight``: the regulariser ``weight * mean |δ|²``.
-POSE_DEFAULTS = {"lr": 5e-4, "lr_final": 5e-5, "warmup_steps": 200, "weight": 0.0}
+#: The camera optimiser's settings (chosen on Lego perturbed by 3°/3 % and on the generated scene,
+#: clean and perturbed by 2°/2 %; the tables are in ``docs/pose_refinement.md``): Adam lr for the
+#: tangent (radians and translation-scale units per step), decayed to ``lr_final`` over the run like
+#: the field's; ``warmup_steps``: the camera lr ramps linearly from 0 so the field first fits
+#: something to align to; ``weight``: the regulariser ``weight * mean |δ|²``; ``pivot``: see
+#: :data:`PIVOTS`; ``zero_mean``: after each step the frames' mean tangent is removed
+#: (:meth:`CameraCorrection.remove_common_motion_`).
+POSE_DEFAULTS = {"lr": 1e-3, "lr_final": 1e-4, "warmup_steps": 100, "weight": 0.0, "pivot": "scene", "zero_mean": True}
+
+#: Where a frame's correction turns the camera: ``"scene"``, about the point of its optical axis
+#: nearest the scene centre; ``"camera"``, about its own centre.
+PIVOTS = ("scene", "camera")
 
 
 class CameraCorrection(nn.Module):
@@ -68,6 +78,8 @@ class CameraCorrection(nn.Module):
         refine_focal: also learn one focal scale ``exp(φ)`` shared by every frame (``fx, fy``
             multiplied by it; the principal point stays).
         translation_scale: world units of one unit of the tangent's translation part.
+        pivot_depths: ``num_frames`` depths along each frame's optical axis of the point its
+            rotation turns it about (default 0: its own centre).
 
     Attributes:
         tangent: ``(num_frames, 6)`` parameter ``[υ, ω]`` (kornia's order: translation part first,
@@ -88,7 +100,8 @@ class CameraCorrection(nn.Module):
         (5.729578018188477, True)
     """
 
-    def __init__(self, num_frames: int, refine_focal: bool = False, translation_scale: float = 1.0):
+    def __init__(self, num_frames: int, refine_focal: bool = False, translation_scale: float = 1.0,
+                 pivot_depths: Optional[Sequence[float]] = None):
         super().__init__()
         check_positive_int("num_frames", num_frames)
         if not (isinstance(translation_scale, (int, float)) and translation_scale > 0 and math.isfinite(translation_scale)):
@@ -96,6 +109,10 @@ class CameraCorrection(nn.Module):
         self.num_frames = int(num_frames)
         self.refine_focal = bool(refine_focal)
         self.translation_scale = float(translation_scale)
+        pivots = torch.zeros(num_frames) if pivot_depths is None else torch.as_tensor(pivot_depths, dtype=torch.float32).reshape(-1)
+        if pivots.shape != (self.num_frames,) or not bool(torch.isfinite(pivots).all()):
+            raise ValueError(f"pivot_depths must be {self.num_frames} finite numbers, got {pivot_depths!r}")
+        self.register_buffer("pivot_depths", pivots, persistent=False)
         self.tangent = nn.Parameter(torch.zeros(num_frames, 6))
         if self.refine_focal:
             self.log_focal = nn.Parameter(torch.zeros(()))
@@ -103,13 +120,24 @@ class CameraCorrection(nn.Module):
     def settings(self) -> dict:
         """What rebuilds this module (stored in checkpoints beside its state)."""
         return {"num_frames": self.num_frames, "refine_focal": self.refine_focal,
-                "translation_scale": self.translation_scale}
+                "translation_scale": self.translation_scale, "pivot_depths": self.pivot_depths.tolist()}
 
     def deltas(self, indices: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """``(M, 4, 4)`` correction matrices ``exp(δ)`` of frames ``indices`` (default all)."""
-        v = self.tangent if indices is None else self.tangent[indices.long().reshape(-1)]
+        """``(M, 4, 4)`` correction matrices ``P exp(δ) P⁻¹`` of frames ``indices`` (default all).
+
+        ``P`` moves to the frame's pivot ``(0, 0, pivot_depth)`` on its optical axis (the identity
+        for a pivot depth 0), so the rotation turns the camera about that point.
+        """
+        if indices is None:
+            v, depth = self.tangent, self.pivot_depths
+        else:
+            indices = indices.long().reshape(-1)
+            v, depth = self.tangent[indices], self.pivot_depths[indices]
         scale = torch.tensor([self.translation_scale] * 3 + [1.0] * 3, dtype=v.dtype, device=v.device)
-        return Se3.exp(v * scale).matrix()
+        m = Se3.exp(v * scale).matrix()
+        # P M P^-1 = [R, t + p - R p] with p = (0, 0, depth): the third column of R times depth
+        pivot = depth.to(v.dtype)[:, None] * (torch.eye(3, dtype=v.dtype, device=v.device)[:, 2] - m[:, :3, 2])
+        return torch.cat([torch.cat([m[:, :3, :3], m[:, :3, 3:] + pivot[..., None]], dim=-1), m[:, 3:]], dim=1)
 
     def corrected(self, c2w: torch.Tensor, indices: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Corrected poses ``c2w[indices] · exp(δ[indices])``.
@@ -191,6 +219,18 @@ class CameraCorrection(nn.Module):
     def forward(self, rays: RayBundle, cameras: Cameras) -> RayBundle:
         """Same as :meth:`correct_rays` (so ``torch.func.functional_call`` can swap the parameters)."""
         return self.correct_rays(rays, cameras)
+
+    @torch.no_grad()
+    def remove_common_motion_(self) -> None:
+        """Subtract the frames' mean tangent from each frame's (in place): no motion shared by every frame in its own frame.
+
+        A motion that every camera makes alike in its own frame (all tilt down, all step back)
+        changes the images almost as a move of the whole scene would, so the photometric loss
+        barely sees it: left free, the corrections drift along it, and the given test cameras, which
+        did not make that motion, no longer match the field. Per-frame errors (a tag's pose) have no
+        such common part; the trainer calls this after each step (pose setting ``zero_mean``).
+        """
+        self.tangent.sub_(self.tangent.mean(dim=0, keepdim=True))
 
     def regularizer(self) -> torch.Tensor:
         """``mean |δ|²`` over frames (rotation in rad², translation in translation-scale units²)."""

@@ -44,6 +44,44 @@ def test_correction_multiplies_on_the_right_in_the_camera_frame():
     assert torch.equal(out[1], c2w[1])
 
 
+def test_pivot_turns_each_camera_about_its_point_on_the_optical_axis():
+    c2w = orbit_poses(3, 4.0, dtype=torch.float64)
+    corr = CameraCorrection(3, translation_scale=2.0, pivot_depths=[4.0, 2.0, 0.0]).double()
+    with torch.no_grad():
+        corr.tangent[:, 3:] = torch.tensor([0.03, -0.02, 0.01])
+    out = corr.corrected(c2w).detach()
+    for i, depth in enumerate((4.0, 2.0, 0.0)):
+        pivot = c2w[i, :3, 3] + depth * c2w[i, :3, 2]  # the world point at that depth on the axis
+        # the pivot keeps its camera coordinates (0, 0, depth): the camera orbits it
+        cam = torch.linalg.inv(out[i]) @ torch.cat([pivot, pivot.new_ones(1)])
+        assert torch.allclose(cam[:3], torch.tensor([0.0, 0.0, depth], dtype=torch.float64), atol=1e-12)
+        # the orientation turns by |ω| whatever the pivot
+        assert float(rotation_angle_deg(c2w[i, :3, :3], out[i, :3, :3])) == pytest.approx(
+            math.degrees(math.sqrt(0.03 ** 2 + 0.02 ** 2 + 0.01 ** 2)), rel=1e-6)
+    # the centre moves by depth * |ω| (to first order); depth 0 keeps it
+    shift = (out[:, :3, 3] - c2w[:, :3, 3]).norm(dim=-1)
+    assert float(shift[0]) == pytest.approx(4.0 * math.sqrt(0.03 ** 2 + 0.02 ** 2), rel=1e-3)
+    assert float(shift[2]) < 1e-12
+    assert torch.allclose(corr.translation().double(), shift, atol=1e-6)
+    # the pivots travel with the settings (a checkpoint rebuilds the same correction)
+    again = CameraCorrection(**corr.settings()).double()
+    again.load_state_dict(corr.state_dict())
+    assert torch.allclose(again.corrected(c2w), out, atol=1e-12)
+    with pytest.raises(ValueError, match="pivot_depths"):
+        CameraCorrection(3, pivot_depths=[1.0, 2.0])
+
+
+def test_remove_common_motion_keeps_only_what_frames_do_differently():
+    corr = CameraCorrection(4).double()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        corr.tangent.copy_(torch.randn(4, 6, generator=g, dtype=torch.float64) * 0.01 + torch.tensor([0.02, 0, 0, 0, -0.01, 0]))
+    before = corr.tangent.detach().clone()
+    corr.remove_common_motion_()
+    assert torch.allclose(corr.tangent.mean(0), torch.zeros(6, dtype=torch.float64), atol=1e-15)
+    assert torch.allclose(corr.tangent[1:] - corr.tangent[:1], before[1:] - before[:1], atol=1e-15)
+
+
 def test_focal_scale_changes_only_fx_fy():
     corr = CameraCorrection(2, refine_focal=True).double()
     with torch.no_grad():
@@ -242,3 +280,15 @@ def test_known_perturbation_converges_back_with_the_field_frozen():
     after = pose_errors(corr.corrected(noisy).detach(), clean, align=False)
     assert float(after["rotation_deg"].mean()) < 0.12 and float(after["rotation_deg"].max()) < 0.35
     assert float(after["translation"].mean()) < 0.005
+
+
+def test_pose_settings_name_a_known_pivot_and_a_boolean_zero_mean():
+    from toolkit.pipelines.camera_refine import make_camera_correction
+
+    cams = Cameras.from_focal(10.0, orbit_poses(3, 4.0), 8, 8)
+    corr, cfg = make_camera_correction(cams, settings={"pivot": "camera"})
+    assert corr.pivot_depths.tolist() == [0.0, 0.0, 0.0] and cfg["zero_mean"] is True
+    with pytest.raises(ValueError, match="pivot must be one of"):
+        make_camera_correction(cams, settings={"pivot": "world"})
+    with pytest.raises(ValueError, match="zero_mean must be true or false"):
+        make_camera_correction(cams, settings={"zero_mean": 1})

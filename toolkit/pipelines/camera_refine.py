@@ -24,11 +24,11 @@ from typing import Optional
 import torch
 
 from .._atomic import atomic_path
-from ..camera_opt import POSE_DEFAULTS, CameraCorrection, align_cameras, pose_errors, refined_frame_alignment
+from ..camera_opt import PIVOTS, POSE_DEFAULTS, CameraCorrection, align_cameras, pose_errors, refined_frame_alignment
 from ..cameras import Cameras
 from ..errors import ToolkitError
 
-__all__ = ["make_camera_correction", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
+__all__ = ["make_camera_correction", "pivot_depths", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
            "aligned_val_cameras", "aligned_cameras", "log_corrections", "refined_scene", "optimise_view_pose",
            "plot_corrections",
            "CAMERA_COLUMNS"]
@@ -44,6 +44,22 @@ def _scene_centre(dataset) -> torch.Tensor:
     return torch.zeros(3, dtype=torch.float64)
 
 
+def pivot_depths(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` depth along each camera's optical axis of the point nearest ``centre`` (0 behind the camera).
+
+    The ``"scene"`` pivot: a correction's rotation turns the camera about that point, so turning it
+    barely moves the scene's image and the photometric loss separates rotation from translation
+    (about its own centre, a small turn and a sideways shift move the image alike).
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> [round(v, 4) for v in pivot_depths(orbit_poses(3, 4.0), torch.zeros(3)).tolist()]
+        [4.0, 4.0, 4.0]
+    """
+    to_centre = torch.as_tensor(centre, dtype=torch.float64, device=c2w.device) - c2w[:, :3, 3].double()
+    return (to_centre * c2w[:, :3, 2].double()).sum(-1).clamp_min(0.0)
+
+
 def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = False, settings: Optional[dict] = None):
     """A zero :class:`~toolkit.camera_opt.CameraCorrection` for ``cameras`` and its settings.
 
@@ -53,8 +69,8 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
     Example:
         >>> from toolkit.cameras import orbit_poses
         >>> corr, cfg = make_camera_correction(Cameras.from_focal(10.0, orbit_poses(5, 4.0), 8, 8), settings={"lr": 2e-3})
-        >>> corr.num_frames, round(corr.translation_scale, 6), cfg["lr"], cfg["warmup_steps"]
-        (5, 4.0, 0.002, 200)
+        >>> corr.num_frames, round(corr.translation_scale, 6), cfg["lr"], cfg["pivot"], corr.pivot_depths.tolist()[:2]
+        (5, 4.0, 0.002, 'scene', [4.0, 4.0])
     """
     cfg = dict(POSE_DEFAULTS)
     unknown = set(settings or {}) - set(cfg)
@@ -64,11 +80,17 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
     for k in ("lr", "lr_final"):
         if not float(cfg[k]) > 0:
             raise ValueError(f"pose setting {k} must be positive, got {cfg[k]}")
+    if not isinstance(cfg["zero_mean"], bool):
+        raise ValueError(f"pose setting zero_mean must be true or false, got {cfg['zero_mean']!r}")
     if int(cfg["warmup_steps"]) < 0 or float(cfg["weight"]) < 0:
         raise ValueError("pose settings warmup_steps and weight must be >= 0")
+    if cfg["pivot"] not in PIVOTS:
+        raise ValueError(f"pose setting pivot must be one of {PIVOTS}, got {cfg['pivot']!r}")
     centre = _scene_centre(dataset).to(cameras.c2w.device)
-    scale = float((cameras.c2w[:, :3, 3].double() - centre).norm(dim=-1).mean())
-    corr = CameraCorrection(len(cameras), refine_focal=refine_focal, translation_scale=scale if scale > 0 else 1.0)
+    scale = float((centre - cameras.c2w[:, :3, 3].double()).norm(dim=-1).mean())
+    depths = pivot_depths(cameras.c2w, centre) if cfg["pivot"] == "scene" else None
+    corr = CameraCorrection(len(cameras), refine_focal=refine_focal, translation_scale=scale if scale > 0 else 1.0,
+                            pivot_depths=None if depths is None else depths.tolist())
     return corr, cfg
 
 
@@ -216,11 +238,12 @@ def plot_corrections(path, rotation_deg, translation, title: str = "") -> None:
 
 def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float, far: float, steps: int,
                        lr: float = 2e-3, batch: int = 2048, background=None, seed: int = 0,
-                       translation_scale: float = 1.0) -> Cameras:
+                       translation_scale: float = 1.0, pivot_depth: float = 0.0) -> Cameras:
     """The pose of one view fitted to its image with the model frozen (BARF's test-time protocol).
 
     ``steps`` Adam steps on the colour MSE of ``batch`` random pixels, over an se(3) correction of
-    ``camera`` (right product, as in training). The model's weights are untouched.
+    ``camera`` (right product, as in training; turning about the point ``pivot_depth`` along its
+    optical axis). The model's weights are untouched.
 
     Example:
         >>> from toolkit.cameras import orbit_poses
@@ -238,7 +261,7 @@ def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float,
         raise ValueError(f"optimise_view_pose takes one camera, got {len(camera)}")
     dev = next(iter(model.parameters())).device
     camera = camera.to(dev)
-    corr = CameraCorrection(1, translation_scale=translation_scale).to(dev)
+    corr = CameraCorrection(1, translation_scale=translation_scale, pivot_depths=[pivot_depth]).to(dev)
     opt = torch.optim.Adam(corr.parameters(), lr=lr)
     sampler = PixelRaySampler(image[None].to(dev), camera, near, far, torch.Generator().manual_seed(seed))
     grads = [p.requires_grad for p in model.parameters()]

@@ -236,14 +236,17 @@ def _train(args) -> int:
     return 130 if res.interrupted else 0
 
 
+POSE_FLAGS = {"pose_lr": "lr", "pose_lr_final": "lr_final", "pose_warmup_steps": "warmup_steps", "pose_weight": "weight",
+              "pose_pivot": "pivot", "pose_zero_mean": "zero_mean"}
+
+
 def _pose_settings(args) -> dict:
     if not (args.refine_poses or args.refine_focal):
-        given = [f for f in ("pose_lr", "pose_lr_final", "pose_warmup_steps", "pose_weight") if getattr(args, f) is not None]
+        given = [f for f in POSE_FLAGS if getattr(args, f) is not None]
         if given:
             raise ToolkitError(f"--{given[0].replace('_', '-')} needs --refine-poses (or --refine-focal)")
         return {}
-    names = {"pose_lr": "lr", "pose_lr_final": "lr_final", "pose_warmup_steps": "warmup_steps", "pose_weight": "weight"}
-    return {k: getattr(args, f) for f, k in names.items() if getattr(args, f) is not None}
+    return {k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None}
 
 
 # ---------------------------------------------------------------- render
@@ -390,10 +393,14 @@ def register(subparsers) -> None:
     p.add_argument("--no-view-dependence", action="store_true")
     p.add_argument("--refine-poses", action="store_true", help="learn a per-frame pose correction with the field")
     p.add_argument("--refine-focal", action="store_true", help="learn a focal scale shared by all frames (with the poses)")
-    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 5e-4), decays to --pose-lr-final")
-    p.add_argument("--pose-lr-final", type=positive_float, help="default 5e-5")
-    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 200)")
+    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 2e-3), decays to --pose-lr-final")
+    p.add_argument("--pose-lr-final", type=positive_float, help="default 1e-4")
+    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 50)")
     p.add_argument("--pose-weight", type=nonnegative_float, help="weight of the mean |correction|^2 regulariser (default 0)")
+    p.add_argument("--pose-pivot", choices=["scene", "camera"],
+                   help="turn each camera about the point of its axis nearest the scene centre (default) or its own centre")
+    p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the frames' corrections free of a motion they all share (default on)")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)

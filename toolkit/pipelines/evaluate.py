@@ -71,7 +71,8 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     if align_steps and not align_poses:
         raise ValueError("align_steps needs align_poses")
     if align_poses:  # every rank aligns every view (the photometric steps are not sharded)
-        cameras, near, far, alignment = _align(model, ckpt, sp, near, far, align_steps, align_lr, chunk, background, alignment)
+        cameras, near, far, alignment = _align(model, ckpt, sp, near, far, align_steps, align_lr, chunk, background, alignment,
+                                              getattr(dataset, "aabb", None))
     scores, t0 = [], time.perf_counter()
     for i in dist.shard(len(sp)):
         out = model.render_image(cameras, i, near, far, ("rgb",), chunk, background)
@@ -96,11 +97,11 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     }
 
 
-def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment):
+def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment, aabb=None):
     import torch
 
     from ..cameras import Cameras
-    from .camera_refine import aligned_cameras, correction_from_checkpoint, optimise_view_pose
+    from .camera_refine import aligned_cameras, correction_from_checkpoint, optimise_view_pose, pivot_depths
 
     scene = ckpt["scene"]
     given = scene["train_c2ws"]
@@ -111,9 +112,11 @@ def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment):
     alignment.update(method="umeyama", scale=s, focal_scale=focal, steps=0)
     near, far = near * s, far * s
     if steps:
-        scale = float(given[:, :3, 3].double().norm(dim=-1).mean()) if corr is None else corr.translation_scale
+        centre = torch.zeros(3) if aabb is None else (torch.as_tensor(aabb[:3]) + torch.as_tensor(aabb[3:])) / 2
+        scale = float((given[:, :3, 3].double() - centre).norm(dim=-1).mean()) if corr is None else corr.translation_scale
+        depths = pivot_depths(cams.c2w, centre).tolist()
         views = [optimise_view_pose(model, cams[i], sp.images[i], near, far, steps, lr, background=background,
-                                    seed=i, translation_scale=scale) for i in range(len(sp))]
+                                    seed=i, translation_scale=scale, pivot_depth=depths[i]) for i in range(len(sp))]
         cams = Cameras(torch.cat([v.K for v in views]), torch.cat([v.c2w for v in views]), cams.height, cams.width)
         alignment.update(method="umeyama+photometric", steps=int(steps), lr=float(lr))
     return cams, near, far, alignment

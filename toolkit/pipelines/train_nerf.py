@@ -47,8 +47,8 @@ from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config, stored_config
 from ..optim import RowSparseAdam
 from ..plots import colorize, image_grid, plot_curves
-from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, log_corrections,
-                            make_camera_correction, refined_scene)
+from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, correction_from_checkpoint,
+                            log_corrections, make_camera_correction, refined_scene)
 from .run_folder import guarded
 
 __all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
@@ -287,8 +287,9 @@ def train_nerf(
         optimizer = _make_optimizer(model, lr0)
         if (ckpt.get("camera") is not None) != (correction is not None):
             raise ToolkitError(f"{ckpt_path} was trained {'with' if ckpt.get('camera') else 'without'} pose refinement; resume it the same way")
-        if correction is not None:
-            correction.load_state_dict(ckpt["camera"]["state"])
+        if correction is not None:  # rebuilt as the run built it (its translation unit and pivots)
+            correction = correction_from_checkpoint(ckpt).to(device)
+            pose_cfg = dict(ckpt["camera"].get("pose_settings") or pose_cfg, **(pose_settings or {}))
             _add_camera_group(optimizer, correction, pose_cfg, lr0)
         optimizer.load_state_dict(ckpt["optimizer"])
         start_step, seconds, history = int(ckpt["step"]), float(ckpt["seconds"]), list(ckpt["history"])
@@ -385,6 +386,8 @@ def train_nerf(
             loss.backward()
             reduce_grads()  # the mean gradient over the ranks (no-op in one process)
             optimizer.step()
+            if correction is not None and pose_cfg.get("zero_mean"):
+                correction.remove_common_motion_()
             completed = step
             seconds += time.perf_counter() - t0
             due = checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes
