@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 
 import pytest
 import torch
@@ -26,7 +27,7 @@ def data(tmp_path_factory):
 def refined(tmp_path_factory, data):
     out = tmp_path_factory.mktemp("refined")
     run_toolkit("train", data, "--out", out, "--model", "vanilla", "--steps", 30, "--val-every", 15, *TINY_MODEL,
-                "--refine-poses", "--refine-focal", "--pose-lr", "0.01", "--pose-warmup-steps", "10", "--quiet")
+                "--refine-poses", "--refine-focal", "--pose-lr", "0.01", "--pose-warmup-steps", "10", "--pose-zero-mean", "--quiet")
     return out
 
 
@@ -44,7 +45,7 @@ def test_refined_run_records_its_cameras(refined, plain):
     assert cam["pose_settings"]["lr"] == 0.01 and cam["pose_settings"]["warmup_steps"] == 10
     tangent = cam["state"]["tangent"]
     assert tangent.shape == (6, 6) and float(tangent.abs().max()) > 0  # it moved
-    # zero-mean (the default): no motion shared by every frame; the pivots on the scene centre
+    # the pivots on the scene centre (the default); --pose-zero-mean: no motion shared by every frame
     assert cam["pose_settings"]["zero_mean"] is True and cam["pose_settings"]["pivot"] == "scene"
     assert float(tangent.mean(dim=0).abs().max()) < 1e-6
     assert len(cam["settings"]["pivot_depths"]) == 6 and min(cam["settings"]["pivot_depths"]) > 0
@@ -68,6 +69,15 @@ def test_refined_run_records_its_cameras(refined, plain):
         per_frame = list(csv.DictReader(fh))
     assert len(per_frame) == 6 and float(per_frame[2]["v3"]) == pytest.approx(float(tangent[2, 3]), rel=1e-4, abs=1e-9)
     assert "camera" not in load_checkpoint(plain / "checkpoint.pt")
+
+
+def test_overwrite_starts_the_camera_logs_afresh(refined, data, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(refined, out)
+    run_toolkit("train", data, "--out", out, "--model", "vanilla", "--steps", 15, "--val-every", 15, *TINY_MODEL,
+                "--refine-poses", "--overwrite", "--quiet")
+    with open(out / "cameras.csv") as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [15]  # not the replaced run's 15, 30 before it
 
 
 def test_eval_align_poses_reports_the_method(refined, data):
@@ -164,16 +174,16 @@ def _demo_runs(tmp_path, settings, perturb):
 
 
 def test_refinement_on_clean_poses_costs_little(tmp_path):
-    """The generated scene (32 px, 20 frames), fast model, 300 steps, with and without --refine-poses on its exact poses.
+    """The generated scene (32 px, 20 frames), fast model, 300 steps, with and without refinement on its exact poses.
 
-    Measured (this seed, one thread; docs/pose_refinement.md): 28.05 dB without, 27.80 dB with the
-    default settings (-0.24 dB; the issue's target is 0.3). The cameras move by 0.82 deg on average
-    after the similarity alignment: less than a pixel here (1.2 deg), which the field cannot tell
-    apart. Without ``zero_mean`` the same run loses 2.1 dB (the corrections drift along a motion all
-    frames share), turning about the camera centres at the old 5e-4 rate 0.42 dB.
+    This scene is nearly symmetric about its centre and a pixel is 1.2 deg, so the corrections meet
+    little resistance: with the defaults the cameras wander (-2.08 dB, 0.86 deg), and what costs
+    the PSNR is the part of the wandering all frames share. With ``zero_mean`` (the setting for
+    such scenes; it slows Lego, docs/pose_refinement.md) it measured 28.05 dB without and 27.80 dB
+    with refinement (-0.24 dB; the issue's target is 0.3), the cameras within a pixel (0.82 deg).
     Bounds: 0.5 dB, and under a pixel of drift.
     """
-    runs = _demo_runs(tmp_path, None, perturb=False)
+    runs = _demo_runs(tmp_path, {"zero_mean": True}, perturb=False)
     plain, (refined, err) = runs["plain"][0], runs["refined"]
     assert abs(refined - plain) < 0.5
     assert float(err["rotation_deg"].mean()) < 1.2
@@ -183,7 +193,7 @@ def test_refinement_with_the_field_brings_perturbed_poses_back(tmp_path):
     """The same scene with its training poses moved by 2 deg and 2 % of the camera distance (seeded).
 
     Measured (this seed, default settings, 300 steps): val PSNR (aligned) 21.21 dB without
-    refinement, 25.76 dB with it (clean poses: 28.05 dB); mean rotation error 2.0 -> 1.36 deg
+    refinement, 25.68 dB with it (clean poses: 28.05 dB); mean rotation error 2.0 -> 1.37 deg
     (about a pixel). Bounds: a gain of at least 3 dB and the error below 1.6 deg.
     """
     runs = _demo_runs(tmp_path, None, perturb=True)

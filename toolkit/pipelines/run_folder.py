@@ -1,6 +1,7 @@
 """The run folder of ``toolkit train``: who may write to it, when, and what a failed run leaves.
 
-* A folder that already holds a run (``checkpoint.pt``, ``metrics.csv``, ``psnr.png``, ``val/``)
+* A folder that already holds a run (``checkpoint.pt``, ``metrics.csv``, ``psnr.png``, ``val/``, and
+  a pose-refined run's ``cameras.csv``, ``corrections.csv``, ``corrections.png``)
   is continued only with ``resume=True`` and replaced only with ``overwrite=True``.
 * While a run writes to the folder it holds ``.lock`` (``fcntl.flock``, the file holds the PID):
   a second run into the same folder is refused and told which process holds it. The kernel
@@ -35,7 +36,8 @@ from ..errors import ToolkitError
 __all__ = ["RUN_ENTRIES", "RunLock", "run_folder", "existing_run", "check_dataset", "check_resume",
            "check_resume_settings", "guarded"]
 
-RUN_ENTRIES = ("checkpoint.pt", "metrics.csv", "psnr.png", "val")
+# what a run writes (a pose-refined run also its camera logs, which are appended to like metrics.csv)
+RUN_ENTRIES = ("checkpoint.pt", "metrics.csv", "psnr.png", "val", "cameras.csv", "corrections.csv", "corrections.png")
 LOCK_NAME = ".lock"
 BACKUP_NAME = ".previous-run"
 RESUME_KEYS = ("config", "model", "optimizer", "step", "seconds", "history", "scene", "generator_state", "torch_rng_state")
