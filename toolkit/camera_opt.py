@@ -63,7 +63,7 @@ __all__ = [
 #: something to align to; ``weight``: the regulariser ``weight * mean |δ|²``; ``pivot``: see
 #: :data:`PIVOTS`; ``zero_mean``: after each step the frames' mean tangent is removed
 #: (:meth:`CameraCorrection.remove_common_motion_`).
-POSE_DEFAULTS = {"lr": 1e-3, "lr_final": 1e-4, "warmup_steps": 100, "weight": 0.0, "pivot": "scene", "zero_mean": True}
+POSE_DEFAULTS = {"lr": 1e-3, "lr_final": 1e-4, "warmup_steps": 100, "weight": 0.0, "pivot": "scene", "zero_mean": False}
 
 #: Where a frame's correction turns the camera: ``"scene"``, about the point of its optical axis
 #: nearest the scene centre; ``"camera"``, about its own centre.

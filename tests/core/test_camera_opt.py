@@ -287,7 +287,7 @@ def test_pose_settings_name_a_known_pivot_and_a_boolean_zero_mean():
 
     cams = Cameras.from_focal(10.0, orbit_poses(3, 4.0), 8, 8)
     corr, cfg = make_camera_correction(cams, settings={"pivot": "camera"})
-    assert corr.pivot_depths.tolist() == [0.0, 0.0, 0.0] and cfg["zero_mean"] is True
+    assert corr.pivot_depths.tolist() == [0.0, 0.0, 0.0] and cfg["zero_mean"] is False
     with pytest.raises(ValueError, match="pivot must be one of"):
         make_camera_correction(cams, settings={"pivot": "world"})
     with pytest.raises(ValueError, match="zero_mean must be true or false"):
