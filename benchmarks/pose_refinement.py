@@ -56,31 +56,52 @@ def main(argv=None):
     p.add_argument("--translation", type=float, default=0.03, help="fraction of the camera distance")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default="fast")
+    p.add_argument("--settings", default="{}", help='JSON of model settings for every run, e.g. \'{"upsample_steps": [300]}\'')
     p.add_argument("--pose-lr", type=float)
     p.add_argument("--pose-lr-final", type=float)
     p.add_argument("--pose-warmup-steps", type=int)
     p.add_argument("--pose-weight", type=float)
+    p.add_argument("--pose-pivot", choices=("scene", "camera"))
+    p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--val-every", type=int, default=50)
     p.add_argument("--val-views", type=int, default=3)
     p.add_argument("--align-steps", type=int, default=0, help="also report the per-view photometric alignment")
     p.add_argument("--runs", default="clean,perturbed,refined,clean_refined",
                    help="clean_refined: refinement on the clean poses (it should change little)")
     p.add_argument("--tag", default="")
+    p.add_argument("--update", action="store_true",
+                   help="keep the other runs of an existing results file and replace only the runs named by --runs")
     p.add_argument("--work", default="/tmp/pose_refinement_runs")
     args = p.parse_args(argv)
     if not Path(args.data).exists():
         sys.exit(f"no dataset at {args.data} (pass --data)")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     settings = {k: v for k, v in {"lr": args.pose_lr, "lr_final": args.pose_lr_final,
-                                  "warmup_steps": args.pose_warmup_steps, "weight": args.pose_weight}.items() if v is not None}
+                                  "warmup_steps": args.pose_warmup_steps, "weight": args.pose_weight, "pivot": args.pose_pivot,
+                                  "zero_mean": args.pose_zero_mean}.items() if v is not None}
     suffix = f"_{args.tag}" if args.tag else ""
     results = ROOT / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)
     noisy_ds, clean_c2w = perturbed_dataset(args.data, args.rotation_deg, args.translation, args.seed)
     initial = pose_errors(noisy_ds.train.cameras.c2w, clean_c2w)
-    curves, summary = [], {"args": vars(args), "pose_settings": settings, "load_before": os.getloadavg(),
+    # the machine's reference throughputs before and after the runs (figures compare within one machine)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference_throughput import format_reference, reference_throughputs
+
+    reference = {"before": reference_throughputs(torch.get_num_threads())}
+    print(format_reference(reference["before"]), flush=True)
+    curves, summary = [], {"args": vars(args), "pose_settings": settings, "reference_throughputs": reference,
+                           "load_before": os.getloadavg(),
                            "initial_rotation_error_deg": float(initial["rotation_deg"].mean()),
                            "initial_translation_error": float(initial["translation"].mean()), "runs": {}}
+    if args.update and (results / f"pose_refinement{suffix}_summary.json").exists():
+        rerun = set(args.runs.split(","))
+        old = json.loads((results / f"pose_refinement{suffix}_summary.json").read_text())
+        summary["runs"] = {k: v for k, v in old["runs"].items() if k not in rerun}
+        summary["earlier"] = {k: old[k] for k in ("args", "pose_settings", "reference_throughputs") if k in old}
+        with open(results / f"pose_refinement{suffix}.csv") as fh:
+            curves = [{k: (float(v) if v not in ("", None) and k != "run" else v) for k, v in r.items()}
+                      for r in csv.DictReader(fh) if r["run"].removesuffix("_pose") not in rerun]
     for run in args.runs.split(","):
         if run.startswith("clean"):
             ds = load_dataset(args.data)
@@ -90,7 +111,7 @@ def main(argv=None):
         refine = run in ("refined", "clean_refined")
         out = Path(args.work) / f"{run}{suffix}"
         t0 = time.time()
-        res = train_nerf(ds, {"model": args.model}, out, steps=args.steps, minutes=None if args.steps else args.seconds / 60.0, val_every=args.val_every,
+        res = train_nerf(ds, {"model": args.model, **json.loads(args.settings)}, out, steps=args.steps, minutes=None if args.steps else args.seconds / 60.0, val_every=args.val_every,
                          val_views=args.val_views, checkpoint_minutes=None, overwrite=True, seed=args.seed, progress=False,
                          refine_poses=refine, pose_settings=settings if refine else None)
         wall = time.time() - t0
@@ -121,6 +142,9 @@ def main(argv=None):
         summary["runs"][run] = info
         print(run, json.dumps(info), flush=True)
         write_outputs(curves, summary, results, suffix)  # after every run: a stopped benchmark keeps what it measured
+    reference["after"] = reference_throughputs(torch.get_num_threads())
+    print(format_reference(reference["after"]), flush=True)
+    write_outputs(curves, summary, results, suffix)
 
 
 def write_outputs(curves, summary, results, suffix):
@@ -143,9 +167,13 @@ def plot(curves, summary, path):
     for run in ("clean", "perturbed", "refined", "clean_refined"):
         rows = [r for r in curves if r["run"] == run]
         if rows:
-            a.plot([r["seconds"] for r in rows], [r["val_psnr"] for r in rows], label=run, marker=".")
+            line, = a.plot([r["seconds"] for r in rows], [r["val_psnr"] for r in rows], label=run, marker=".")
+            end = summary["runs"].get(run, {})
+            if "val_psnr_photometric_aligned" in end:  # the final score with each view's pose fitted too
+                a.plot([end["train_seconds"]], [end["val_psnr_photometric_aligned"]], marker="*", ms=12, ls="",
+                       color=line.get_color())
     a.set_xlabel("training seconds")
-    a.set_ylabel("val PSNR (dB; refined run: val cameras aligned)")
+    a.set_ylabel("val PSNR, dB (aligned; *: each view fitted)")
     a.legend()
     a.grid(alpha=0.3)
     rows = [r for r in curves if r["run"] == "refined_pose"]
@@ -153,6 +181,9 @@ def plot(curves, summary, path):
     if clean_rows:
         b.plot([r["seconds"] for r in clean_rows], [max(r["rotation_error_deg"], 1e-4) for r in clean_rows],
                label="clean_refined (drift)", marker=".")
+    zm_rows = [r for r in curves if r["run"] == "refined_zero_mean_pose"]  # an earlier pass with zero_mean, if kept
+    if zm_rows:
+        b.plot([r["seconds"] for r in zm_rows], [r["rotation_error_deg"] for r in zm_rows], label="refined, zero_mean", marker=".")
     secs = [0.0] + [r["seconds"] for r in rows]
     b.plot(secs, [summary["initial_rotation_error_deg"]] + [r["rotation_error_deg"] for r in rows], label="refined", marker=".")
     b.axhline(summary["initial_rotation_error_deg"], color="gray", ls="--", label="perturbed (no refinement)")
