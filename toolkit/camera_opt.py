@@ -140,7 +140,7 @@ class CameraCorrection(nn.Module):
         return torch.cat([torch.cat([m[:, :3, :3], m[:, :3, 3:] + pivot[..., None]], dim=-1), m[:, 3:]], dim=1)
 
     def corrected(self, c2w: torch.Tensor, indices: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """Corrected poses ``c2w[indices] · exp(δ[indices])``.
+        """Corrected poses ``c2w[indices] · P exp(δ[indices]) P⁻¹`` (see :meth:`deltas`).
 
         Args:
             c2w: ``(num_frames, 4, 4)`` the given poses of every frame.
@@ -228,7 +228,9 @@ class CameraCorrection(nn.Module):
         changes the images almost as a move of the whole scene would, so the photometric loss
         barely sees it: left free, the corrections drift along it, and the given test cameras, which
         did not make that motion, no longer match the field. Per-frame errors (a tag's pose) have no
-        such common part; the trainer calls this after each step (pose setting ``zero_mean``).
+        such common part; the trainer calls this after each step with the pose setting ``zero_mean``
+        (off by default: it keeps a small symmetric scene's clean poses, and slows Lego's
+        convergence; docs/pose_refinement.md).
         """
         self.tangent.sub_(self.tangent.mean(dim=0, keepdim=True))
 
