@@ -45,19 +45,23 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     img = default_image() if args.image is None else load_image(args.image)
     rows = []
-    for name, cfg in CONFIGS.items():
-        cal = fit_image(img, steps=5, log_every=10 ** 6, snapshots=(), progress=False, device="cpu", **cfg)
-        per_step = cal.seconds / 5
-        steps = max(10, int(args.seconds / per_step))
-        t0 = time.time()
-        res = fit_image(img, steps=steps, log_every=max(1, steps // 25), snapshots=(), progress=False, device="cpu", **cfg)
-        for h in res.history:
-            rows.append({"encoding": name, "seconds": h["seconds"], "step": h["step"], "psnr": h["psnr"],
-                         "loadavg_1m": round(os.getloadavg()[0], 2)})
-        print(f"{name}: {steps} steps, {res.seconds:.1f} s training ({time.time() - t0:.0f} s wall), final PSNR {res.psnr:.2f} dB",
-              flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference_throughput import recorded
+
+    with recorded(out / "image_psnr_vs_time_reference.json", args.threads):  # the machine's speed beside the results
+        for name, cfg in CONFIGS.items():
+            cal = fit_image(img, steps=5, log_every=10 ** 6, snapshots=(), progress=False, device="cpu", **cfg)
+            per_step = cal.seconds / 5
+            steps = max(10, int(args.seconds / per_step))
+            t0 = time.time()
+            res = fit_image(img, steps=steps, log_every=max(1, steps // 25), snapshots=(), progress=False, device="cpu", **cfg)
+            for h in res.history:
+                rows.append({"encoding": name, "seconds": h["seconds"], "step": h["step"], "psnr": h["psnr"],
+                             "loadavg_1m": round(os.getloadavg()[0], 2)})
+            print(f"{name}: {steps} steps, {res.seconds:.1f} s training ({time.time() - t0:.0f} s wall), final PSNR {res.psnr:.2f} dB",
+                  flush=True)
     with open(out / "image_psnr_vs_time.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["encoding", "seconds", "step", "psnr", "loadavg_1m"])
         w.writeheader()

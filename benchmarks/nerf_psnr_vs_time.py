@@ -146,10 +146,14 @@ def main() -> None:
         return
     # the machine's reference throughputs before and after the runs (a machine's speed drifts)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reference_throughput import format_reference, reference_throughputs
+    from reference_throughput import recorded
 
-    reference = {"before": reference_throughputs(args.threads)}
-    print(format_reference(reference["before"]), flush=True)
+    with recorded(out / f"{args.tag}_reference.json", args.threads):
+        run_models(args, out)
+    print(f"wrote {out / (args.tag + '.csv')}, .png and _reference.json")
+
+
+def run_models(args, out) -> None:
     rows = []
     for model in args.models:
         tmp = Path(args.work_dir) / (model.replace(":", "_").replace(",", "_").replace("=", "-") + ".json")
@@ -166,10 +170,6 @@ def main() -> None:
             w.writerows(rows)
         plot(rows, out / f"{args.tag}.png", f"Lego 200x200, val PSNR ({args.val_views} views) vs training time, "
              f"{args.threads} CPU threads")
-    reference["after"] = reference_throughputs(args.threads)
-    print(format_reference(reference["after"]), flush=True)
-    (out / f"{args.tag}_reference.json").write_text(json.dumps(reference, indent=1) + "\n")
-    print(f"wrote {out / (args.tag + '.csv')}, .png and _reference.json")
 
 
 def torch_threads_default() -> int:

@@ -86,10 +86,14 @@ def main(argv=None):
     initial = pose_errors(noisy_ds.train.cameras.c2w, clean_c2w)
     # the machine's reference throughputs before and after the runs (figures compare within one machine)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reference_throughput import format_reference, reference_throughputs
+    from reference_throughput import recorded
 
-    reference = {"before": reference_throughputs(torch.get_num_threads())}
-    print(format_reference(reference["before"]), flush=True)
+    with recorded(results / f"pose_refinement{suffix}_reference.json", torch.get_num_threads()) as reference:
+        curves, summary = run_all(args, settings, suffix, results, noisy_ds, clean_c2w, initial, reference)
+    write_outputs(curves, summary, results, suffix)  # with the throughputs after the runs
+
+
+def run_all(args, settings, suffix, results, noisy_ds, clean_c2w, initial, reference):
     curves, summary = [], {"args": vars(args), "pose_settings": settings, "reference_throughputs": reference,
                            "load_before": os.getloadavg(),
                            "initial_rotation_error_deg": float(initial["rotation_deg"].mean()),
@@ -142,9 +146,7 @@ def main(argv=None):
         summary["runs"][run] = info
         print(run, json.dumps(info), flush=True)
         write_outputs(curves, summary, results, suffix)  # after every run: a stopped benchmark keeps what it measured
-    reference["after"] = reference_throughputs(torch.get_num_threads())
-    print(format_reference(reference["after"]), flush=True)
-    write_outputs(curves, summary, results, suffix)
+    return curves, summary
 
 
 def write_outputs(curves, summary, results, suffix):

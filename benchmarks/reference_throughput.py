@@ -19,6 +19,7 @@ reference_throughputs`` in a benchmark run from the repository root).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -86,6 +87,21 @@ def format_reference(ref: dict) -> str:
     return (f"reference throughputs (M samples/s fwd+bwd, {ref['threads']} threads, load {ref['loadavg_1m']}): "
             f"dense grid {ref['dense_grid_msamples_per_s']}, grid_sample {ref['grid_sample_msamples_per_s']}, "
             f"MLP head {ref['mlp_head_msamples_per_s']}")
+
+
+@contextlib.contextmanager
+def recorded(path, threads: int | None = None):
+    """Measure the reference throughputs before and after a benchmark's runs; print both, write them to ``path`` (JSON).
+
+    Yields the dict (``{"before": ...}``, ``"after"`` added at the end) for a benchmark that also
+    keeps it in its own summary.
+    """
+    ref = {"before": reference_throughputs(threads)}
+    print(format_reference(ref["before"]), flush=True)
+    yield ref
+    ref["after"] = reference_throughputs(threads)
+    print(format_reference(ref["after"]), flush=True)
+    Path(path).write_text(json.dumps(ref, indent=1) + "\n")
 
 
 if __name__ == "__main__":

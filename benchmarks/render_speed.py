@@ -6,8 +6,9 @@ Each model renders val view 0 of Lego with :meth:`toolkit.models.Model.render_im
 loading the checkpoint; ``seconds_per_frame``: the median of ``--repeats``), so ``peak_rss_mib`` (``ru_maxrss``) is that
 model's. Trained weights come from the checkpoints that ``nerf_psnr_vs_time.py`` leaves in its
 ``--work-dir`` (an untrained model is timed otherwise, and flagged: for ``fast`` that means an
-all-occupied grid, the worst case). Writes ``<out>/render_speed.csv`` and
-``<out>/occupancy_cost.csv``.
+all-occupied grid, the worst case). Writes ``<out>/render_speed.csv``,
+``<out>/occupancy_cost.csv`` and ``<out>/render_speed_reference.json`` (the machine's reference
+throughputs before and after, also printed).
 
 Usage (from the repository root)::
 
@@ -120,15 +121,19 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, occ_rows = [], []
-    for m in args.models:
-        tmp = Path("/tmp") / f"render_speed_{m}_{os.getpid()}.json"
-        subprocess.run([sys.executable, __file__, "--model", m, "--child-out", str(tmp), "--data", args.data,
-                        "--work-dir", args.work_dir, "--repeats", str(args.repeats), "--threads", str(args.threads)], check=True)
-        res = json.loads(tmp.read_text())
-        tmp.unlink()
-        rows.append(res["row"])
-        occ_rows += res["occupancy"]
-        print(json.dumps(res["row"]), flush=True)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference_throughput import recorded
+
+    with recorded(out / "render_speed_reference.json", args.threads):  # the machine's speed beside the results
+        for m in args.models:
+            tmp = Path("/tmp") / f"render_speed_{m}_{os.getpid()}.json"
+            subprocess.run([sys.executable, __file__, "--model", m, "--child-out", str(tmp), "--data", args.data,
+                            "--work-dir", args.work_dir, "--repeats", str(args.repeats), "--threads", str(args.threads)], check=True)
+            res = json.loads(tmp.read_text())
+            tmp.unlink()
+            rows.append(res["row"])
+            occ_rows += res["occupancy"]
+            print(json.dumps(res["row"]), flush=True)
     keys = sorted({k for r in rows for k in r}, key=lambda k: list(rows[-1]).index(k) if k in rows[-1] else 99)
     with open(out / "render_speed.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
