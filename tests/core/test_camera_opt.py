@@ -292,3 +292,23 @@ def test_pose_settings_name_a_known_pivot_and_a_boolean_zero_mean():
         make_camera_correction(cams, settings={"pivot": "world"})
     with pytest.raises(ValueError, match="zero_mean must be true or false"):
         make_camera_correction(cams, settings={"zero_mean": 1})
+
+
+def test_train_help_names_the_pose_defaults():
+    from toolkit.camera_opt import POSE_DEFAULTS
+    from toolkit.cli import build_parser
+    from toolkit.pipelines.commands import POSE_FLAGS
+
+    train = build_parser()._subparsers._group_actions[0].choices["train"]
+    helps = {a.dest: a.help for a in train._actions}
+
+    def said(v):  # how a help text writes a default: 1e-3, 100, 0, on/off
+        if isinstance(v, bool):
+            return "on" if v else "off"
+        if isinstance(v, float):
+            return f"{v:.0e}".replace("e-0", "e-") if v else "0"
+        return str(v)
+
+    for flag, key in POSE_FLAGS.items():
+        expected = "scene centre (default)" if key == "pivot" else f"default {said(POSE_DEFAULTS[key])}"
+        assert expected in helps[flag], (flag, helps[flag])

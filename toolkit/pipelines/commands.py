@@ -393,14 +393,14 @@ def register(subparsers) -> None:
     p.add_argument("--no-view-dependence", action="store_true")
     p.add_argument("--refine-poses", action="store_true", help="learn a per-frame pose correction with the field")
     p.add_argument("--refine-focal", action="store_true", help="learn a focal scale shared by all frames (with the poses)")
-    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 2e-3), decays to --pose-lr-final")
+    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 1e-3), decays to --pose-lr-final")
     p.add_argument("--pose-lr-final", type=positive_float, help="default 1e-4")
-    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 50)")
+    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 100)")
     p.add_argument("--pose-weight", type=nonnegative_float, help="weight of the mean |correction|^2 regulariser (default 0)")
     p.add_argument("--pose-pivot", choices=["scene", "camera"],
                    help="turn each camera about the point of its axis nearest the scene centre (default) or its own centre")
     p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None,
-                   help="keep the frames' corrections free of a motion they all share (default on)")
+                   help="keep the frames' corrections free of a motion they all share (default off)")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
