@@ -33,6 +33,8 @@ sys.path.insert(0, str(ROOT))
 from toolkit.camera_opt import perturb_poses, pose_errors  # noqa: E402
 from toolkit.cameras import Cameras  # noqa: E402
 from toolkit.data import Split, load_dataset  # noqa: E402
+from toolkit.pipelines.camera_refine import scene_centre  # noqa: E402
+from toolkit.pipelines.commands import POSE_FLAGS  # noqa: E402
 from toolkit.pipelines.evaluate import evaluate_checkpoint  # noqa: E402
 from toolkit.pipelines.train_nerf import train_nerf  # noqa: E402
 
@@ -40,8 +42,7 @@ from toolkit.pipelines.train_nerf import train_nerf  # noqa: E402
 def perturbed_dataset(data, rotation_deg, translation, seed):
     ds = load_dataset(data)
     clean = ds.train.cameras
-    centre = None if ds.aabb is None else (torch.as_tensor(ds.aabb[:3]) + torch.as_tensor(ds.aabb[3:])) / 2
-    noisy = perturb_poses(clean.c2w, rotation_deg, translation, seed=seed, center=centre)
+    noisy = perturb_poses(clean.c2w, rotation_deg, translation, seed=seed, center=scene_centre(ds.aabb))
     ds.train = Split(Cameras(clean.K, noisy, clean.height, clean.width), ds.train.images)
     ds.extras = dict(ds.extras, reference_c2ws=clean.c2w.clone())
     return ds, clean.c2w
@@ -76,9 +77,7 @@ def main(argv=None):
     if not Path(args.data).exists():
         sys.exit(f"no dataset at {args.data} (pass --data)")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    settings = {k: v for k, v in {"lr": args.pose_lr, "lr_final": args.pose_lr_final,
-                                  "warmup_steps": args.pose_warmup_steps, "weight": args.pose_weight, "pivot": args.pose_pivot,
-                                  "zero_mean": args.pose_zero_mean}.items() if v is not None}
+    settings = {k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None}  # as toolkit train reads them
     suffix = f"_{args.tag}" if args.tag else ""
     results = ROOT / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)

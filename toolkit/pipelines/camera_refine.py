@@ -28,7 +28,7 @@ from ..camera_opt import PIVOTS, POSE_DEFAULTS, CameraCorrection, align_cameras,
 from ..cameras import Cameras
 from ..errors import ToolkitError
 
-__all__ = ["make_camera_correction", "pivot_depths", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
+__all__ = ["make_camera_correction", "scene_centre", "pivot_depths", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
            "aligned_val_cameras", "aligned_cameras", "log_corrections", "refined_scene", "optimise_view_pose",
            "plot_corrections",
            "CAMERA_COLUMNS"]
@@ -37,11 +37,17 @@ CAMERA_COLUMNS = ("step", "seconds", "mean_rotation_deg", "max_rotation_deg", "m
                   "rotation_error_deg", "translation_error")
 
 
-def _scene_centre(dataset) -> torch.Tensor:
-    if getattr(dataset, "aabb", None) is not None:
-        box = torch.as_tensor(dataset.aabb, dtype=torch.float64)
-        return (box[:3] + box[3:]) / 2
-    return torch.zeros(3, dtype=torch.float64)
+def scene_centre(aabb=None) -> torch.Tensor:
+    """``(3,)`` float64 centre of a scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (the origin without one).
+
+    Example:
+        >>> scene_centre([0, 0, 0, 2, 4, 6]).tolist(), scene_centre().tolist()
+        ([1.0, 2.0, 3.0], [0.0, 0.0, 0.0])
+    """
+    if aabb is None:
+        return torch.zeros(3, dtype=torch.float64)
+    box = torch.as_tensor(aabb, dtype=torch.float64)
+    return (box[:3] + box[3:]) / 2
 
 
 def pivot_depths(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
@@ -86,7 +92,7 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
         raise ValueError("pose settings warmup_steps and weight must be >= 0")
     if cfg["pivot"] not in PIVOTS:
         raise ValueError(f"pose setting pivot must be one of {PIVOTS}, got {cfg['pivot']!r}")
-    centre = _scene_centre(dataset).to(cameras.c2w.device)
+    centre = scene_centre(getattr(dataset, "aabb", None)).to(cameras.c2w.device)
     scale = float((centre - cameras.c2w[:, :3, 3].double()).norm(dim=-1).mean())
     depths = pivot_depths(cameras.c2w, centre) if cfg["pivot"] == "scene" else None
     corr = CameraCorrection(len(cameras), refine_focal=refine_focal, translation_scale=scale if scale > 0 else 1.0,
