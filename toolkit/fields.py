@@ -29,12 +29,24 @@ from .encodings import _C0, DenseGrid, SinusoidalEncoding, grid_corners, spheric
 from .rendering import volume_weights
 
 __all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground",
-           "ContractedBackground", "contract", "get_density_activation", "BACKGROUND_MODELS"]
+           "ContractedBackground", "contract", "get_density_activation", "BACKGROUND_MODELS", "BACKGROUND_DEFAULTS",
+           "background_field"]
 
 #: what a model may put outside its scene box (``background_model``): nothing (a colour), a colour by
 #: direction, the floor plane + a colour by direction, a contracted 3D outside, or the contracted
 #: outside ended by the floor plane (a capture on a floor: what ``toolkit capture`` asks for)
 BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
+
+#: the background settings every preset takes (:func:`background_field` reads them): the model,
+#: the direction map's (H, W), the floor texture's side, the contracted field's vertices per axis and
+#: samples per ray
+BACKGROUND_DEFAULTS = {
+    "background_model": "none",
+    "background_resolution": [64, 128],
+    "ground_resolution": 256,
+    "outer_resolution": 64,
+    "outer_samples": 32,
+}
 
 
 class MLP(nn.Module):
@@ -641,3 +653,29 @@ class ContractedBackground(nn.Module):
             last = torch.where(on_floor[:, None], self.floor.floor_colour(hit_xy), rgb[:, -1])
             rgb = torch.cat([rgb[:, :-1], last[:, None]], dim=1)
         return (weights[..., None] * rgb).sum(dim=1).reshape(*lead, 3)
+
+
+def background_field(cfg: dict) -> Optional[nn.Module]:
+    """A model's field outside its box from ``cfg["background_model"]`` (:data:`BACKGROUND_MODELS`;
+    ``None`` for ``"none"``), sized by the :data:`BACKGROUND_DEFAULTS` keys ``cfg`` sets.
+
+    ``"ground"``, ``"contracted"`` and ``"room"`` need ``cfg["aabb"]``, the scene box.
+
+    Example:
+        >>> type(background_field({"background_model": "directional", "background_resolution": [4, 8]})).__name__
+        'DirectionalBackground'
+        >>> background_field({}) is None
+        True
+    """
+    cfg = dict(BACKGROUND_DEFAULTS, **cfg)
+    kind = cfg["background_model"]
+    if kind == "none":
+        return None
+    if kind == "directional":
+        return DirectionalBackground(cfg["background_resolution"])
+    if kind == "ground":
+        return GroundBackground(cfg["aabb"], cfg["ground_resolution"], cfg["background_resolution"])
+    if kind in ("contracted", "room"):
+        return ContractedBackground(cfg["aabb"], cfg["outer_resolution"], cfg["outer_samples"],
+                                    floor_resolution=cfg["ground_resolution"] if kind == "room" else None)
+    raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")

@@ -52,6 +52,20 @@ def test_a_scene_of_pure_background_is_learned_only_with_a_background_model(tmp_
     assert float(opacity.mean()) < 0.2
 
 
+def test_the_mlp_presets_learn_a_background_at_a_grid_lr(tmp_path):
+    ds = _sky_dataset()
+    base = {"model": "vanilla", "width": 32, "depth": 2, "skips": [], "num_samples": 16, "batch_rays": 512,
+            "occupancy_resolution": 8, "background_resolution": [16, 32], "lr": 5e-3, "lr_final": 5e-4}
+    with_bg = train_nerf(ds, dict(base, background_model="directional"), tmp_path / "bg", steps=150, val_every=150,
+                         progress=False)
+    without = train_nerf(ds, base, tmp_path / "none", steps=150, val_every=150, progress=False)
+    groups = with_bg.model.param_groups(5e-3)
+    assert len(groups) == 2 and groups[1]["lr"] == pytest.approx(0.1)  # background_lr, not the network's
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in with_bg.model.background_field.parameters()}
+    assert with_bg.val_psnr > 26.0, with_bg.val_psnr  # measured 28.2 (and 9.8 without a background)
+    assert with_bg.val_psnr > without.val_psnr + 3.0, (with_bg.val_psnr, without.val_psnr)
+
+
 def test_a_dataset_asks_for_its_background_model(tmp_path):
     p = save_npz(tmp_path / "c.npz", np.zeros((2, 4, 4, 3), np.uint8), orbit_poses(2, 4.0).numpy(), 4.0,
                  aabb=[-1, -1, -1, 1, 1, 1], background_model="directional")

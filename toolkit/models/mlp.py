@@ -31,7 +31,7 @@ from torch.nn import functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import FieldOutputs, NeRFField
+from ..fields import BACKGROUND_DEFAULTS, FieldOutputs, NeRFField, background_field
 from ..occupancy import OccupancyGrid, sample_spacing
 from ..rays import RayBundle
 from ..rendering import VolumeRenderer, volume_weights
@@ -124,6 +124,8 @@ class RadianceFieldModel(Model):
         background_field: optional module ``directions (N, 3) -> (N, 3)`` colours of what lies
             beyond the rendered interval (e.g. :class:`~toolkit.fields.DirectionalBackground`);
             it replaces the constant background.
+        background_lr_scale: the background field's lr relative to the trainer's (its tables are
+            voxel grids, which take a grid's lr, not a network's: see :meth:`param_groups`).
 
     Call: ``model(rays, outputs=("rgb",), background=None) -> dict`` with the requested outputs of
     the final pass and, for a hierarchical model, the coarse pass under ``"coarse"`` (training
@@ -150,6 +152,7 @@ class RadianceFieldModel(Model):
         early_termination: bool = False,
         grad_chunk: int = 0,
         early_stop_min_drop: float = 0.0,
+        background_lr_scale: float = 1.0,
     ):
         super().__init__()
         self.early_termination = bool(early_termination)
@@ -167,6 +170,18 @@ class RadianceFieldModel(Model):
         self.sample_filter = sample_filter
         self.renderer = VolumeRenderer(background)
         self.background_field = background_field
+        if not background_lr_scale > 0:
+            raise ValueError(f"background_lr_scale must be > 0, got {background_lr_scale}")
+        self.background_lr_scale = float(background_lr_scale)
+
+    def param_groups(self, lr: float) -> list[dict]:
+        """Optimiser groups: the fields at ``lr``, the background field at ``lr * background_lr_scale``."""
+        bg = set() if self.background_field is None else {id(p) for p in self.background_field.parameters()}
+        params = [p for p in self.parameters() if p.requires_grad]
+        groups = [{"params": [p for p in params if id(p) not in bg], "lr": lr}]
+        if bg:
+            groups.append({"params": [p for p in params if id(p) in bg], "lr": lr * self.background_lr_scale})
+        return groups
 
     def ray_background(self, rays: RayBundle, background=None):
         """The colour behind each ray: the background field's ``(N, 3)`` if the model has one, else ``background``."""
@@ -271,6 +286,11 @@ def occupancy_filter(cfg: dict) -> Optional[OccupancyGrid]:
                          early_stop_eps=cfg["early_stop_eps"], update_fraction=cfg["occupancy_update_fraction"])
 
 
+def _background_settings(cfg: dict) -> dict:
+    return {"background": cfg.get("background"), "background_field": background_field(cfg),
+            "background_lr_scale": cfg["background_lr"] / cfg["lr"]}
+
+
 def _filter_settings(cfg: dict, grid: Optional[OccupancyGrid]) -> dict:
     # the reference path (no grid) evaluates as the seeds do: no early termination, no checkpointing
     if grid is None:
@@ -281,7 +301,7 @@ def _filter_settings(cfg: dict, grid: Optional[OccupancyGrid]) -> dict:
 
 def _build_vanilla(cfg: dict) -> RadianceFieldModel:
     grid = occupancy_filter(cfg)
-    return RadianceFieldModel(_nerf_field(cfg), num_samples=cfg["num_samples"], background=cfg.get("background"),
+    return RadianceFieldModel(_nerf_field(cfg), num_samples=cfg["num_samples"], **_background_settings(cfg),
                               **_filter_settings(cfg, grid))
 
 
@@ -292,7 +312,7 @@ def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
         num_samples=cfg["num_samples"],
         fine_field=_nerf_field(cfg),
         num_fine_samples=cfg["num_fine_samples"],
-        background=cfg.get("background"),
+        **_background_settings(cfg),
         **_filter_settings(cfg, grid),
     )
 
@@ -307,6 +327,10 @@ NERF_DEFAULTS = {
     "view_dependent": True,
     "num_samples": 64,
     "background": None,
+    # what lies outside the box (toolkit.fields.background_field; a capture asks for "room"), its
+    # tables learning at a voxel grid's lr (the fast preset's), not the network's
+    **BACKGROUND_DEFAULTS,
+    "background_lr": 0.1,
     # the sample filter (toolkit.occupancy.OccupancyGrid, as the fast preset's); occupancy: false is
     # the reference path, every one of the num_samples samples on [near, far] evaluated
     "occupancy": True,

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import BACKGROUND_MODELS, ContractedBackground, DirectionalBackground, GroundBackground, VoxelField, _resolution3
+from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, volume_weights, weights_and_termination
@@ -350,11 +350,7 @@ VOXEL_DEFAULTS = {
     # dataset's), "directional" (a learned colour by view direction), "ground" (the floor z = 0 as a
     # contracted texture, the room by direction), "contracted" (a voxel field over mip-NeRF 360's
     # contracted space) or "room" (that field, downward rays ending on the floor: a capture's choice)
-    "background_model": "none",
-    "background_resolution": [64, 128],
-    "ground_resolution": 256,
-    "outer_resolution": 64,
-    "outer_samples": 32,
+    **BACKGROUND_DEFAULTS,
     # training (read by toolkit.pipelines.train_nerf)
     "batch_rays": 4096,
     "lr": 0.1,
@@ -397,26 +393,6 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                       final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
                       density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"])
-
-
-def background_field(cfg: dict) -> Optional[nn.Module]:
-    """The model's background field from ``cfg["background_model"]``: ``None`` for ``"none"``.
-
-    Example:
-        >>> type(background_field({"background_model": "directional", "background_resolution": [4, 8]})).__name__
-        'DirectionalBackground'
-    """
-    kind = cfg.get("background_model", "none")
-    if kind == "none":
-        return None
-    if kind == "directional":
-        return DirectionalBackground(cfg.get("background_resolution", (64, 128)))
-    if kind == "ground":
-        return GroundBackground(cfg["aabb"], cfg.get("ground_resolution", 256), cfg.get("background_resolution", (64, 128)))
-    if kind in ("contracted", "room"):
-        return ContractedBackground(cfg["aabb"], cfg.get("outer_resolution", 64), cfg.get("outer_samples", 32),
-                                    floor_resolution=cfg.get("ground_resolution", 256) if kind == "room" else None)
-    raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
