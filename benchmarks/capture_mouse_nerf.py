@@ -10,7 +10,7 @@ the machine's reference throughputs measured in the same run).
 
 Usage (from the repository root)::
 
-    PYTHONPATH=$PWD python benchmarks/capture_mouse_nerf.py --minutes 15 --models fast vanilla
+    PYTHONPATH=$PWD python benchmarks/capture_mouse_nerf.py --minutes 15 --models fast vanilla --val-every 200 vanilla:40
     PYTHONPATH=$PWD python benchmarks/capture_mouse_nerf.py --minutes 5 --models fast \\
         --set fast:background_model=none --tag capture_mouse_nerf_nobg   # a variant
 """
@@ -59,12 +59,32 @@ def at(curve: list[dict], seconds: float):
     return before[-1] if before else None
 
 
+def val_every(entries: list[str], model: str) -> str:
+    """The validation interval for ``model`` from ``--val-every`` entries (``200`` or ``vanilla:40``).
+
+    >>> val_every(["200", "vanilla:40"], "vanilla"), val_every(["200", "vanilla:40"], "fast")
+    ('40', '200')
+    """
+    default, named = "200", {}
+    for e in entries:
+        name, _, steps = e.rpartition(":")
+        if not steps.isdigit() or int(steps) < 1:
+            raise SystemExit(f"--val-every: expected STEPS or MODEL:STEPS with STEPS >= 1, got {e!r}")
+        if name:
+            named[name] = steps
+        else:
+            default = steps
+    return named.get(model, default)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "capture_mouse"))
     p.add_argument("--models", nargs="+", default=["fast"])
     p.add_argument("--minutes", type=float, default=15.0)
-    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--val-every", nargs="+", default=["200"], metavar="[MODEL:]STEPS",
+                   help="steps between validations: one number for every model, or MODEL:STEPS for one "
+                        "(an MLP preset's step takes seconds and its validation minutes: e.g. vanilla:40)")
     p.add_argument("--width", type=int, default=200)
     p.add_argument("--set", nargs="*", default=[], metavar="MODEL:KEY=VALUE", help="settings for one model's run")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -85,7 +105,7 @@ def main(argv=None) -> int:
     for model in args.models:
         settings = [s.split(":", 1)[1] for s in args.set if s.split(":", 1)[0] == model]
         run = work / f"run_{args.tag}_{model}"
-        cmd = ["train", str(npz), "--model", model, "--minutes", str(args.minutes), "--val-every", str(args.val_every),
+        cmd = ["train", str(npz), "--model", model, "--minutes", str(args.minutes), "--val-every", val_every(args.val_every, model),
                "--out", str(run), "--overwrite", "--quiet"]
         if settings:
             cmd += ["--set", *settings]

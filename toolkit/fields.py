@@ -39,13 +39,16 @@ BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 
 #: the background settings every preset takes (:func:`background_field` reads them): the model,
 #: the direction map's (H, W), the floor texture's side, the contracted field's vertices per axis and
-#: samples per ray
+#: samples per ray. The contracted field is coarse on purpose: a room seen from a few dozen photos
+#: is fitted by a fine one and mispredicted from new places (capture_mouse at 1000 steps: val
+#: 18.09 / 18.55 / 19.65 / 19.66 / 19.56 dB at 128 / 64 / 32 / 24 / 16 vertices; docs/capture.md),
+#: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time
 BACKGROUND_DEFAULTS = {
     "background_model": "none",
     "background_resolution": [64, 128],
     "ground_resolution": 256,
-    "outer_resolution": 64,
-    "outer_samples": 32,
+    "outer_resolution": 32,
+    "outer_samples": 16,
 }
 
 
