@@ -42,13 +42,15 @@ BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 #: samples per ray. The contracted field is coarse on purpose: a room seen from a few dozen photos
 #: is fitted by a fine one and mispredicted from new places (capture_mouse at 1000 steps: val
 #: 18.09 / 18.55 / 19.65 / 19.66 / 19.56 dB at 128 / 64 / 32 / 24 / 16 vertices; docs/capture.md),
-#: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time
+#: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time; its
+#: contraction's unit is 4 box half-sides (19.62 / 19.69 / 19.78 / 19.64 / 19.23 dB at 1 / 2 / 4 / 8 / 16)
 BACKGROUND_DEFAULTS = {
     "background_model": "none",
     "background_resolution": [64, 128],
     "ground_resolution": 256,
     "outer_resolution": 32,
     "outer_samples": 16,
+    "outer_contraction": 4.0,
 }
 
 
@@ -579,6 +581,10 @@ class ContractedBackground(nn.Module):
             half, which rays behind the box never sample: the outside gets ``7/8`` of the table).
         num_samples: samples per ray outside the box.
         density_scale, initial_density: densities per contracted unit (see :class:`VoxelField`).
+        floor_resolution: ``None`` (no floor) or the texture side of the floor plane that ends
+            the rays going down (a :class:`GroundBackground`'s); floor_height: its ``z``.
+        contraction: the contraction's unit in box half-sides (1: the box is the unit cube; ``k > 1``
+            keeps space linear out to ``k`` half-sides and gives the far room more of the table).
 
     Shapes: ``directions (..., 3)`` unit vectors and ``origins (..., 3)`` -> ``(..., 3)`` colours in
     ``[0, 1]``.
@@ -593,16 +599,20 @@ class ContractedBackground(nn.Module):
 
     def __init__(self, aabb: Sequence[float], resolution: int = 64, num_samples: int = 32,
                  density_scale: float = 20.0, initial_density: float = 0.01, floor_resolution: Optional[int] = None,
-                 floor_height: float = 0.0):
+                 floor_height: float = 0.0, contraction: float = 1.0):
         super().__init__()
         box = check_aabb(aabb)
+        if not contraction >= 1.0:
+            raise ValueError(f"contraction must be >= 1, got {contraction}")
         check_positive_int("resolution", resolution)
         check_positive_int("num_samples", num_samples)
         if resolution < 2 or num_samples < 2:
             raise ValueError(f"resolution and num_samples must be >= 2, got {resolution} and {num_samples}")
         self.register_buffer("aabb", box, persistent=False)
         self.register_buffer("center", (box[:3] + box[3:]) / 2, persistent=False)
-        self.register_buffer("half_extent", (box[3:] - box[:3]) / 2, persistent=False)
+        # the contraction's unit: the box's half extents times `contraction` (1: space beyond the
+        # box is contracted; k > 1: linear out to k half-sides, a finer outside near the box)
+        self.register_buffer("half_extent", (box[3:] - box[:3]) / 2 * float(contraction), persistent=False)
         self.num_samples = int(num_samples)
         self.field = VoxelField([-2.0, -2.0, -2.0, 2.0, 2.0, 2.0], resolution, sh_degree=0,
                                 density_scale=density_scale, initial_density=initial_density)
@@ -680,5 +690,6 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
         return GroundBackground(cfg["aabb"], cfg["ground_resolution"], cfg["background_resolution"])
     if kind in ("contracted", "room"):
         return ContractedBackground(cfg["aabb"], cfg["outer_resolution"], cfg["outer_samples"],
-                                    floor_resolution=cfg["ground_resolution"] if kind == "room" else None)
+                                    floor_resolution=cfg["ground_resolution"] if kind == "room" else None,
+                                    contraction=cfg["outer_contraction"])
     raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")

@@ -21,7 +21,11 @@ __all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model", "st
 
 MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRESETS, **VOXEL_PRESETS}
 # per preset: settings added after checkpoints of it were written, and the value their absence means
-LEGACY_SETTINGS: dict[str, dict] = {"vanilla": MLP_LEGACY_SETTINGS, "hierarchical": MLP_LEGACY_SETTINGS}
+# (every preset's room outside the box: the contraction's unit was the box before it was a setting)
+_BACKGROUND_LEGACY = {"outer_contraction": 1.0}
+LEGACY_SETTINGS: dict[str, dict] = {"vanilla": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY},
+                                    "hierarchical": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY},
+                                    "fast": dict(_BACKGROUND_LEGACY)}
 
 
 def stored_config(config: dict, state: Optional[dict] = None) -> dict:
@@ -38,6 +42,8 @@ def stored_config(config: dict, state: Optional[dict] = None) -> dict:
         (False, True)
         >>> stored_config({"model": "vanilla"}, {"sample_filter.occupied": None})["occupancy"]
         True
+        >>> stored_config({"model": "fast", "background_model": "room"})["outer_contraction"]
+        1.0
     """
     if not isinstance(config, dict):
         return config
