@@ -28,7 +28,7 @@ from ..camera_opt import PIVOTS, POSE_DEFAULTS, CameraCorrection, align_cameras,
 from ..cameras import Cameras
 from ..errors import ToolkitError
 
-__all__ = ["make_camera_correction", "scene_centre", "pivot_depths", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
+__all__ = ["make_camera_correction", "scene_centre", "pivot_depths", "camera_distance", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
            "aligned_val_cameras", "aligned_cameras", "log_corrections", "refined_scene", "optimise_view_pose",
            "plot_corrections",
            "CAMERA_COLUMNS"]
@@ -66,6 +66,18 @@ def pivot_depths(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     return (to_centre * c2w[:, :3, 2].double()).sum(-1).clamp_min(0.0)
 
 
+def camera_distance(c2w: torch.Tensor, centre: torch.Tensor) -> float:
+    """The cameras' mean distance to ``centre``: the world length of one unit of a correction's translation.
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> round(camera_distance(orbit_poses(3, 4.0), torch.zeros(3)), 4)
+        4.0
+    """
+    centre = torch.as_tensor(centre, dtype=torch.float64, device=c2w.device)
+    return float((c2w[:, :3, 3].double() - centre).norm(dim=-1).mean())
+
+
 def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = False, settings: Optional[dict] = None):
     """A zero :class:`~toolkit.camera_opt.CameraCorrection` for ``cameras`` and its settings.
 
@@ -93,7 +105,7 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
     if cfg["pivot"] not in PIVOTS:
         raise ValueError(f"pose setting pivot must be one of {PIVOTS}, got {cfg['pivot']!r}")
     centre = scene_centre(getattr(dataset, "aabb", None)).to(cameras.c2w.device)
-    scale = float((centre - cameras.c2w[:, :3, 3].double()).norm(dim=-1).mean())
+    scale = camera_distance(cameras.c2w, centre)
     depths = pivot_depths(cameras.c2w, centre) if cfg["pivot"] == "scene" else None
     corr = CameraCorrection(len(cameras), refine_focal=refine_focal, translation_scale=scale if scale > 0 else 1.0,
                             pivot_depths=None if depths is None else depths.tolist())

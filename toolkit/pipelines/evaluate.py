@@ -101,7 +101,8 @@ def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment, 
     import torch
 
     from ..cameras import Cameras
-    from .camera_refine import aligned_cameras, correction_from_checkpoint, optimise_view_pose, pivot_depths, scene_centre
+    from .camera_refine import (aligned_cameras, camera_distance, correction_from_checkpoint, optimise_view_pose,
+                                pivot_depths, scene_centre)
 
     scene = ckpt["scene"]
     given = scene["train_c2ws"]
@@ -113,7 +114,7 @@ def _align(model, ckpt, sp, near, far, steps, lr, chunk, background, alignment, 
     near, far = near * s, far * s
     if steps:
         centre = scene_centre(aabb)  # as the trainer's pivots and translation unit
-        scale = float((given[:, :3, 3].double() - centre).norm(dim=-1).mean()) if corr is None else corr.translation_scale
+        scale = camera_distance(given, centre) if corr is None else corr.translation_scale
         depths = pivot_depths(cams.c2w, centre).tolist()
         views = [optimise_view_pose(model, cams[i], sp.images[i], near, far, steps, lr, background=background,
                                     seed=i, translation_scale=scale, pivot_depth=depths[i]) for i in range(len(sp))]
