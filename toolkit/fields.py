@@ -562,13 +562,14 @@ class ContractedBackground(nn.Module):
     """Everything outside the scene box, as a voxel radiance field in contracted space (mip-NeRF 360, DVGO v2).
 
     A real capture sees the floor, the walls and the furniture beyond the box. This field holds
-    them at their true distances: world points are expressed in box units (``p = (x - c) / h``, the
-    box becomes the cube ``[-1, 1]^3``), contracted by :func:`contract` into ``[-2, 2]^3`` and looked
+    them at their true distances: world points are expressed in contraction units (``p = (x - c) / u``
+    with ``u = contraction * h``, ``h`` the box's half extents: with ``contraction = 1`` the box becomes
+    the cube ``[-1, 1]^3``), contracted by :func:`contract` into ``[-2, 2]^3`` and looked
     up in a dense :class:`VoxelField` over that cube (fine near the box, coarse far away, the whole
     unbounded scene in one table). Each ray is rendered from where it leaves the box (or, when it
     misses the box, from where it passes nearest the box's centre) to infinity with ``num_samples`` samples spaced
-    ``t = t0 + h_max * u / (1 - u)`` (half of them within one box half-side of ``t0``, the rest
-    ever sparser out to about 1000 half-sides) and jittered in training; intervals are measured in
+    ``t = t0 + U q / (1 - q)``, ``U`` the largest unit (half of them within one unit of ``t0``, the rest
+    ever sparser out to about 1000 units) and jittered in training; intervals are measured in
     contracted space, and the last sample, on the cube's surface (infinity), is opaque: the sky.
     The result is the colour behind the box's content, composited by the box's transmittance
     (:func:`toolkit.rendering.render_rgb`'s per-ray background), which is exact volume rendering
@@ -577,8 +578,9 @@ class ContractedBackground(nn.Module):
 
     Args:
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units).
-        resolution: grid vertices per axis over the contracted cube (the box itself is its inner
-            half, which rays behind the box never sample: the outside gets ``7/8`` of the table).
+        resolution: grid vertices per axis over the contracted cube (with ``contraction = 1`` the box
+            itself is its inner half, which rays behind the box never sample: the outside gets ``7/8``
+            of the table).
         num_samples: samples per ray outside the box.
         density_scale, initial_density: densities per contracted unit (see :class:`VoxelField`).
         floor_resolution: ``None`` (no floor) or the texture side of the floor plane that ends
@@ -610,9 +612,9 @@ class ContractedBackground(nn.Module):
             raise ValueError(f"resolution and num_samples must be >= 2, got {resolution} and {num_samples}")
         self.register_buffer("aabb", box, persistent=False)
         self.register_buffer("center", (box[:3] + box[3:]) / 2, persistent=False)
-        # the contraction's unit: the box's half extents times `contraction` (1: space beyond the
-        # box is contracted; k > 1: linear out to k half-sides, a finer outside near the box)
-        self.register_buffer("half_extent", (box[3:] - box[:3]) / 2 * float(contraction), persistent=False)
+        # the contraction's unit per axis: the box's half extents times `contraction` (1: space beyond
+        # the box is contracted; k > 1: linear out to k half-sides, the far room gets more of the table)
+        self.register_buffer("unit", (box[3:] - box[:3]) / 2 * float(contraction), persistent=False)
         self.num_samples = int(num_samples)
         self.field = VoxelField([-2.0, -2.0, -2.0, 2.0, 2.0, 2.0], resolution, sh_degree=0,
                                 density_scale=density_scale, initial_density=initial_density)
@@ -635,9 +637,9 @@ class ContractedBackground(nn.Module):
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
         lead, d, o = _flat_rays(directions, origins, "ContractedBackground")
         n, s = d.shape[0], self.num_samples
-        scale = self.half_extent.max()
+        scale = self.unit.max()
         t0 = self.start_distance(d, o)
-        # u in [0, u_end): t = t0 + scale u / (1 - u) runs from t0 to 1000 half-sides (u_max), or to
+        # u in [0, u_end): t = t0 + scale u / (1 - u) runs from t0 to 1000 units (u_max), or to
         # the floor; jittered within each bin in training
         u_max = 1000.0 / 1001.0
         u_end = torch.full_like(t0, u_max)
@@ -649,9 +651,9 @@ class ContractedBackground(nn.Module):
         u = torch.arange(s, device=d.device, dtype=d.dtype).expand(n, s)
         u = (u + (torch.rand(n, s, device=d.device) if self.training else 0.5)) * (u_end[:, None] / s)
         t = t0[:, None] + scale * u / (1 - u)
-        x = contract((o[:, None, :] + t[..., None] * d[:, None, :] - self.center) / self.half_extent)
+        x = contract((o[:, None, :] + t[..., None] * d[:, None, :] - self.center) / self.unit)
         # the last sample is opaque: the floor where the ray meets it, else the cube's surface (infinity)
-        x = torch.cat([x, contract(d[:, None, :] / self.half_extent * 1e9)], dim=1)
+        x = torch.cat([x, contract(d[:, None, :] / self.unit * 1e9)], dim=1)
         deltas = torch.cat([(x[:, 1:-1] - x[:, :-2]).norm(dim=-1), (x[:, -2] - x[:, -3]).norm(dim=-1)[:, None]], dim=1)
         idx, w, _ = self.field.lookup(x.reshape(-1, 3))
         # densities of the interior samples only: the last one is opaque whatever its density

@@ -145,7 +145,7 @@ def test_contracted_background_starts_behind_the_box():
     # a wider contraction unit: the same start behind the box, the same exact constant colour
     wide = ContractedBackground([-1, -1, -1, 1, 1, 1], resolution=8, num_samples=8, contraction=4.0)
     assert wide.start_distance(d, o).tolist() == [4.0, 1.0, 3.0]
-    torch.testing.assert_close(wide.half_extent, torch.full((3,), 4.0))
+    torch.testing.assert_close(wide.unit, torch.full((3,), 4.0))
     with torch.no_grad():
         wide.field.color_grid.table.fill_(0.0)
     torch.testing.assert_close(wide(d, o), torch.full((3, 3), 0.5))
