@@ -5,8 +5,9 @@ The whole user path, from the photos: ``toolkit calibrate`` on ``calibration/`` 
 packaged dataset for each model with a ``--minutes`` budget, validating every ``--val-every``
 steps on the held-out photos (the trainer's ``seconds`` column: training time, validation
 excluded). Writes ``<out>/<tag>.csv`` (``model,settings,step,seconds,val_psnr``), ``<out>/<tag>.png``
-(PSNR against seconds, log scale) and ``<out>/<tag>.md`` (the figures at 1, 5 and 15 minutes, and
-the machine's reference throughputs measured in the same run).
+(PSNR against seconds, log scale), ``<out>/<tag>.md`` (the figures at 1, 5 and 15 minutes, and
+the machine's reference throughputs measured in the same run) and ``<out>/<tag>_reference.json``
+(those throughputs, as every benchmark writes them: ``reference_throughput.recorded``).
 
 Usage (from the repository root)::
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import subprocess
 import sys
@@ -95,29 +95,28 @@ def main(argv=None) -> int:
     if not (data / "calibration").is_dir() or not (data / "object").is_dir():
         print(f"capture_mouse not found at {data} (needs calibration/ and object/)", file=sys.stderr)
         return 2
-    from reference_throughput import format_reference, reference_throughputs
+    from reference_throughput import format_reference, recorded
 
-    ref = reference_throughputs()
-    print(format_reference(ref), flush=True)
-    work = Path(args.work_dir)
-    npz = dataset(data, work, args.width)
-    rows, summary = [], []
-    for model in args.models:
-        settings = [s.split(":", 1)[1] for s in args.set if s.split(":", 1)[0] == model]
-        run = work / f"run_{args.tag}_{model}"
-        cmd = ["train", str(npz), "--model", model, "--minutes", str(args.minutes), "--val-every", val_every(args.val_every, model),
-               "--out", str(run), "--overwrite", "--quiet"]
-        if settings:
-            cmd += ["--set", *settings]
-        _toolkit(*cmd)
-        curve = read_curve(run / "metrics.csv")
-        for r in curve:
-            rows.append({"model": model, "settings": " ".join(settings), **r})
-        marks = {m: at(curve, 60 * m) for m in (1, 5, 15) if m <= args.minutes}
-        summary.append((model, " ".join(settings), marks, curve[-1], run))
-    ref_after = reference_throughputs()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    work = Path(args.work_dir)
+    rows, summary = [], []
+    with recorded(out / f"{args.tag}_reference.json") as reference:  # before and after the runs
+        npz = dataset(data, work, args.width)
+        for model in args.models:
+            settings = [s.split(":", 1)[1] for s in args.set if s.split(":", 1)[0] == model]
+            run = work / f"run_{args.tag}_{model}"
+            cmd = ["train", str(npz), "--model", model, "--minutes", str(args.minutes),
+                   "--val-every", val_every(args.val_every, model), "--out", str(run), "--overwrite", "--quiet"]
+            if settings:
+                cmd += ["--set", *settings]
+            _toolkit(*cmd)
+            curve = read_curve(run / "metrics.csv")
+            for r in curve:
+                rows.append({"model": model, "settings": " ".join(settings), **r})
+            marks = {m: at(curve, 60 * m) for m in (1, 5, 15) if m <= args.minutes}
+            summary.append((model, " ".join(settings), marks, curve[-1], run))
+    ref, ref_after = reference["before"], reference["after"]
     with open(out / f"{args.tag}.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["model", "settings", "step", "seconds", "val_psnr"])
         w.writeheader()
@@ -151,7 +150,6 @@ def main(argv=None) -> int:
                      + f" | {last['val_psnr']:.2f} dB ({last['step']}, {last['seconds']:.0f} s) |")
     (out / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    print(json.dumps({"reference_before": ref, "reference_after": ref_after}))
     return 0
 
 
