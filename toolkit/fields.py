@@ -242,6 +242,25 @@ def _resolution3(resolution: Union[int, Sequence[int]]) -> tuple[int, int, int]:
     return res
 
 
+def _remap_table(table: torch.Tensor, old_box: torch.Tensor, old_res: tuple, box: torch.Tensor, res: tuple,
+                 chunk: int = 2 ** 18) -> torch.Tensor:
+    """A ``(prod(old_res), C)`` grid table over ``old_box`` resampled (trilinear) onto ``res`` vertices over ``box``."""
+    if table.shape[0] != math.prod(old_res):
+        raise ValueError(f"remap takes ({math.prod(old_res)}, C) tables, got {tuple(table.shape)}")
+    axes = [torch.linspace(float(box[i]), float(box[i + 3]), res[i], dtype=torch.float64, device=box.device) for i in range(3)]
+    old_lo, old_hi = old_box[:3].double(), old_box[3:].double()
+    out = table.new_empty(math.prod(res), table.shape[1])
+    flat = torch.arange(math.prod(res), device=table.device)
+    for start in range(0, flat.numel(), chunk):
+        ids = flat[start:start + chunk]
+        ijk = torch.stack([ids // (res[1] * res[2]), (ids // res[2]) % res[1], ids % res[2]], dim=-1)
+        world = torch.stack([axes[a][ijk[:, a]] for a in range(3)], dim=-1)
+        idx, w = grid_corners((world - old_lo) / (old_hi - old_lo), old_res)
+        rows = table.index_select(0, idx.reshape(-1)).view(*idx.shape, table.shape[1])
+        out[start:start + chunk] = (w.to(table.dtype)[..., None] * rows).sum(1)
+    return out
+
+
 class VoxelField(nn.Module):
     """A radiance field stored in dense voxel grids over a box: density and SH colour, no MLP.
 
@@ -252,6 +271,13 @@ class VoxelField(nn.Module):
         sh_degree: 0 (diffuse colour) .. 2 (view-dependent colour).
         density_scale: ``sigma = density_scale * softplus(raw)`` (larger: faster to become opaque).
         initial_density: the density everywhere at initialisation.
+        view_sh_degree: 0, or 1 .. 2 with ``sh_degree=0``: the view-dependent part of the colour
+            (the SH bands above the diffuse one) in a grid of its own of ``view_resolution``
+            vertices per axis over the same box, zero at the start (the field starts diffuse).
+            :meth:`forward` adds it per sample; :class:`~toolkit.models.voxel.VoxelModel` once per
+            ray (deferred shading), so view dependence costs a lookup a ray, not one a sample.
+        view_resolution: vertices per axis of that grid (an int or three ints); it keeps them when
+            the other grids are upsampled, and moves with the box.
 
     Shapes: ``positions (..., 3)`` world points and ``directions (..., 3)`` unit view directions
     -> :class:`~toolkit.fields.FieldOutputs` with ``density (...)`` (float32, finite, ``>= 0``) and
@@ -274,10 +300,16 @@ class VoxelField(nn.Module):
         sh_degree: int = 1,
         density_scale: float = 25.0,
         initial_density: float = 0.01,
+        view_sh_degree: int = 0,
+        view_resolution: Union[int, Sequence[int]] = 32,
     ):
         super().__init__()
         if sh_degree not in (0, 1, 2):
             raise ValueError(f"sh_degree must be 0, 1 or 2, got {sh_degree}")
+        if view_sh_degree not in (0, 1, 2):
+            raise ValueError(f"view_sh_degree must be 0, 1 or 2, got {view_sh_degree}")
+        if view_sh_degree and sh_degree:
+            raise ValueError("view_sh_degree needs sh_degree=0 (the view-dependent bands live in one grid or the other)")
         if not density_scale > 0:
             raise ValueError(f"density_scale must be positive, got {density_scale}")
         if not initial_density > 0:
@@ -291,6 +323,9 @@ class VoxelField(nn.Module):
         raw0 = math.log(math.expm1(initial_density / density_scale))
         self.density_grid = DenseGrid(self.resolution, 1, init_value=raw0)
         self.color_grid = DenseGrid(self.resolution, 3 * self.num_sh)
+        self.view_sh_degree = int(view_sh_degree)
+        self.view_grid = (DenseGrid(_resolution3(view_resolution), 3 * ((view_sh_degree + 1) ** 2 - 1))
+                          if view_sh_degree else None)
         # the grids' vertex counts, in the state dict: a checkpoint of a resampled field loads into a
         # field built at its starting box and resolution (see _load_from_state_dict)
         self.register_buffer("grid_resolution", torch.tensor(self.resolution))
@@ -320,34 +355,25 @@ class VoxelField(nn.Module):
         """
         box = self.aabb if aabb is None else check_aabb(aabb).to(self.aabb)
         res = self.resolution if resolution is None else _resolution3(resolution)
-        old_lo, old_hi, old_res = self.aabb[:3].clone(), self.aabb[3:].clone(), self.resolution
-        axes = [torch.linspace(float(box[i]), float(box[i + 3]), res[i], dtype=torch.float64, device=box.device) for i in range(3)]
+        old_box, old_res = self.aabb.clone(), self.resolution
 
         def remap(table: torch.Tensor) -> torch.Tensor:
-            if table.shape[0] != math.prod(old_res):
-                raise ValueError(f"remap takes ({math.prod(old_res)}, C) tables, got {tuple(table.shape)}")
-            out = table.new_empty(math.prod(res), table.shape[1])
-            flat = torch.arange(math.prod(res), device=table.device)
-            for start in range(0, flat.numel(), chunk):
-                ids = flat[start:start + chunk]
-                ijk = torch.stack([ids // (res[1] * res[2]), (ids // res[2]) % res[1], ids % res[2]], dim=-1)
-                world = torch.stack([axes[a][ijk[:, a]] for a in range(3)], dim=-1)
-                x = (world - old_lo.double()) / (old_hi - old_lo).double()
-                idx, w = grid_corners(x, old_res)
-                rows = table.index_select(0, idx.reshape(-1)).view(*idx.shape, table.shape[1])
-                out[start:start + chunk] = (w.to(table.dtype)[..., None] * rows).sum(1)
-            return out
+            return _remap_table(table, old_box, old_res, box, res, chunk)
 
-        for grid in (self.density_grid, self.color_grid):
+        grids = [(self.density_grid, res, remap), (self.color_grid, res, remap)]
+        if self.view_grid is not None and not torch.equal(box, old_box):
+            view_res = self.view_grid.resolution
+            grids.append((self.view_grid, view_res, lambda t: _remap_table(t, old_box, view_res, box, view_res, chunk)))
+        for grid, grid_res, grid_remap in grids:
             # swapped, not .data-assigned: the parameter stays the object an optimiser holds, while
             # autograd sees a new leaf (a graph still alive keeps the old shape's gradient node)
-            new = nn.Parameter(remap(grid.table.detach()), grid.table.requires_grad)
+            new = nn.Parameter(grid_remap(grid.table.detach()), grid.table.requires_grad)
             try:
                 torch.utils.swap_tensors(grid.table, new)
             except RuntimeError as e:
                 raise RuntimeError("VoxelField.resample: the tables are still held elsewhere (an autograd graph "
                                    "not yet back-propagated, or a reference of your own); drop it first") from e
-            grid.resolution = res
+            grid.resolution = grid_res
         self.resolution = res
         self.grid_resolution = torch.tensor(res, device=self.grid_resolution.device)
         self.aabb.copy_(box)
@@ -391,7 +417,12 @@ class VoxelField(nn.Module):
         return self._activate(self.density_grid.interpolate(idx, w)[:, 0], inside)
 
     def rgb_at(self, idx: torch.Tensor, w: torch.Tensor, directions: Optional[torch.Tensor]) -> torch.Tensor:
-        """``(M, 3)`` colours from :meth:`lookup`'s corners and ``(M, 3)`` unit view directions."""
+        """``(M, 3)`` colours from :meth:`lookup`'s corners and ``(M, 3)`` unit view directions.
+
+        With a view grid (``view_sh_degree > 0``) this is the diffuse colour only: the view-dependent
+        part is :meth:`view_logits`, added by the caller where it chooses (per sample in
+        :meth:`forward`; once per ray by :class:`~toolkit.models.voxel.VoxelModel`).
+        """
         coeffs = self.color_grid.interpolate(idx, w).view(-1, 3, self.num_sh)
         if self.num_sh == 1:
             return torch.sigmoid(coeffs[..., 0])
@@ -401,6 +432,19 @@ class VoxelField(nn.Module):
         # moves a colour as fast as a density; with Y_0 = 0.28 colours would learn 3.5x slower)
         basis = spherical_harmonics(directions.reshape(-1, 3), self.sh_degree) / _C0
         return torch.sigmoid((coeffs * basis[:, None, :]).sum(-1))
+
+    def view_logits(self, positions: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """``(M, 3)`` view-dependent colour logits at ``(M, 3)`` world points seen along ``(M, 3)`` unit directions.
+
+        The view grid's SH bands 1 .. ``view_sh_degree`` (the colour grid's basis scaling), to be
+        added to the diffuse logit; zeros without a view grid.
+        """
+        if self.view_grid is None:
+            return positions.new_zeros(positions.shape[0], 3)
+        x, _ = self._normalize(positions)
+        basis = spherical_harmonics(directions.reshape(-1, 3), self.view_sh_degree)[:, 1:] / _C0
+        coeffs = self.view_grid.interpolate(*self.view_grid.corners(x)).view(-1, 3, basis.shape[1])
+        return (coeffs * basis[:, None, :]).sum(-1)
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """Density ``(...)`` at world ``positions`` ``(..., 3)``; the colour grid is not read."""
@@ -414,6 +458,10 @@ class VoxelField(nn.Module):
             check_last_dims("directions", directions, (3,))
             directions = directions.expand(*lead, 3)
         rgb = self.rgb_at(idx, w, directions)
+        if self.view_grid is not None:
+            if directions is None:
+                raise ValueError("directions are required when view_sh_degree > 0")
+            rgb = torch.sigmoid(torch.logit(rgb) + self.view_logits(positions.reshape(-1, 3), directions.reshape(-1, 3)))
         return FieldOutputs(sigma.reshape(lead), rgb.reshape(*lead, 3))
 
 

@@ -27,7 +27,7 @@ from .._checks import check_aabb, check_nonnegative_int
 from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
-from ..rendering import RENDER_OUTPUTS, volume_weights, weights_and_termination
+from ..rendering import RENDER_OUTPUTS, accumulate, volume_weights, weights_and_termination
 from .mlp import RadianceFieldModel
 
 __all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "starts_coarse", "VOXEL_DEFAULTS",
@@ -99,7 +99,8 @@ class VoxelModel(RadianceFieldModel):
                  sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None,
                  tv_weight: float = 0.0, tv_color_weight: float = 0.0, tv_vertices: int = 65536,
                  final_resolution=None, upsample_steps: Sequence[int] = (), shrink_step: int = 0,
-                 shrink_alpha: float = 0.1, shrink_margin: int = 2, density_lr_scale: float = 1.0, sparse_adam: bool = False):
+                 shrink_alpha: float = 0.1, shrink_margin: int = 2, density_lr_scale: float = 1.0, sparse_adam: bool = False,
+                 view_lr_scale: float = 1.0):
         if not isinstance(field, VoxelField):
             raise TypeError(f"VoxelModel needs a VoxelField, got {type(field).__name__}; "
                             "use RadianceFieldModel(field, sample_filter=OccupancyGrid(...)) for other fields")
@@ -120,6 +121,9 @@ class VoxelModel(RadianceFieldModel):
         if not density_lr_scale > 0:
             raise ValueError(f"density_lr_scale must be positive, got {density_lr_scale}")
         self.density_lr_scale = float(density_lr_scale)
+        if not view_lr_scale > 0:
+            raise ValueError(f"view_lr_scale must be positive, got {view_lr_scale}")
+        self.view_lr_scale = float(view_lr_scale)
         self.sparse_adam = bool(sparse_adam)
         # coarse-to-fine: the grids' vertex count grows geometrically from the field's start to
         # prod(final_resolution) at the upsample steps; the box may shrink once onto the occupied region
@@ -191,8 +195,11 @@ class VoxelModel(RadianceFieldModel):
         with record_function("voxel.colour"):
             rgb = _real(field.rgb_at(idx, w, d)) if "rgb" in outputs else None
         with record_function("voxel.render"):
-            result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights"], background,
-                                          ray_indices=ray_idx, num_rays=N)
+            deferred = field.view_grid is not None and "rgb" in outputs
+            result = self.renderer.render(weights, rgb, _real(t_mid), [o for o in outputs if o != "weights" and not (deferred and o == "rgb")],
+                                          background, ray_indices=ray_idx, num_rays=N)
+            if deferred:
+                result["rgb"] = self._deferred_view_colour(rays, weights, rgb, _real(t_mid), ray_idx, background)
         if "weights" in outputs:
             result["weights"] = weights.new_zeros(N, S).index_put((ray_idx, samp_idx), weights)
         if self.training and self.sparsity_weight > 0:
@@ -200,6 +207,29 @@ class VoxelModel(RadianceFieldModel):
             alpha = -torch.expm1(-(_real(sigma) * delta).clamp(max=80.0))
             result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
         return result
+
+    def _deferred_view_colour(self, rays: RayBundle, weights, rgb, t_mid, ray_idx, background) -> torch.Tensor:
+        """``(N, 3)`` colours with the view-dependent term added once per ray (deferred shading, as SNeRG does).
+
+        The samples carry diffuse colour; their composite ``C`` (over black) and opacity ``A`` give
+        the ray's colour ``A sigmoid(logit(C / A) + v(p, d))``, ``v`` the view grid's logits at the
+        ray's expected surface point ``p`` (the weights' mean depth). With ``v = 0`` this is the
+        plain composite, so a fresh view grid changes nothing; one lookup a ray instead of one a
+        sample keeps view dependence at the cost of a few thousand lookups a step.
+        """
+        N = rays.shape[0]
+        fg = accumulate(weights, rgb, ray_idx, N)
+        acc = accumulate(weights, None, ray_idx, N)
+        a = acc.clamp_min(1e-6)
+        depth = accumulate(weights, t_mid[:, None], ray_idx, N) / a
+        d = F.normalize(rays.directions, dim=-1)
+        surface = torch.addcmul(rays.origins, rays.directions, depth)
+        logit = torch.logit((fg / a).clamp(1e-5, 1.0 - 1e-5)) + self.field.view_logits(surface, d)
+        out = acc * torch.sigmoid(logit)
+        bg = background if background is not None else self.renderer.background
+        if bg is not None:
+            out = out + (1.0 - acc).clamp_min(0.0) * torch.as_tensor(bg, dtype=out.dtype, device=out.device)
+        return out
 
     def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
         """Colour MSE, plus ``sparsity_weight * mean(alpha)`` over the evaluated samples when training.
@@ -276,12 +306,17 @@ class VoxelModel(RadianceFieldModel):
         return new.tolist()
 
     def _resample(self, aabb, resolution, optimizer) -> None:
+        view = self.field.view_grid
+        moved = aabb is not None and not torch.equal(torch.as_tensor(aabb).to(self.field.aabb), self.field.aabb)
         self.field.resample(aabb, resolution)
         if optimizer is not None:
             # Adam starts afresh on the new tables (as DVGO does): moments carried over from larger
             # voxels, whose gradients summed more samples, would hold the finer grid's steps far
             # below the lr for hundreds of steps (measured: docs/performance.md)
-            for p in (self.field.density_grid.table, self.field.color_grid.table):
+            tables = [self.field.density_grid.table, self.field.color_grid.table]
+            if view is not None and moved:  # the view grid is resampled only when the box moves
+                tables.append(view.table)
+            for p in tables:
                 optimizer.state.pop(p, None)
 
     def _fit_occupancy_to_box(self) -> None:
@@ -301,10 +336,13 @@ class VoxelModel(RadianceFieldModel):
         params = [p for p in self.parameters() if p.requires_grad]
         fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params) or None
         tables = [t for t in (self.field.density_grid.table, self.field.color_grid.table) if t.requires_grad]
-        rest = [p for p in params if not any(p is t for t in tables)]
+        view = self.field.view_grid.table if self.field.view_grid is not None and self.field.view_grid.table.requires_grad else None
+        rest = [p for p in params if not any(p is t for t in tables) and p is not view]
         sparse = {"skip_zero_rows": True} if self.sparse_adam else {}
         groups = [{"params": [t], "lr": lr * self.grid_lr_scale * (self.density_lr_scale if i == 0 else 1.0),
                    "fused": fused, **sparse} for i, t in enumerate(tables)]
+        if view is not None:
+            groups.append({"params": [view], "lr": lr * self.grid_lr_scale * self.view_lr_scale, "fused": fused})
         if rest:
             groups.append({"params": rest, "lr": lr * self.grid_lr_scale, "fused": fused})
         return groups
@@ -315,6 +353,14 @@ VOXEL_DEFAULTS = {
     "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
     "resolution": 128,
     "sh_degree": 0,
+    # view-dependent colour: SH bands 1 .. view_sh_degree on a coarse grid of its own (view_resolution
+    # vertices a side, lr times view_lr_scale), added once per ray at its mean depth (deferred, as
+    # SNeRG does); 0: diffuse. Measured on Lego at equal steps (1745): 30.87 dB against 29.91
+    # diffuse; SH1 30.59-30.62; lr scale 1 learnt direction where it should learn colour (26.5 dB
+    # at step 1000); per sample (not deferred) the step cost 2.2x (docs/performance.md)
+    "view_sh_degree": 2,
+    "view_resolution": 32,
+    "view_lr_scale": 0.03,
     # coarse-to-fine (DVGO, Plenoxels): the grids start at coarse_resolution^3 vertices (0, or not
     # below resolution^3: no coarse start) and grow geometrically to resolution^3 at the
     # upsample_steps (measured: +1.8 dB at 30 s, +0.8 dB at 5 min on Lego); at shrink_step (0:
@@ -366,6 +412,9 @@ VOXEL_DEFAULTS = {
 def build_voxel_model(cfg: dict) -> VoxelModel:
     """Build the ``"fast"`` preset from a config dict (missing keys take :data:`VOXEL_DEFAULTS`).
 
+    A config with ``sh_degree > 0`` holds its view dependence in the fine colour grid and gets no
+    view grid (``view_sh_degree`` is then ignored).
+
     ``box_density_scale`` and ``box_initial_density`` are densities per box side: the field gets
     them divided by the box's longest side, so a scene in metres and one in Lego's units start
     equally transparent and become opaque equally fast (no preset hard-codes one scene's units).
@@ -376,12 +425,15 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
         ((8, 8, 8), 4)
     """
     cfg = dict(VOXEL_DEFAULTS, **{k: v for k, v in cfg.items() if k != "model"})
+    if cfg["sh_degree"]:
+        cfg["view_sh_degree"] = 0  # view dependence in the fine colour grid: no view grid
     check_nonnegative_int("num_samples", cfg["num_samples"])
     box = check_aabb(cfg["aabb"])
     side = float((box[3:] - box[:3]).max())
     coarse = starts_coarse(cfg)
     start = cfg["coarse_resolution"] if coarse else cfg["resolution"]
-    field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side)
+    field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side,
+                       view_sh_degree=cfg["view_sh_degree"], view_resolution=cfg["view_resolution"])
     occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=sample_spacing(box, cfg["num_samples"]),
                         alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
                         update_every=cfg["occupancy_update_every"],
@@ -392,7 +444,8 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                       tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
                       final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
-                      density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"])
+                      density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"],
+                      view_lr_scale=cfg["view_lr_scale"])
 
 
 VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}

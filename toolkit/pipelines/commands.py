@@ -205,8 +205,8 @@ def _train(args) -> int:
         args.steps = 5000
     overrides = {k: getattr(args, k) for k in TRAIN_FLAGS if getattr(args, k) is not None}
     overrides.update(_settings(args.set or []))
-    if args.no_view_dependence:
-        overrides["view_dependent"] = False
+    if args.no_view_dependence:  # the MLP presets' flag, or the fast model's view grid
+        overrides.update({"view_sh_degree": 0} if args.model == "fast" else {"view_dependent": False})
     try:
         full = model_config(args.model, **overrides)  # unknown model or setting: one error line before any work
     except ValueError as e:
@@ -390,7 +390,8 @@ def register(subparsers) -> None:
         p.add_argument("--" + k.replace("_", "-"), type=positive_float if k.startswith("lr") else positive_int, dest=k)
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any model setting, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
     p.add_argument("--log-every", type=positive_int, default=10, help="steps between metrics.csv rows")
-    p.add_argument("--no-view-dependence", action="store_true")
+    p.add_argument("--no-view-dependence", action="store_true",
+                   help="diffuse colour: no direction input (MLP presets), no view grid (fast)")
     p.add_argument("--refine-poses", action="store_true", help="learn a per-frame pose correction with the field")
     p.add_argument("--refine-focal", action="store_true", help="learn a focal scale shared by all frames (with the poses)")
     p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 1e-3), decays to --pose-lr-final")
