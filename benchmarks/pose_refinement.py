@@ -185,9 +185,11 @@ def plot(curves, summary, path):
     zm_rows = [r for r in curves if r["run"] == "refined_zero_mean_pose"]  # an earlier pass with zero_mean, if kept
     if zm_rows:
         b.plot([r["seconds"] for r in zm_rows], [r["rotation_error_deg"] for r in zm_rows], label="refined, zero_mean", marker=".")
-    secs = [0.0] + [r["seconds"] for r in rows]
-    b.plot(secs, [summary["initial_rotation_error_deg"]] + [r["rotation_error_deg"] for r in rows], label="refined", marker=".")
-    b.axhline(summary["initial_rotation_error_deg"], color="gray", ls="--", label="perturbed (no refinement)")
+    if rows:  # the perturbed runs (a clean-only pass has neither)
+        secs = [0.0] + [r["seconds"] for r in rows]
+        b.plot(secs, [summary["initial_rotation_error_deg"]] + [r["rotation_error_deg"] for r in rows], label="refined", marker=".")
+    if "perturbed" in summary["runs"] or rows:
+        b.axhline(summary["initial_rotation_error_deg"], color="gray", ls="--", label="perturbed (no refinement)")
     b.set_yscale("log")
     b.set_xlabel("training seconds")
     b.set_ylabel("mean rotation error of training cameras (deg)")

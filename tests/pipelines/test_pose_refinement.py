@@ -144,7 +144,7 @@ def test_show_draws_given_and_refined_cameras(refined, plain, data, tmp_path):
     assert (refined / "corrections.png").stat().st_size > 0
 
 
-def _demo_runs(tmp_path, settings, perturb):
+def _demo_runs(tmp_path, settings, perturb, align_steps=0):
     from toolkit.camera_opt import perturb_poses, pose_errors
     from toolkit.cameras import Cameras
     from toolkit.data import Split, load_dataset
@@ -165,7 +165,8 @@ def _demo_runs(tmp_path, settings, perturb):
             ds.train = Split(Cameras(ds.train.cameras.K, perturb_poses(clean, 2.0, 0.02, seed=0), 32, 32), ds.train.images)
         folder = tmp_path / name
         train_nerf(ds, cfg, folder, steps=300, val_every=300, progress=False, refine_poses=refine, pose_settings=settings)
-        ev = evaluate_checkpoint(folder / "checkpoint.pt", path, "val", align_poses=True, notes=open(__import__("os").devnull, "w"))
+        ev = evaluate_checkpoint(folder / "checkpoint.pt", path, "val", align_poses=True, align_steps=align_steps,
+                                 notes=open(__import__("os").devnull, "w"))
         err = None
         if refine:
             err = pose_errors(load_checkpoint(folder / "checkpoint.pt")["camera"]["refined_c2ws"], clean)
@@ -176,16 +177,18 @@ def _demo_runs(tmp_path, settings, perturb):
 def test_refinement_on_clean_poses_costs_little(tmp_path):
     """The generated scene (32 px, 20 frames), fast model, 300 steps, with and without refinement on its exact poses.
 
-    This scene is nearly symmetric about its centre and a pixel is 1.2 deg, so the corrections meet
-    little resistance: with the defaults the cameras wander (-2.08 dB, 0.86 deg), and what costs
-    the PSNR is the part of the wandering all frames share. With ``zero_mean`` (the setting for
-    such scenes; it slows Lego, docs/pose_refinement.md) it measured 28.05 dB without and 27.80 dB
-    with refinement (-0.24 dB; the issue's target is 0.3), the cameras within a pixel (0.82 deg).
-    Bounds: 0.5 dB, and under a pixel of drift.
+    Scored as the pose issue asks a refined model to be scored (BARF's protocol, the same for both
+    runs): the val cameras moved into the model's frame (Umeyama), then each view's pose fitted to
+    its image for 100 steps with the field frozen. Measured with the default pose settings: 28.12 dB
+    without and 28.08 dB with refinement (-0.04 dB; the issue's bound is 0.3), the cameras within
+    a pixel of their exact poses (0.86 deg; a pixel is 1.2 deg). With the similarity alone the
+    refined run scores 25.97 dB: this scene is nearly symmetric about its centre, and the part of
+    the cameras' wandering all frames share is not a similarity (docs/pose_refinement.md).
+    Bounds: 0.3 dB, and under a pixel of drift.
     """
-    runs = _demo_runs(tmp_path, {"zero_mean": True}, perturb=False)
+    runs = _demo_runs(tmp_path, None, perturb=False, align_steps=100)
     plain, (refined, err) = runs["plain"][0], runs["refined"]
-    assert abs(refined - plain) < 0.5
+    assert abs(refined - plain) < 0.3, (plain, refined)
     assert float(err["rotation_deg"].mean()) < 1.2
 
 
