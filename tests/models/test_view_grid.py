@@ -34,7 +34,7 @@ def test_a_fresh_view_grid_renders_the_diffuse_model():
     bg = torch.tensor([0.2, 0.5, 0.9])
     with torch.no_grad():
         view = model(_rays(), outputs=("rgb", "depth", "opacity"), background=bg)
-        grid, model.field.view_grid = model.field.view_grid, None
+        model.field.view_grid = None
         diffuse = model(_rays(), outputs=("rgb", "depth", "opacity"), background=bg)
     for k in ("rgb", "depth", "opacity"):
         torch.testing.assert_close(view[k], diffuse[k], atol=1e-6, rtol=1e-5)
@@ -98,7 +98,7 @@ def test_the_view_grid_learns_in_its_own_group_and_checkpoints():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(model.field.view_grid.table.abs().sum()) > 0
+    assert float(model.field.view_grid.table.detach().abs().sum()) > 0
     clone = build_model(dict(TINY, view_lr_scale=0.25))
     clone.load_state_dict(model.state_dict())
     model.eval(), clone.eval()
