@@ -113,3 +113,28 @@ def test_bad_view_settings_are_refused():
         VoxelField([-1, -1, -1, 1, 1, 1], 8, sh_degree=1, view_sh_degree=1)
     with pytest.raises(ValueError, match="view_lr_scale"):
         build_model(dict(TINY, view_lr_scale=0.0))
+
+
+def test_a_capture_trains_diffuse_unless_told_otherwise(tmp_path):
+    """A dataset with ``view_dependence = False`` (what ``toolkit capture`` writes) turns the view grid off;
+    an explicit ``view_sh_degree`` still wins; a file without the key keeps the model's default."""
+    import numpy as np
+
+    from toolkit.cameras import orbit_poses
+    from toolkit.data import load_npz, save_npz
+    from toolkit.pipelines.train_nerf import train_nerf
+
+    poses = orbit_poses(2, 4.0).numpy()
+    small = {"model": "fast", "resolution": 8, "occupancy_resolution": 4, "num_samples": 8, "batch_rays": 16}
+    capture = load_npz(save_npz(tmp_path / "c.npz", np.zeros((2, 4, 4, 3), np.uint8), poses, 4.0, view_dependence=False))
+    assert capture.view_dependence is False and capture.scene_config() == {"view_sh_degree": 0}
+    assert train_nerf(capture, small, tmp_path / "a", steps=1, progress=False).model.field.view_grid is None
+    told = train_nerf(capture, dict(small, view_sh_degree=1), tmp_path / "b", steps=1, progress=False)
+    assert told.model.field.view_grid is not None
+    plain = load_npz(save_npz(tmp_path / "p.npz", np.zeros((2, 4, 4, 3), np.uint8), poses, 4.0))
+    assert plain.view_dependence is None and "view_sh_degree" not in plain.scene_config()
+    assert train_nerf(plain, small, tmp_path / "c", steps=1, progress=False).model.field.view_grid is not None
+    bad = dict(np.load(tmp_path / "p.npz"), view_dependence=np.float32(1.0))
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(Exception, match="view_dependence must be one boolean"):
+        load_npz(tmp_path / "bad.npz")

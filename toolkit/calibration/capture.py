@@ -13,7 +13,9 @@ The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) floa
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
 ``far`` (float32 scalars), ``aabb`` (6 float32: ``[xmin, ymin, zmin, xmax, ymax, zmax]``, world units),
 ``background_model`` (``"room"``: outside the box, a contracted 3D room whose rays going down end
-on the floor z = 0; see :class:`toolkit.fields.ContractedBackground`).
+on the floor z = 0; see :class:`toolkit.fields.ContractedBackground`), ``view_dependence``
+(``False``: models train diffuse colour; ``--set view_sh_degree=2`` still turns the fast model's
+view grid on).
 """
 
 from __future__ import annotations
@@ -490,6 +492,9 @@ def capture_dataset(
         # a real capture sees the floor and the room beyond any box: models learn the room as a
         # contracted voxel field and the floor (the tag's plane) as a texture (docs/capture.md)
         "background_model": np.array("room"),
+        # phone photos differ in exposure and carry their tag's pose error: a view-dependent term
+        # fits those instead of the scene (capture_mouse, equal steps: -0.2 dB val; docs/capture.md)
+        "view_dependence": np.array(False),
     }
     n_photos = len(paths)
     report = {

@@ -51,6 +51,11 @@ class SceneDataset:
             :data:`toolkit.fields.BACKGROUND_MODELS`, e.g. ``"directional"`` (a colour by view
             direction) or ``"room"`` (a capture on a floor: a contracted 3D outside whose rays
             going down end on the floor ``z = 0``; see :class:`toolkit.fields.ContractedBackground`).
+        view_dependence: whether a model should learn view-dependent colour from these photos:
+            ``None`` (the model's default) or ``False`` (a phone capture: a view term there fits each
+            photo's exposure and pose error, not the scene; on ``capture_mouse`` the fast model's
+            view grid cost 0.2 dB val at equal steps, docs/capture.md). ``False`` turns the fast
+            model's view grid off (``view_sh_degree = 0``).
         source: where it was loaded from.
 
     Example:
@@ -69,6 +74,7 @@ class SceneDataset:
     background: Optional[tuple] = None
     aabb: Optional[tuple] = None
     background_model: Optional[str] = None
+    view_dependence: Optional[bool] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
 
@@ -79,20 +85,25 @@ class SceneDataset:
         return s
 
     def scene_config(self) -> dict:
-        """The model settings this dataset knows (its box, how to treat its background): they fill a
-        model's config where the config leaves them to the preset.
+        """The model settings this dataset knows (its box, how to treat its background, whether its
+        photos support view-dependent colour): they fill a model's config where the config leaves
+        them to the preset (a model takes the ones it knows).
 
         Example:
             >>> from toolkit.cameras import orbit_poses
             >>> cams = Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8)
             >>> SceneDataset(train=Split(cams), aabb=(-1, -1, -1, 1, 1, 1), background_model="directional").scene_config()
             {'aabb': [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0], 'background_model': 'directional'}
+            >>> SceneDataset(train=Split(cams), view_dependence=False).scene_config()
+            {'view_sh_degree': 0}
         """
         out = {}
         if self.aabb is not None:
             out["aabb"] = [float(v) for v in self.aabb]
         if self.background_model is not None:
             out["background_model"] = self.background_model
+        if self.view_dependence is False:
+            out["view_sh_degree"] = 0
         return out
 
     @property

@@ -4,8 +4,9 @@
 Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in CS180's own file, and
 ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
 ``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``, ``aabb``
-(the scene box, world units) and ``background_model`` (one of :data:`toolkit.fields.BACKGROUND_MODELS`;
-``"room"`` for a capture on a floor).
+(the scene box, world units), ``background_model`` (one of :data:`toolkit.fields.BACKGROUND_MODELS`;
+``"room"`` for a capture on a floor) and ``view_dependence`` (a boolean; ``False`` for a phone capture,
+whose photos do not support view-dependent colour: :class:`~toolkit.data.SceneDataset`).
 """
 
 from __future__ import annotations
@@ -195,12 +196,18 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         background_model = str(value.reshape(-1)[0]) if value.dtype.kind == "U" and value.size == 1 else None
         if background_model not in BACKGROUND_MODELS:
             raise ToolkitError(f"{path}: background_model must be one of {list(BACKGROUND_MODELS)}, got {value!r}")
+    view_dependence = None
+    if "view_dependence" in keys:
+        value = np.asarray(data["view_dependence"])
+        if value.dtype != np.bool_ or value.size != 1:
+            raise ToolkitError(f"{path}: view_dependence must be one boolean, got {value!r}")
+        view_dependence = bool(value.reshape(-1)[0])
     return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
-                        background_model=background_model, source=str(path))
+                        background_model=background_model, view_dependence=view_dependence, source=str(path))
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
-             K=None, near=None, far=None, aabb=None, background_model=None) -> Path:
+             K=None, near=None, far=None, aabb=None, background_model=None, view_dependence=None) -> Path:
     """Write a CS180-layout dataset (images as uint8, poses as float32, OpenCV axes).
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
@@ -243,6 +250,8 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         arrays["background_model"] = np.array(background_model)
     if aabb is not None:
         arrays["aabb"] = np.asarray(aabb, np.float32).reshape(6)
+    if view_dependence is not None:
+        arrays["view_dependence"] = np.array(bool(view_dependence))
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)
