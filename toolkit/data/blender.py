@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..cameras import Cameras, intrinsics_from_focal
+from ..cameras import Cameras
 from ..errors import ToolkitError
 from .dataset import SceneDataset, Split
 from .images import read_image, to_rgb
