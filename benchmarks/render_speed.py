@@ -32,8 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load(model_name: str, work_dir: Path):
-    import torch
-
     from toolkit.models import build_model
 
     ckpt = work_dir / model_name / "checkpoint.pt"

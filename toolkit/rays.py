@@ -17,7 +17,7 @@ import torch
 from kornia.geometry.camera.perspective import unproject_points
 from kornia.geometry.linalg import transform_points
 
-from ._checks import check_finite, check_last_dims, check_positive_int, check_rigid, check_tensor, value_checks_enabled
+from ._checks import check_finite, check_last_dims, check_positive_int, check_tensor, value_checks_enabled
 from .cameras import Cameras
 
 __all__ = [

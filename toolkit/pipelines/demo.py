@@ -61,8 +61,8 @@ def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int 
     from ..cameras import Cameras
 
     cams = Cameras.from_K(dataset.train.cameras.K[0], poses, dataset.train.cameras.height, dataset.train.cameras.width)
-    videos = render_path(model_, cams, dataset.near, dataset.far, out / "orbit", ("rgb", "depth"), acc_thresh=0.3,
-                         progress=progress)
+    render_path(model_, cams, dataset.near, dataset.far, out / "orbit", ("rgb", "depth"), acc_thresh=0.3,
+                progress=progress)
     return {
         "model": cfg["model"],
         "data": str(data_path),

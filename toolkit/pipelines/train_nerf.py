@@ -28,7 +28,6 @@ over the ranks' batches). ``docs/distributed.md`` describes what resuming by ano
 from __future__ import annotations
 
 import csv
-import math
 import signal
 import time
 from dataclasses import dataclass, field
