@@ -331,6 +331,20 @@ class VoxelField(nn.Module):
         self.register_buffer("grid_resolution", torch.tensor(self.resolution))
 
     @torch.no_grad()
+    def resampled_grids(self, aabb: Optional[Sequence[float]] = None) -> list:
+        """The grids :meth:`resample` onto ``aabb`` replaces: density and colour always, the view grid
+        only when the box moves (it keeps its vertex count through an upsample).
+
+        Example:
+            >>> f = VoxelField([-1, -1, -1, 1, 1, 1], resolution=4, sh_degree=0, view_sh_degree=1, view_resolution=2)
+            >>> len(f.resampled_grids()), len(f.resampled_grids([-1, -1, -1, 1, 1, 1])), len(f.resampled_grids([0, -1, -1, 1, 1, 1]))
+            (2, 2, 3)
+        """
+        grids = [self.density_grid, self.color_grid]
+        if self.view_grid is not None and aabb is not None and not torch.equal(check_aabb(aabb).to(self.aabb), self.aabb):
+            grids.append(self.view_grid)
+        return grids
+
     def resample(self, aabb: Optional[Sequence[float]] = None, resolution: Union[int, Sequence[int], None] = None,
                  chunk: int = 2 ** 18):
         """Move the grids onto a new box and/or resolution, keeping the field they hold (trilinear).
@@ -360,14 +374,12 @@ class VoxelField(nn.Module):
         def remap(table: torch.Tensor) -> torch.Tensor:
             return _remap_table(table, old_box, old_res, box, res, chunk)
 
-        grids = [(self.density_grid, res, remap), (self.color_grid, res, remap)]
-        if self.view_grid is not None and not torch.equal(box, old_box):
-            view_res = self.view_grid.resolution
-            grids.append((self.view_grid, view_res, lambda t: _remap_table(t, old_box, view_res, box, view_res, chunk)))
-        for grid, grid_res, grid_remap in grids:
+        for grid in self.resampled_grids(aabb):
+            grid_res = grid.resolution if grid is self.view_grid else res  # the view grid keeps its vertices
             # swapped, not .data-assigned: the parameter stays the object an optimiser holds, while
             # autograd sees a new leaf (a graph still alive keeps the old shape's gradient node)
-            new = nn.Parameter(grid_remap(grid.table.detach()), grid.table.requires_grad)
+            new = nn.Parameter(_remap_table(grid.table.detach(), old_box, grid.resolution, box, grid_res, chunk),
+                               grid.table.requires_grad)
             try:
                 torch.utils.swap_tensors(grid.table, new)
             except RuntimeError as e:

@@ -31,6 +31,7 @@ __all__ = [
     "transmittance_mask",
     "weights_and_termination",
     "accumulate",
+    "over_background",
     "pack_offsets",
     "render_rgb",
     "render_depth",
@@ -220,6 +221,20 @@ def render_opacity(weights: torch.Tensor, ray_indices: Optional[torch.Tensor] = 
     return accumulate(weights, None, ray_indices, num_rays)
 
 
+def over_background(rgb: torch.Tensor, opacity: torch.Tensor, background: Optional[torch.Tensor]) -> torch.Tensor:
+    """A composited colour ``(..., C)`` (over black) blended over ``background`` by the remaining
+    transmittance ``1 - opacity`` (``(..., 1)``); ``None``: black, ``rgb`` unchanged.
+
+    Example:
+        >>> over_background(torch.tensor([[0.5, 0.5, 0.0]]), torch.tensor([[0.5]]), torch.tensor([0.0, 0.0, 1.0]))
+        tensor([[0.5000, 0.5000, 0.5000]])
+    """
+    if background is None:
+        return rgb
+    bg = torch.as_tensor(background, dtype=rgb.dtype, device=rgb.device)
+    return rgb + (1.0 - opacity).clamp_min(0.0) * bg
+
+
 def render_rgb(weights: torch.Tensor, rgbs: torch.Tensor, background: Optional[torch.Tensor] = None,
                ray_indices: Optional[torch.Tensor] = None, num_rays: Optional[int] = None) -> torch.Tensor:
     """Composited colour ``sum_i w_i c_i``, blended over ``background`` by the remaining transmittance.
@@ -241,10 +256,9 @@ def render_rgb(weights: torch.Tensor, rgbs: torch.Tensor, background: Optional[t
     if rgbs.shape[:-1] != weights.shape:
         raise ValueError(f"rgbs must have shape (..., S, C) for weights (..., S), got {tuple(rgbs.shape)} and {tuple(weights.shape)}")
     rgb = accumulate(weights, rgbs, ray_indices, num_rays)
-    if background is not None:
-        bg = torch.as_tensor(background, dtype=weights.dtype, device=weights.device)
-        rgb = rgb + (1.0 - render_opacity(weights, ray_indices, num_rays)).clamp_min(0.0) * bg
-    return rgb
+    if background is None:
+        return rgb
+    return over_background(rgb, render_opacity(weights, ray_indices, num_rays), background)
 
 
 def render_depth(

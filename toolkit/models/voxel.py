@@ -27,7 +27,7 @@ from .._checks import check_aabb, check_nonnegative_int
 from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
-from ..rendering import RENDER_OUTPUTS, accumulate, volume_weights, weights_and_termination
+from ..rendering import RENDER_OUTPUTS, accumulate, over_background, volume_weights, weights_and_termination
 from .mlp import RadianceFieldModel
 
 __all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "starts_coarse", "VOXEL_DEFAULTS",
@@ -225,11 +225,7 @@ class VoxelModel(RadianceFieldModel):
         d = F.normalize(rays.directions, dim=-1)
         surface = torch.addcmul(rays.origins, rays.directions, depth)
         logit = torch.logit((fg / a).clamp(1e-5, 1.0 - 1e-5)) + self.field.view_logits(surface, d)
-        out = acc * torch.sigmoid(logit)
-        bg = background if background is not None else self.renderer.background
-        if bg is not None:
-            out = out + (1.0 - acc).clamp_min(0.0) * torch.as_tensor(bg, dtype=out.dtype, device=out.device)
-        return out
+        return over_background(acc * torch.sigmoid(logit), acc, background if background is not None else self.renderer.background)
 
     def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
         """Colour MSE, plus ``sparsity_weight * mean(alpha)`` over the evaluated samples when training.
@@ -306,18 +302,14 @@ class VoxelModel(RadianceFieldModel):
         return new.tolist()
 
     def _resample(self, aabb, resolution, optimizer) -> None:
-        view = self.field.view_grid
-        moved = aabb is not None and not torch.equal(torch.as_tensor(aabb).to(self.field.aabb), self.field.aabb)
+        replaced = self.field.resampled_grids(aabb)
         self.field.resample(aabb, resolution)
         if optimizer is not None:
             # Adam starts afresh on the new tables (as DVGO does): moments carried over from larger
             # voxels, whose gradients summed more samples, would hold the finer grid's steps far
             # below the lr for hundreds of steps (measured: docs/performance.md)
-            tables = [self.field.density_grid.table, self.field.color_grid.table]
-            if view is not None and moved:  # the view grid is resampled only when the box moves
-                tables.append(view.table)
-            for p in tables:
-                optimizer.state.pop(p, None)
+            for grid in replaced:
+                optimizer.state.pop(grid.table, None)
 
     def _fit_occupancy_to_box(self) -> None:
         """The occupancy grid over the field's box, its step size the box diagonal over the samples."""
