@@ -114,7 +114,7 @@ def main() -> None:
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "lego_200x200.npz"))
     p.add_argument("--models", nargs="+", default=["vanilla", "hierarchical", "fast"])
     p.add_argument("--seconds", type=float, default=300.0, help="training wall-clock budget per model")
-    p.add_argument("--val-views", type=int, default=3, help="val images rendered at each mark")
+    p.add_argument("--val-views", type=int, default=10, help="val images rendered at each mark (10: all of Lego's)")
     p.add_argument("--marks", type=float, nargs="+", help=f"training-time marks in seconds (default {MARKS})")
     p.add_argument("--threads", type=int, default=torch_threads_default())
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
