@@ -17,12 +17,15 @@ never by probing attributes:
 ``model.loss_dict(outputs, target)``                    named scalar losses; the trainer sums them
 ``model.render_rays(rays, outputs, chunk)``             no-grad chunked render of any bundle shape
 ``model.render_image(cameras, index, near, far, ...)``  one camera's ``(H, W, C)`` images
+``model.samples_evaluated()``                           field evaluations the last forward made
+                                                        (``None``: not counted); the trainer's
+                                                        ``batch_samples`` sizes its batches by it
 =====================================================  ===========================================
 """
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, Optional
 
 import torch
 from torch import nn
@@ -75,6 +78,10 @@ class Model(nn.Module):
     def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:
         """Named scalar losses of a training forward pass; ``"rgb"`` is the colour MSE (reported as PSNR)."""
         return {"rgb": F.mse_loss(outputs["rgb"], target)}
+
+    def samples_evaluated(self) -> Optional[int]:
+        """How many samples the last forward evaluated its field on (``None``: this model does not count)."""
+        return None
 
     @torch.no_grad()
     def render_rays(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), chunk: int = 8192, background=None) -> dict:

@@ -162,6 +162,7 @@ class RadianceFieldModel(Model):
         self.step = 0  # the training step, as before_step last saw it
         self._early_stop_skip_until = {"coarse": 0, "fine": 0}
         self.early_stop_drop = {}  # per pass: the share of samples its last pre-pass dropped
+        self._samples_evaluated = 0  # field evaluations of the last forward, every pass (samples_evaluated)
         self.grad_chunk = check_nonnegative_int("grad_chunk", grad_chunk)
         self.field = field
         self.fine_field = fine_field
@@ -197,6 +198,7 @@ class RadianceFieldModel(Model):
     def render_pass(self, field, rays: RayBundle, samples: RaySamples, outputs, background) -> dict:
         """Query ``field`` on ``samples`` and render ``outputs`` (weights always included)."""
         need_rgb = "rgb" in outputs
+        self._samples_evaluated += samples.t_starts.numel() if samples.mask is None else int(samples.mask.sum())
         out = query_field(field, samples, need_rgb=need_rgb, grad_chunk=self.grad_chunk)
         weights = volume_weights(out.density, samples.deltas)
         result = self.renderer(out.density, out.rgb, samples, outputs=tuple(outputs), background=background, weights=weights)
@@ -224,9 +226,14 @@ class RadianceFieldModel(Model):
         if isinstance(self.sample_filter, OccupancyGrid):
             self.sample_filter.update(step, self.field.density)
 
+    def samples_evaluated(self) -> int:
+        """The samples the last forward queried its fields on (coarse and fine passes; not the pre-passes)."""
+        return self._samples_evaluated
+
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
         outputs = tuple(outputs)
         rays = rays.flatten()
+        self._samples_evaluated = 0
         if "rgb" in outputs:
             background = self.ray_background(rays, background)
         samples = self.sampler(rays, generator=generator)
@@ -348,15 +355,22 @@ NERF_DEFAULTS = {
     "grad_chunk": 0,
     # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over the run
     "batch_rays": 4096,
+    # with the filter, a step's field evaluations the trainer aims at (0: always batch_rays rays):
+    # fewer rays while the occupancy grid still holds most of the box (64 samples a ray: 640 rays),
+    # batch_rays once it is carved (about 9 a ray); toolkit.pipelines.train_nerf.next_batch.
+    # Measured on Lego, 1 thread, 10 minutes: 16.3 against 11.6 dB at 5 minutes (docs/performance.md)
+    "batch_samples": 40960,
     "lr": 5e-4,
     "lr_final": 5e-5,
 }
 
 # what a config written before a setting existed means by its absence (a checkpoint of the reference
 # path, from before the MLP presets had a sample filter, is rebuilt without one)
-MLP_LEGACY_SETTINGS = {"occupancy": False}
+MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0}
 
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
     "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),
-    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128, grad_chunk=131072), _build_hierarchical),
+    # hierarchical keeps a fixed batch until a batch_samples target is measured for it (its fine pass
+    # evaluates most of its 192 samples a ray even in a carved box)
+    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128, grad_chunk=131072, batch_samples=0), _build_hierarchical),
 }

@@ -52,7 +52,9 @@ from .run_folder import guarded
 
 __all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
 
-METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr")
+METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays")
+# with a batch_samples target, a step draws no fewer rays than this share of batch_rays
+MIN_BATCH_SHARE = 1.0 / 16
 
 
 @dataclass
@@ -122,6 +124,25 @@ def budget_fraction(step: int, seconds: float, steps: Optional[int], minutes: Op
     if minutes:
         fracs.append(seconds / (60.0 * minutes))
     return min(max(fracs), 1.0)
+
+
+def next_batch(batch_samples: int, rays: int, evaluated: Optional[int], cap: int) -> int:
+    """The rays of the next step under a ``batch_samples`` target (nerfacc's dynamic batch): as many
+    as make ``batch_samples`` field evaluations at the last step's samples per ray, within
+    ``[cap * MIN_BATCH_SHARE, cap]``. While the occupancy grid still holds most of the box, a ray
+    costs many evaluations and steps are small and cheap; once it is carved, they grow to ``cap``.
+
+    Example:
+        >>> next_batch(32768, 512, 512 * 64, 4096), next_batch(32768, 1024, 1024 * 4, 4096), next_batch(32768, 512, 0, 4096)
+        (512, 4096, 4096)
+    """
+    low = max(1, int(cap * MIN_BATCH_SHARE))
+    if evaluated is None:
+        return cap
+    per_ray = evaluated / max(rays, 1)
+    if per_ray <= 0:
+        return cap
+    return int(min(cap, max(low, round(batch_samples / per_ray))))
 
 
 def lr_at(cfg: dict, fraction: float) -> float:
@@ -198,7 +219,8 @@ def train_nerf(
         dataset: the scene (needs a train split; val images for validation).
         config: a model config (``{"model": name, **settings}``; missing settings take the preset's
             defaults, :func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and ``lr_final``
-            are read from it. The dataset's scene box (``dataset.aabb``) and background fill the
+            are read from it, and ``batch_samples`` where the preset has it: a step's target of
+            field evaluations, which sizes each step's batch (:func:`next_batch`, ``batch_rays`` at most). The dataset's scene box (``dataset.aabb``) and background fill the
             model's settings it knows (``aabb``, ``background_model``, ``background``; see
             :meth:`~toolkit.data.SceneDataset.scene_config`) when ``config`` does not set them.
         out_dir: where metrics, renders and the checkpoint go.
@@ -233,7 +255,7 @@ def train_nerf(
         >>> out = tempfile.mkdtemp()
         >>> r = train_nerf(ds, cfg, out, steps=2, val_every=2, progress=False)
         >>> r.step, sorted(os.listdir(out)), list(r.history[-1])
-        (2, ['checkpoint.pt', 'metrics.csv', 'psnr.png', 'val'], ['step', 'seconds', 'loss', 'train_psnr', 'val_psnr', 'lr'])
+        (2, ['checkpoint.pt', 'metrics.csv', 'psnr.png', 'val'], ['step', 'seconds', 'loss', 'train_psnr', 'val_psnr', 'lr', 'rays'])
     """
     if steps is None and minutes is None:
         raise ValueError("give steps or minutes (or both)")
@@ -320,7 +342,15 @@ def train_nerf(
     schedule_steps, schedule_minutes = (lr_decay_steps, None) if lr_decay_steps else (steps, minutes)
     if lr_decay_minutes:
         schedule_steps, schedule_minutes = lr_decay_steps, lr_decay_minutes
-    batch = int(cfg["batch_rays"])
+    batch_cap = int(cfg["batch_rays"])
+    batch_samples = int(cfg.get("batch_samples") or 0)
+    if batch_samples < 0:
+        raise ToolkitError(f"batch_samples must be >= 0 (0: a fixed batch_rays), got {batch_samples}")
+    if not cfg.get("occupancy", True):  # the reference path (no sample filter) keeps the seeds' fixed batch
+        batch_samples = 0
+    # a batch_samples target starts as if every one of a ray's samples were evaluated
+    batch = batch_cap if not batch_samples else int(ckpt.get("batch_rays_now", 0) if ckpt else 0) or \
+        next_batch(batch_samples, 1, int(cfg.get("num_samples", 64)), batch_cap)
     scene = {
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
         "K": train.cameras.K[0].cpu(), "train_c2ws": train.cameras.c2w.cpu(), "data": data_path or dataset.source,
@@ -341,7 +371,7 @@ def train_nerf(
         payload = {
             "config": cfg, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "seconds": seconds, "history": history, "scene": scene, "generator_state": generator.get_state(),
-            "torch_rng_state": torch.get_rng_state(), "world_size": dist.world_size(),
+            "torch_rng_state": torch.get_rng_state(), "world_size": dist.world_size(), "batch_rays_now": batch,
             **({"generator_states": states} if states else {}),
         }
         if correction is not None:
@@ -388,17 +418,21 @@ def train_nerf(
             if correction is not None and pose_cfg.get("zero_mean"):
                 correction.remove_common_motion_()
             completed = step
+            rays_drawn = batch
+            if batch_samples:
+                batch = next_batch(batch_samples, batch, model.samples_evaluated(), batch_cap)
             seconds += time.perf_counter() - t0
             due = checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60.0 * checkpoint_minutes
-            if dist.is_distributed():  # rank 0's clock decides the budget, the schedule and timed checkpoints
-                seconds, due = dist.broadcast_floats(seconds, float(due))
+            if dist.is_distributed():  # rank 0's clock decides the budget, the schedule, timed checkpoints, the batch
+                seconds, due, batch = dist.broadcast_floats(seconds, float(due), float(batch))
+                batch = int(batch)
             last = step == steps or (minutes is not None and seconds >= minutes * 60)
             is_val = has_val and (step % val_every == 0 or last)  # the final step is always validated
             if step % log_every == 0 or is_val or step == 1:
                 loss_value, mse_value = dist.all_mean(loss.item(), mse.item())
             if (step % log_every == 0 or is_val or step == 1) and dist.is_main():
                 row = {"step": step, "seconds": round(seconds, 3), "loss": loss_value, "train_psnr": round(mse_to_psnr(mse_value), 3),
-                       "val_psnr": None, "lr": float(f"{lr:.6g}")}
+                       "val_psnr": None, "lr": float(f"{lr:.6g}"), "rays": rays_drawn}
                 if is_val:
                     val_cams = None if correction is None else aligned_val_cameras(correction, train.cameras, dataset)
                     extras: dict = {}
