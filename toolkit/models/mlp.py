@@ -358,7 +358,8 @@ NERF_DEFAULTS = {
     # with the filter, a step's field evaluations the trainer aims at (0: always batch_rays rays):
     # fewer rays while the occupancy grid still holds most of the box (64 samples a ray: 640 rays),
     # batch_rays once it is carved (about 9 a ray); toolkit.pipelines.train_nerf.next_batch.
-    # Measured on Lego, 1 thread, 10 minutes: 16.3 against 11.6 dB at 5 minutes (docs/performance.md)
+    # Measured on Lego side by side, 1 thread each: 16.33 against 12.04 dB at 5 minutes, 17.65 against
+    # 13.78 at 10; alone on 2 threads 22.25 dB at 20 minutes (docs/performance.md)
     "batch_samples": 40960,
     "lr": 5e-4,
     "lr_final": 5e-5,
