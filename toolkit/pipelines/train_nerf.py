@@ -1,6 +1,7 @@
 """Train a radiance-field model on a :class:`~toolkit.data.SceneDataset`, with curves and checkpoints.
 
-Every step draws ``batch_rays`` rays at random over all pixels of all training images, renders them
+Every step draws ``batch_rays`` rays at random over all pixels of all training images (or, with a
+``batch_samples`` target, the rays that make that many field evaluations: :func:`next_batch`), renders them
 and takes an Adam step on the sum of the model's :meth:`~toolkit.models.Model.loss_dict` (the colour
 MSE, plus the coarse pass's MSE or a regulariser where the model has one). The learning rate decays
 exponentially from ``lr`` to ``lr_final`` over the run's budget: the fraction of the step budget or
@@ -8,9 +9,9 @@ of the time budget spent, whichever is larger, so a time-budgeted run also ends 
 
 Written to ``out_dir``:
 
-* ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr,lr`` (``seconds``: wall-clock seconds
+* ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr,lr,rays`` (``seconds``: wall-clock seconds
   spent training since the run began, validation and I/O excluded; ``val_psnr`` empty except on
-  validation steps; ``lr`` the step's base learning rate);
+  validation steps; ``lr`` the step's base learning rate; ``rays`` the step's batch);
 * ``checkpoint.pt`` every ``checkpoint_every`` steps and every ``checkpoint_minutes`` of wall
   clock, whichever comes first (atomic; ``weights_only`` loadable; model
   config, optimizer state, step, seconds, metric history and RNG states): ``resume=True`` continues
@@ -50,7 +51,7 @@ from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_check
                             log_corrections, make_camera_correction, refined_scene)
 from .run_folder import guarded
 
-__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "METRICS_COLUMNS"]
+__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "next_batch", "METRICS_COLUMNS"]
 
 METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays")
 # with a batch_samples target, a step draws no fewer rays than this share of batch_rays
@@ -220,8 +221,9 @@ def train_nerf(
         config: a model config (``{"model": name, **settings}``; missing settings take the preset's
             defaults, :func:`toolkit.models.model_config`); ``batch_rays``, ``lr`` and ``lr_final``
             are read from it, and ``batch_samples`` where the preset has it: a step's target of
-            field evaluations, which sizes each step's batch (:func:`next_batch`, ``batch_rays`` at most). The dataset's scene box (``dataset.aabb``) and background fill the
-            model's settings it knows (``aabb``, ``background_model``, ``background``; see
+            field evaluations, which sizes each step's batch (:func:`next_batch`, ``batch_rays`` at
+            most; the reference path, ``occupancy: false``, keeps ``batch_rays``). The dataset's
+            scene box (``dataset.aabb``) and background fill the model's settings it knows (``aabb``, ``background_model``, ``background``; see
             :meth:`~toolkit.data.SceneDataset.scene_config`) when ``config`` does not set them.
         out_dir: where metrics, renders and the checkpoint go.
         steps, minutes: the budget (either may be ``None``, not both).
