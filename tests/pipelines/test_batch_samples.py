@@ -42,12 +42,12 @@ def test_the_mlp_presets_count_every_pass():
 
 
 def test_a_step_draws_the_rays_that_make_the_target(tmp_path):
-    # with the filter: the first step guesses every sample of a ray evaluated (32 / 4 = 8 rays), the
-    # next ones draw what the last step's evaluations per ray make (rays missing the box cost nothing)
+    # with the filter: the first step draws the smallest batch (64 / 16 = 4 rays), the next ones what
+    # the last step's evaluations per ray make (rays that miss the box cost nothing)
     cfg = dict(TINY, occupancy=True, occupancy_resolution=4, batch_samples=32)
     result = train_nerf(_dataset(), cfg, tmp_path, steps=3, log_every=1, progress=False)
     rays = [r["rays"] for r in result.history]
-    assert rays[0] == 8 and all(4 <= n <= 64 for n in rays)
+    assert rays[0] == 4 and all(4 <= n <= 64 for n in rays)
     expected = next_batch(32, rays[-1], result.model.samples_evaluated(), 64)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["batch_rays_now"] == expected
     with open(tmp_path / "metrics.csv") as fh:
@@ -86,10 +86,11 @@ def test_the_batch_grows_as_the_rays_get_cheaper_and_survives_a_resume(tmp_path,
     defaults = {"batch_rays": 4096, "batch_samples": 32768, "num_samples": 64, "lr": 1e-2, "lr_final": 1e-2}
     monkeypatch.setitem(MODEL_PRESETS, "carving", (defaults, _Carving))
     result = train_nerf(_dataset(), {"model": "carving"}, tmp_path, steps=3, log_every=1, progress=False)
-    assert [r["rays"] for r in result.history] == [512, 512, 512]
+    # the first step draws the smallest batch (4096 / 16), then 32768 / 64 rays
+    assert [r["rays"] for r in result.history] == [256, 512, 512]
     result = train_nerf(_dataset(), {"model": "carving"}, tmp_path, steps=6, log_every=1, progress=False, resume=True)
     # step 4 is the first cheap one: it still drew 512 rays, then the batch grows to its cap
-    assert [r["rays"] for r in result.history] == [512, 512, 512, 512, 4096, 4096]
+    assert [r["rays"] for r in result.history] == [256, 512, 512, 512, 4096, 4096]
 
 
 def test_next_batch_keeps_to_its_bounds():

@@ -51,7 +51,8 @@ from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_check
                             log_corrections, make_camera_correction, refined_scene)
 from .run_folder import guarded
 
-__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "next_batch", "METRICS_COLUMNS"]
+__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "next_batch", "smallest_batch",
+           "METRICS_COLUMNS"]
 
 METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays")
 # with a batch_samples target, a step draws no fewer rays than this share of batch_rays
@@ -127,6 +128,12 @@ def budget_fraction(step: int, seconds: float, steps: Optional[int], minutes: Op
     return min(max(fracs), 1.0)
 
 
+def smallest_batch(cap: int) -> int:
+    """The fewest rays a step draws under a ``batch_samples`` target (and its first step's batch):
+    ``cap * MIN_BATCH_SHARE``, at least 1."""
+    return max(1, int(cap * MIN_BATCH_SHARE))
+
+
 def next_batch(batch_samples: int, rays: int, evaluated: Optional[int], cap: int) -> int:
     """The rays of the next step under a ``batch_samples`` target (nerfacc's dynamic batch): as many
     as make ``batch_samples`` field evaluations at the last step's samples per ray, within
@@ -137,7 +144,7 @@ def next_batch(batch_samples: int, rays: int, evaluated: Optional[int], cap: int
         >>> next_batch(32768, 512, 512 * 64, 4096), next_batch(32768, 1024, 1024 * 4, 4096), next_batch(32768, 512, 0, 4096)
         (512, 4096, 4096)
     """
-    low = max(1, int(cap * MIN_BATCH_SHARE))
+    low = smallest_batch(cap)
     if evaluated is None:
         return cap
     per_ray = evaluated / max(rays, 1)
@@ -350,9 +357,9 @@ def train_nerf(
         raise ToolkitError(f"batch_samples must be >= 0 (0: a fixed batch_rays), got {batch_samples}")
     if not cfg.get("occupancy", True):  # the reference path (no sample filter) keeps the seeds' fixed batch
         batch_samples = 0
-    # a batch_samples target starts as if every one of a ray's samples were evaluated
+    # a batch_samples target starts at its smallest batch (nothing is known of a ray's cost yet)
     batch = batch_cap if not batch_samples else int(ckpt.get("batch_rays_now", 0) if ckpt else 0) or \
-        next_batch(batch_samples, 1, int(cfg.get("num_samples", 64)), batch_cap)
+        smallest_batch(batch_cap)
     scene = {
         "near": dataset.near, "far": dataset.far, "height": train.cameras.height, "width": train.cameras.width,
         "K": train.cameras.K[0].cpu(), "train_c2ws": train.cameras.c2w.cpu(), "data": data_path or dataset.source,
