@@ -86,7 +86,8 @@ def plot(rows, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     models = list(dict.fromkeys(r["model"] for r in rows))  # in the order they ran
-    many = len(models) > 4  # the legend goes below the axes, where it hides no curve
+    # many curves or long labels: the legend goes below the axes, where it hides no curve
+    many = len(models) > 4 or max(len(m) for m in models) > 30
     fig, ax = plt.subplots(figsize=(7.5, 4.2 + (0.22 * len(models) if many else 0.0)))
     colours = plt.cm.tab20.colors if len(models) > 10 else plt.cm.tab10.colors
     for i, model in enumerate(models):
