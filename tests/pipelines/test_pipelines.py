@@ -74,7 +74,7 @@ def test_fit_image_sweep_writes_table_and_figure(tmp_path):
 
 def test_train_metrics_checkpoint_and_renders(trained):
     rows = read_csv(trained / "metrics.csv")
-    assert list(rows[0]) == ["step", "seconds", "loss", "train_psnr", "val_psnr", "lr"]
+    assert list(rows[0]) == ["step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays"]
     val = [r for r in rows if r["val_psnr"]]
     assert [int(r["step"]) for r in val] == [15, 30]
     ckpt = torch.load(trained / "checkpoint.pt", weights_only=True)
