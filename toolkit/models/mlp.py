@@ -353,7 +353,8 @@ NERF_DEFAULTS = {
     # with the filter on, more samples than this under autograd are evaluated in checkpointed chunks
     # (bounds training memory while the grid is still all occupied; 0: never)
     "grad_chunk": 0,
-    # training defaults (CS180): 4096 rays a step, Adam 5e-4 decaying by 10x over the run
+    # training defaults (CS180): 4096 rays a step, Adam 5e-4 (the seeds keep it constant), here
+    # decaying by 2x over the run
     "batch_rays": 4096,
     # with the filter, a step's field evaluations the trainer aims at (0: always batch_rays rays):
     # fewer rays while the occupancy grid still holds most of the box (64 samples a ray: 640 rays),
@@ -362,7 +363,9 @@ NERF_DEFAULTS = {
     # 13.78 at 10; alone on 2 threads 22.25 dB at 20 minutes (docs/performance.md)
     "batch_samples": 40960,
     "lr": 5e-4,
-    "lr_final": 5e-5,
+    # 2x, not 10x: over a 20-minute run on a CPU (about 1600 steps) a 10x decay had the train PSNR flat
+    # from step 1000; on Lego, alone on 2 threads, 22.25 -> 24.04 dB at 20 minutes (docs/performance.md)
+    "lr_final": 2.5e-4,
 }
 
 # what a config written before a setting existed means by its absence (a checkpoint of the reference
