@@ -29,7 +29,7 @@ from .encodings import _C0, DenseGrid, SinusoidalEncoding, grid_corners, spheric
 from .rendering import volume_weights
 
 __all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "DirectionalBackground", "GroundBackground",
-           "ContractedBackground", "contract", "get_density_activation", "BACKGROUND_MODELS", "BACKGROUND_DEFAULTS",
+           "ContractedBackground", "contract", "get_density_activation", "field_frame", "BACKGROUND_MODELS", "BACKGROUND_DEFAULTS",
            "background_field"]
 
 #: what a model may put outside its scene box (``background_model``): nothing (a colour), a colour by
@@ -156,6 +156,31 @@ def get_density_activation(name: str):
     raise ValueError(f"density activation must be 'relu' or 'softplus', got {name!r}")
 
 
+def field_frame(aabb, extent: Optional[float]) -> tuple[tuple[float, float, float], float]:
+    """The ``(center, scale)`` of a network frame in which the scene box ``aabb`` spans ``extent``.
+
+    The box's centre goes to the origin and its largest half-width to ``extent``: an MLP's
+    positional encoding and density then see every scene at the size the network was tuned on.
+    ``extent=None`` keeps world units.
+
+    Example:
+        >>> field_frame([-1.5, -1.5, -1.5, 1.5, 1.5, 1.5], 1.5)   # Lego's box: world units
+        ((0.0, 0.0, 0.0), 1.0)
+        >>> field_frame([0.0, 0.0, 0.0, 0.5, 0.25, 0.125], 1.5)   # a capture in metres
+        ((0.25, 0.125, 0.0625), 6.0)
+    """
+    if extent is None:
+        return (0.0, 0.0, 0.0), 1.0
+    extent = float(extent)
+    if not (math.isfinite(extent) and extent > 0):
+        raise ValueError(f"field_extent must be a number > 0 or null, got {extent!r}")
+    check_aabb(aabb)
+    box = [float(v) for v in torch.as_tensor(aabb, dtype=torch.float64).flatten()]
+    center = tuple((lo + hi) / 2 for lo, hi in zip(box[:3], box[3:]))
+    half = max(hi - lo for lo, hi in zip(box[:3], box[3:])) / 2
+    return center, extent / half
+
+
 class NeRFField(nn.Module):
     """NeRF's radiance MLP: position (and view direction) to density and colour.
 
@@ -170,6 +195,11 @@ class NeRFField(nn.Module):
         width, depth, skips: the trunk (256, 8, ``(4,)``).
         density_activation: ``"relu"`` or ``"softplus"``.
         view_dependent: condition colour on the view direction.
+        center, scale: the network's own frame: it encodes ``(x - center) * scale`` and returns
+            ``scale`` times its density, so that density stays per world unit (the defaults: world
+            units). A scene of any size then looks to the network like one of the size it was tuned
+            on: the same field in a world ``k`` times larger, with ``scale / k``, renders the same
+            colours and ``k`` times the depth (:func:`field_frame` gives the frame of a scene box).
 
     Shapes: ``positions (..., 3)``, ``directions (..., 3)`` (unit) ->
     :class:`FieldOutputs` with ``density (...)`` and ``rgb (..., 3)``.
@@ -190,8 +220,17 @@ class NeRFField(nn.Module):
         skips: Sequence[int] = (4,),
         density_activation: str = "relu",
         view_dependent: bool = True,
+        center: Sequence[float] = (0.0, 0.0, 0.0),
+        scale: float = 1.0,
     ):
         super().__init__()
+        center = tuple(float(c) for c in center)
+        if len(center) != 3 or not all(math.isfinite(c) for c in center):
+            raise ValueError(f"center must be three finite numbers, got {center!r}")
+        if not (math.isfinite(float(scale)) and float(scale) > 0):
+            raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
+        # plain numbers, not buffers: the frame comes from the config, and older checkpoints load as they are
+        self.center, self.scale = center, float(scale)
         self.position_encoding = SinusoidalEncoding(3, position_frequencies)
         self.trunk = MLP(self.position_encoding.out_dim, width, depth, skips=skips)
         self.density_head = nn.Linear(width, 1)
@@ -212,8 +251,11 @@ class NeRFField(nn.Module):
 
     def _trunk(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_last_dims("positions", positions, (3,))
+        if self.center != (0.0, 0.0, 0.0) or self.scale != 1.0:
+            positions = (positions - positions.new_tensor(self.center)) * self.scale
         h = self.trunk(self.position_encoding(positions))
-        return h, self._density_act(self.density_head(h))[..., 0]
+        sigma = self._density_act(self.density_head(h))[..., 0]
+        return h, sigma * self.scale if self.scale != 1.0 else sigma
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """Density ``(...)`` at ``positions`` ``(..., 3)``; the colour branch is not run."""

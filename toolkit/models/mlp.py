@@ -31,7 +31,7 @@ from torch.nn import functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .._checks import check_aabb, check_nonnegative_int
-from ..fields import BACKGROUND_DEFAULTS, FieldOutputs, NeRFField, background_field
+from ..fields import BACKGROUND_DEFAULTS, FieldOutputs, NeRFField, background_field, field_frame
 from ..occupancy import OccupancyGrid, sample_spacing
 from ..rays import RayBundle
 from ..rendering import VolumeRenderer, volume_weights
@@ -259,6 +259,7 @@ class RadianceFieldModel(Model):
 
 
 def _nerf_field(cfg: dict) -> NeRFField:
+    center, scale = field_frame(cfg["aabb"], cfg["field_extent"])
     return NeRFField(
         position_frequencies=cfg["position_frequencies"],
         direction_frequencies=cfg["direction_frequencies"],
@@ -267,6 +268,8 @@ def _nerf_field(cfg: dict) -> NeRFField:
         skips=tuple(s for s in cfg["skips"] if 0 < s < cfg["depth"]),  # a skip past the last layer is dropped
         density_activation=cfg["density_activation"],
         view_dependent=cfg["view_dependent"],
+        center=center,
+        scale=scale,
     )
 
 
@@ -342,6 +345,10 @@ NERF_DEFAULTS = {
     # the reference path, every one of the num_samples samples on [near, far] evaluated
     "occupancy": True,
     "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
+    # the network sees the box centred and its largest half-width as this many of its units (1.5:
+    # Lego's box, on which it sees world units, as the seeds' network does); a capture in metres is
+    # scaled up to the same size, densities scaled back (toolkit.fields.field_frame); null: world units
+    "field_extent": 1.5,
     "occupancy_resolution": 64,
     "occupancy_alpha_threshold": 1e-3,
     "occupancy_decay": 0.95,
@@ -370,7 +377,7 @@ NERF_DEFAULTS = {
 
 # what a config written before a setting existed means by its absence (a checkpoint of the reference
 # path, from before the MLP presets had a sample filter, is rebuilt without one)
-MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0}
+MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0, "field_extent": None}
 
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
     "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),

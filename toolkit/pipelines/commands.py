@@ -177,6 +177,9 @@ def validate_config(cfg: dict) -> dict:
                 raise ToolkitError(f"--set upsample_steps must be a list of distinct steps (integers >= 1), got {v!r}")
             if not v and starts_coarse(cfg):
                 raise ToolkitError("--set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
+        elif k == "field_extent":
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0):
+                raise ToolkitError(f"--set field_extent must be a positive number or null (world units), got {v!r}")
         elif k == "skips":
             if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
                 raise ToolkitError(f"--set skips must be a list of layer indices (integers >= 0), got {v!r}")
