@@ -47,7 +47,8 @@ def test_npz_layout(tmp_path):
     save_dataset(p, data)
     with np.load(p) as z:
         assert set(z.files) == {"images_train", "c2ws_train", "images_val", "c2ws_val", "c2ws_test", "focal", "K",
-                                "near", "far", "aabb", "background_model", "view_dependence"}
+                                "near", "far", "aabb", "background_model", "view_dependence", "grid_lr_scale"}
+        assert float(z["grid_lr_scale"]) == pytest.approx(0.3)
         assert str(z["background_model"]) == "room"
         assert z["view_dependence"].dtype == np.bool_ and not bool(z["view_dependence"])
     json.dumps(report)  # JSON-ready

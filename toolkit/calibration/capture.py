@@ -15,7 +15,8 @@ and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5
 ``background_model`` (``"room"``: outside the box, a contracted 3D room whose rays going down end
 on the floor z = 0; see :class:`toolkit.fields.ContractedBackground`), ``view_dependence``
 (``False``: models train diffuse colour; ``--set view_sh_degree=2`` still turns the fast model's
-view grid on).
+view grid on), ``grid_lr_scale`` (0.3: the fast model's lr relative to its preset's; ``--set
+grid_lr_scale=1`` restores it).
 """
 
 from __future__ import annotations
@@ -495,6 +496,10 @@ def capture_dataset(
         # phone photos differ in exposure and carry their tag's pose error: a view-dependent term
         # fits those instead of the scene (capture_mouse, equal steps: -0.2 dB val; docs/capture.md)
         "view_dependence": np.array(False),
+        # and the fast model's grids learn at 0.3 of its lr: at the preset's, the val PSNR peaks in
+        # the first minute and falls while the grids fit those differences (capture_mouse, 5 minutes:
+        # 19.79 dB val against 19.43; docs/capture.md)
+        "grid_lr_scale": np.float32(0.3),
     }
     n_photos = len(paths)
     report = {

@@ -56,6 +56,10 @@ class SceneDataset:
             photo's exposure and pose error, not the scene; on ``capture_mouse`` the fast model's
             view grid cost 0.2 dB val at equal steps, docs/capture.md). ``False`` turns the fast
             model's view grid off (``view_sh_degree = 0``).
+        grid_lr_scale: the ``fast`` model's learning rate relative to its preset's, or ``None`` (the
+            preset's). A phone capture asks for ``0.3``: its val PSNR peaks early and then falls as
+            the grids fit what differs from photo to photo (capture_mouse, 5 minutes: 19.8 dB against
+            19.4 at the preset's lr; docs/capture.md).
         source: where it was loaded from.
 
     Example:
@@ -75,6 +79,7 @@ class SceneDataset:
     aabb: Optional[tuple] = None
     background_model: Optional[str] = None
     view_dependence: Optional[bool] = None
+    grid_lr_scale: Optional[float] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
 
@@ -94,8 +99,8 @@ class SceneDataset:
             >>> cams = Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8)
             >>> SceneDataset(train=Split(cams), aabb=(-1, -1, -1, 1, 1, 1), background_model="directional").scene_config()
             {'aabb': [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0], 'background_model': 'directional'}
-            >>> SceneDataset(train=Split(cams), view_dependence=False).scene_config()
-            {'view_sh_degree': 0}
+            >>> SceneDataset(train=Split(cams), view_dependence=False, grid_lr_scale=0.3).scene_config()
+            {'view_sh_degree': 0, 'grid_lr_scale': 0.3}
         """
         out = {}
         if self.aabb is not None:
@@ -104,6 +109,8 @@ class SceneDataset:
             out["background_model"] = self.background_model
         if self.view_dependence is False:
             out["view_sh_degree"] = 0
+        if self.grid_lr_scale is not None:
+            out["grid_lr_scale"] = float(self.grid_lr_scale)
         return out
 
     @property

@@ -5,8 +5,9 @@ Poses are camera-to-world in **OpenCV axes** (the camera looks down +z), as in C
 ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. Optional keys the toolkit also writes and reads:
 ``K`` (3x3, for a principal point off the centre or ``fx != fy``), ``near`` and ``far``, ``aabb``
 (the scene box, world units), ``background_model`` (one of :data:`toolkit.fields.BACKGROUND_MODELS`;
-``"room"`` for a capture on a floor) and ``view_dependence`` (a boolean; ``False`` for a phone capture,
-whose photos do not support view-dependent colour: :class:`~toolkit.data.SceneDataset`).
+``"room"`` for a capture on a floor), ``view_dependence`` (a boolean; ``False`` for a phone capture,
+whose photos do not support view-dependent colour: :class:`~toolkit.data.SceneDataset`) and
+``grid_lr_scale`` (a number > 0: the ``fast`` model's lr relative to its preset's; 0.3 for a phone capture).
 """
 
 from __future__ import annotations
@@ -202,12 +203,19 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         if value.dtype != np.bool_ or value.size != 1:
             raise ToolkitError(f"{path}: view_dependence must be one boolean, got {value!r}")
         view_dependence = bool(value.reshape(-1)[0])
+    grid_lr_scale = None
+    if "grid_lr_scale" in keys:
+        grid_lr_scale = float(f"{_number(path, 'grid_lr_scale', data['grid_lr_scale']):.7g}")  # float32 -> its decimal
+        if not (np.isfinite(grid_lr_scale) and grid_lr_scale > 0):
+            raise ToolkitError(f"{path}: grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
     return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
-                        background_model=background_model, view_dependence=view_dependence, source=str(path))
+                        background_model=background_model, view_dependence=view_dependence,
+                        grid_lr_scale=grid_lr_scale, source=str(path))
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
-             K=None, near=None, far=None, aabb=None, background_model=None, view_dependence=None) -> Path:
+             K=None, near=None, far=None, aabb=None, background_model=None, view_dependence=None,
+             grid_lr_scale=None) -> Path:
     """Write a CS180-layout dataset (images as uint8, poses as float32, OpenCV axes).
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
@@ -252,6 +260,10 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
         arrays["aabb"] = np.asarray(aabb, np.float32).reshape(6)
     if view_dependence is not None:
         arrays["view_dependence"] = np.array(bool(view_dependence))
+    if grid_lr_scale is not None:
+        if not (np.isfinite(float(grid_lr_scale)) and float(grid_lr_scale) > 0):
+            raise ValueError(f"grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
+        arrays["grid_lr_scale"] = np.float32(grid_lr_scale)
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)

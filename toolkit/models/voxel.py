@@ -117,6 +117,8 @@ class VoxelModel(RadianceFieldModel):
                 raise ValueError(f"{name} must be >= 0, got {v}")
         self.tv_weight, self.tv_color_weight = float(tv_weight), float(tv_color_weight)
         self.tv_vertices = check_nonnegative_int("tv_vertices", tv_vertices)
+        if not (math.isfinite(float(grid_lr_scale)) and float(grid_lr_scale) > 0):
+            raise ValueError(f"grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
         self.grid_lr_scale = float(grid_lr_scale)
         if not density_lr_scale > 0:
             raise ValueError(f"density_lr_scale must be positive, got {density_lr_scale}")
@@ -393,6 +395,10 @@ VOXEL_DEFAULTS = {
     "batch_rays": 4096,
     "lr": 0.1,
     "lr_final": 0.01,
+    # every table's lr relative to lr (the schedule's shape unchanged); a phone capture's npz asks
+    # for 0.3 (toolkit capture): there the val PSNR peaks early and falls as the grids fit what
+    # differs from photo to photo (capture_mouse, 5 minutes alone: 19.79 dB against 19.43; docs/capture.md)
+    "grid_lr_scale": 1.0,
     # the density table's lr relative to lr: the raw density starts near softplus^-1(1e-4), and
     # Adam moves it about one lr a step, so at 1x the first ~80 steps only climb towards surfaces
     # (measured: 3x gives +2.8 dB at 30 s and +1.6 dB at 5 min on Lego; docs/performance.md)
@@ -432,7 +438,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                         warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
     return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
                       warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
-                      background_field=background_field(cfg), tv_weight=cfg["tv_weight"],
+                      background_field=background_field(cfg), tv_weight=cfg["tv_weight"], grid_lr_scale=cfg["grid_lr_scale"],
                       tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
                       final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
