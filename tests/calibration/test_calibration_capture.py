@@ -51,6 +51,10 @@ def test_npz_layout(tmp_path):
         assert float(z["grid_lr_scale"]) == pytest.approx(0.3)
         assert str(z["background_model"]) == "room"
         assert z["view_dependence"].dtype == np.bool_ and not bool(z["view_dependence"])
+    # consistent synthetic photos: neighbours agree on the floor, no exposure warning
+    agreement = report["photo_agreement"]
+    assert agreement["pairs"] >= 12 and not agreement["exposure_varies"] and agreement["median_abs_log_gain"] < 0.02
+    assert not any("exposure varies" in w for w in report["warnings"])
     json.dumps(report)  # JSON-ready
 
 

@@ -25,6 +25,7 @@ from .board import grid_board, infer_board, load_board, tag_object_points
 from .calibrate import CalibrationResult, calibrate_camera, calibrate_photos
 from .camera_io import load_camera, save_camera
 from .capture import capture_dataset, coverage, near_far, pose_outliers, save_dataset, save_report, split_indices
+from .consistency import exposure_check, floor_agreement
 from .detection import TagDetection, detect_tags, get_dictionary, identify_dictionary, refine_corners_edges, sharpness
 from .photos import detect_in_photos, list_images, read_image
 from .poses import TagPose, reprojection_errors, rotation_error_deg, solve_tag_pose, w2c_to_c2w
@@ -35,6 +36,7 @@ __all__ = [
     "CalibrationResult", "calibrate_camera", "calibrate_photos",
     "load_camera", "save_camera",
     "capture_dataset", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report", "split_indices",
+    "exposure_check", "floor_agreement",
     "TagDetection", "detect_tags", "get_dictionary", "identify_dictionary", "refine_corners_edges", "sharpness",
     "detect_in_photos", "list_images", "read_image",
     "TagPose", "reprojection_errors", "rotation_error_deg", "solve_tag_pose", "w2c_to_c2w",

@@ -30,6 +30,7 @@ import numpy as np
 
 from .._atomic import atomic_path
 from .camera_io import load_camera
+from .consistency import exposure_check
 from .detection import get_dictionary
 from .photos import _common_size, detect_in_photos, list_images, read_image
 from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_board_pose, solve_tag_pose
@@ -426,7 +427,14 @@ def capture_dataset(
     el_med = float(np.median(cov["elevation_deg"]))
     c2ws_test = _orbit(n_test, float(np.median(d)), el_med, center) if n_test > 0 else np.zeros((0, 4, 4))
 
+    agreement = exposure_check(np.stack(images), c2ws, K_out, box["aabb"])
     warnings = list(warnings_pre)
+    if agreement.get("exposure_varies"):
+        warnings.append(f"the exposure varies between neighbouring photos: the same floor is "
+                        f"{100 * (np.exp(agreement['median_abs_log_gain']) - 1):.0f} % brighter or darker from one photo "
+                        f"to the next (median over {agreement['pairs']} photos, each against its nearest, "
+                        f"{agreement['median_camera_distance']:.3g} apart): lock the exposure (a phone's AE/AF lock), "
+                        "or a NeRF fits each photo's brightness into the scene")
     if n < min_frames:
         warnings.append(f"too few frames: {n} usable (aim for {min_frames}-60+, evenly around the object)")
     if cov["azimuth_spread_deg"] < 180:
@@ -525,6 +533,8 @@ def capture_dataset(
             "model_covers_frame": validity["covers_frame"] if validity is not None else True,
         },
         "scene_box": box,
+        # each photo against its nearest neighbour on the floor, warped through z = 0 (toolkit.calibration.consistency)
+        "photo_agreement": agreement,
         "max_error_rule": {"floor_px": round(floor_px, 3), "fraction_of_tag_side": max_error_frac},
         "image_size": [W, H],
         "K": K_out.tolist(),
