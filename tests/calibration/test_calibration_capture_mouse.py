@@ -95,6 +95,12 @@ def test_real_capture_poses_most_frames_with_a_box_around_the_tag(half_size_capt
     assert (box[3:] - box[:3]).max() < 0.6
     c = np.array([f["c2w_opencv"] for f in r["frames"]])[:, :3, 3]
     assert (c[:, 2] > 0).all() and 0 < float(data["near"]) < float(data["far"])  # cameras above the floor
+    # neighbouring photos agree on the floor through z = 0 with these poses, and the exposure held
+    agreement = r["photo_agreement"]
+    print("photo agreement", agreement)
+    assert agreement["pairs"] >= 0.8 * r["n_frames"] and agreement["median_psnr_db"] > 24.0
+    # (every second photo: neighbours 8 cm apart, too far to tell exposure from the floor's sheen)
+    assert agreement["exposure_varies"] in (False, None) and not any("exposure varies" in w for w in r["warnings"])
 
 
 def test_real_thumbnails_give_the_same_camera_and_poses(thumbnail_capture, half_size_capture):

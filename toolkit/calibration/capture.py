@@ -433,8 +433,9 @@ def capture_dataset(
         warnings.append(f"the exposure varies between neighbouring photos: the same floor is "
                         f"{100 * (np.exp(agreement['median_abs_log_gain']) - 1):.0f} % brighter or darker from one photo "
                         f"to the next (median over {agreement['pairs']} photos, each against its nearest, "
-                        f"{agreement['median_camera_distance']:.3g} apart): lock the exposure (a phone's AE/AF lock), "
-                        "or a NeRF fits each photo's brightness into the scene")
+                        f"{agreement['median_camera_distance']:.3g} apart; judged on the {agreement['close_pairs']} "
+                        "closest): lock the exposure (a phone's AE/AF lock), or a NeRF fits each photo's brightness "
+                        "into the scene")
     if n < min_frames:
         warnings.append(f"too few frames: {n} usable (aim for {min_frames}-60+, evenly around the object)")
     if cov["azimuth_spread_deg"] < 180:

@@ -123,11 +123,16 @@ def floor_agreement(images, c2ws, K, aabb, pairs=None, blurs=(0, 2, 8), max_dist
     return out
 
 
-def exposure_check(images, c2ws, K, aabb) -> dict:
+def exposure_check(images, c2ws, K, aabb, close: float = 0.15, min_pairs: int = 5) -> dict:
     """Each photo against its nearest neighbour on the floor: the capture report's ``photo_agreement``.
 
+    Only neighbours closer than ``close`` x the median camera distance to the box's centre judge the
+    exposure: from further apart a glossy floor's look changes with the view too (capture_mouse: 3 %
+    between photos 3-6 cm apart, 15-20 % at 15 cm and more), which no exposure lock removes.
+
     Returns ``{"pairs", "median_camera_distance", "median_psnr_db", "median_abs_log_gain",
-    "exposure_varies"}`` (``exposure_varies``: the median gain between neighbours exceeds 4 %), or
+    "close_pairs", "exposure_varies"}``: ``exposure_varies`` is whether the median gain between
+    close neighbours exceeds 4 % (``None``: fewer than ``min_pairs`` close neighbours, not judged);
     ``{"pairs": 0}`` when no two photos share enough lit floor.
 
     Example:
@@ -141,12 +146,14 @@ def exposure_check(images, c2ws, K, aabb) -> dict:
     dist = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     np.fill_diagonal(dist, np.inf)
     rows = floor_agreement(images, c2ws, K, aabb, pairs=[(i, int(np.argmin(dist[i]))) for i in range(len(pos))], blurs=(0, 8))
+    rows = [r for r in rows if np.isfinite(r["log_gain"])]
     if not rows:
         return {"pairs": 0}
-    gains = [r["log_gain"] for r in rows if np.isfinite(r["log_gain"])]
-    if not gains:
-        return {"pairs": 0}
-    g = float(np.median(gains))
-    return {"pairs": len(gains), "median_camera_distance": round(float(np.median([r["distance"] for r in rows])), 5),
+    box = np.asarray(aabb, dtype=np.float64).reshape(6)
+    near = close * float(np.median(np.linalg.norm(pos - (box[:3] + box[3:]) / 2, axis=1)))
+    judged = [r["log_gain"] for r in rows if r["distance"] <= near]
+    g = float(np.median([r["log_gain"] for r in rows]))
+    return {"pairs": len(rows), "median_camera_distance": round(float(np.median([r["distance"] for r in rows])), 5),
             "median_psnr_db": round(float(np.median([r["psnr"][0] for r in rows])), 2),
-            "median_abs_log_gain": round(g, 4), "exposure_varies": bool(g > EXPOSURE_WARN_LOG_GAIN)}
+            "median_abs_log_gain": round(g, 4), "close_pairs": len(judged),
+            "exposure_varies": bool(np.median(judged) > EXPOSURE_WARN_LOG_GAIN) if len(judged) >= min_pairs else None}
