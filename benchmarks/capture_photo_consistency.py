@@ -7,9 +7,9 @@ packaged poses and K, and the two are compared on the pixels whose ray meets the
 not on the floor), and inside photo ``j``. What differs there is pose error, the floor's departure
 from the plane, view-dependent light (sheen), and exposure: no static model of a flat floor can fit
 the photos better than they agree with one another. PSNR (plain, and after a Gaussian blur of both
-photos, sigma 2 and 8 pixels; at sigma 8 also after photo j's per-channel gain (the median ratio of the two) of photo j, with the
-mean ``|log gain|``: how much of the disagreement is brightness) is reported by the distance
-between the two cameras.
+photos, sigma 2 and 8 pixels; at sigma 8 also after photo j's per-channel gain, the median ratio
+of the two, with the mean ``|log gain|``: how much of the disagreement is brightness) is reported
+by the distance between the two cameras.
 
 Writes ``<out>/<tag>.md``. The comparison is :func:`toolkit.calibration.consistency.floor_agreement`
 (``toolkit capture`` reports each photo against its nearest neighbour with it).
@@ -44,10 +44,8 @@ def main(argv=None) -> None:
     p.add_argument("--tag", default="capture_photo_consistency")
     args = p.parse_args(argv)
     d = np.load(args.data)
-    images = d["images_train"].astype(np.float32) / 255.0
+    images = d["images_train"]
     rows = floor_agreement(images, d["c2ws_train"], d["K"], d["aabb"], blurs=BLURS, max_distance=args.max_distance, margin=0.02)
-    pairs = [(r["i"], r["j"], r["distance"], r["overlap"], {**r["psnr"], "gain": r["gain_psnr"], "log_gain": r["log_gain"]})
-             for r in rows]
     lines = [f"# Photo-to-photo agreement on the floor: `{args.data}`", "",
              f"`PYTHONPATH=$PWD python benchmarks/capture_photo_consistency.py {' '.join(argv or sys.argv[1:])}`", "",
              f"{len(images)} training photos; each ordered pair that shares floor (at least 5 % of the frame, within "
@@ -56,22 +54,21 @@ def main(argv=None) -> None:
              "| cameras apart | pairs | floor share | " + " | ".join(f"sigma {s}" for s in BLURS)
              + f" | sigma {BLURS[-1]}, gain | mean abs log gain |",
              "|---|---:|---:|" + "---:|" * (len(BLURS) + 2)]
-    keys = (*BLURS, "gain")
+
+    def row(label, sel):
+        psnrs = [f"{np.mean([r['psnr'][s] for r in sel]):.2f}" for s in BLURS]
+        return (f"| {label} | {len(sel)} | {np.mean([r['overlap'] for r in sel]):.2f} | " + " | ".join(psnrs)
+                + f" | {np.mean([r['gain_psnr'] for r in sel]):.2f} | {np.nanmean([r['log_gain'] for r in sel]):.3f} |")
+
     for lo, hi in zip(BINS_CM[:-1], BINS_CM[1:]):
-        sel = [q for q in pairs if lo <= 100 * q[2] < hi]
+        sel = [r for r in rows if lo <= 100 * r["distance"] < hi]
         if sel:
-            label = f"{lo}-{hi} cm" if hi < 1000 else f">= {lo} cm"
-            lines.append(f"| {label} | {len(sel)} | {np.mean([q[3] for q in sel]):.2f} | "
-                         + " | ".join(f"{np.mean([q[4][k] for q in sel]):.2f}" for k in keys)
-                         + f" | {np.nanmean([q[4]['log_gain'] for q in sel]):.3f} |")
+            lines.append(row(f"{lo}-{hi} cm" if hi < 1000 else f">= {lo} cm", sel))
     nearest = {}
-    for q in pairs:
-        if q[0] not in nearest or q[2] < nearest[q[0]][2]:
-            nearest[q[0]] = q
-    sel = list(nearest.values())
-    lines.append(f"| each photo's nearest | {len(sel)} | {np.mean([q[3] for q in sel]):.2f} | "
-                 + " | ".join(f"{np.mean([q[4][k] for q in sel]):.2f}" for k in keys)
-                 + f" | {np.nanmean([q[4]['log_gain'] for q in sel]):.3f} |")
+    for r in rows:
+        if r["i"] not in nearest or r["distance"] < nearest[r["i"]]["distance"]:
+            nearest[r["i"]] = r
+    lines.append(row("each photo's nearest", list(nearest.values())))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.tag}.md").write_text("\n".join(lines) + "\n")

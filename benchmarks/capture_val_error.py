@@ -37,7 +37,9 @@ BLURS = (0, 1, 2, 4, 8)
 
 
 def _psnr(a, b) -> float:
-    return float(-10 * np.log10(max(float(((a - b) ** 2).mean()), 1e-12)))
+    from toolkit.metrics import mse_to_psnr
+
+    return mse_to_psnr(max(float(((a - b) ** 2).mean()), 1e-12))
 
 
 def view_errors(model, dataset, cameras, index, image, train_cameras) -> tuple[dict, np.ndarray, np.ndarray]:

@@ -427,7 +427,7 @@ def capture_dataset(
     el_med = float(np.median(cov["elevation_deg"]))
     c2ws_test = _orbit(n_test, float(np.median(d)), el_med, center) if n_test > 0 else np.zeros((0, 4, 4))
 
-    agreement = exposure_check(np.stack(images), c2ws, K_out, box["aabb"])
+    agreement = exposure_check(images, c2ws, K_out, box["aabb"])
     warnings = list(warnings_pre)
     if agreement.get("exposure_varies"):
         warnings.append(f"the exposure varies between neighbouring photos: the same floor is "

@@ -5,7 +5,7 @@ object stands on) with the packaged poses and K, and the two are compared on the
 see, outside the scene box's footprint (the object and the page on it are not floor). What differs
 there is pose error, the floor's departure from the plane, view-dependent light (sheen) and
 exposure: no static model of the floor fits the photos better than they agree with one another.
-The best per-channel gain between the two says how much of it is brightness: photos taken a few
+A per-channel gain between the two (their median ratio) says how much of it is brightness: photos taken a few
 centimetres apart that differ by a gain are an exposure that changed between them, which a phone's
 exposure lock (AE/AF lock) prevents.
 
@@ -19,6 +19,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..metrics import mse_to_psnr
+
 __all__ = ["floor_agreement", "exposure_check"]
 
 #: a median gain between neighbouring photos beyond this (|log gain|: 4 %) is reported as varying exposure
@@ -26,7 +28,7 @@ EXPOSURE_WARN_LOG_GAIN = 0.04
 
 
 def _psnr(a, b) -> float:
-    return float(-10 * np.log10(max(float(((a - b) ** 2).mean()), 1e-12)))
+    return mse_to_psnr(max(float(((a - b) ** 2).mean()), 1e-12))
 
 
 def floor_agreement(images, c2ws, K, aabb, pairs=None, blurs=(0, 2, 8), max_distance: float | None = None,
@@ -34,7 +36,8 @@ def floor_agreement(images, c2ws, K, aabb, pairs=None, blurs=(0, 2, 8), max_dist
     """Agreement on the floor of pairs of photos, each warped into the other through ``z = 0``.
 
     Args:
-        images: ``(N, H, W, 3)`` photos (uint8 or floats in [0, 1]), pinhole (undistorted) with ``K``.
+        images: ``N`` photos ``(H, W, 3)`` (an array or a list; uint8 or floats in [0, 1]), pinhole
+            (undistorted) with ``K``.
         c2ws: ``(N, 4, 4)`` camera-to-world (OpenCV axes, world z up from the floor).
         K: ``(3, 3)`` intrinsics (pixel centres at +0.5); aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
         pairs: ``(i, j)`` pairs to compare (``j`` warped into ``i``); default every ordered pair.
@@ -62,18 +65,23 @@ def floor_agreement(images, c2ws, K, aabb, pairs=None, blurs=(0, 2, 8), max_dist
         >>> len(r), round(r[0]["log_gain"], 6), r[0]["psnr"][0] > 100
         (2, 0.0, True)
     """
-    imgs = np.asarray(images)
-    imgs = imgs.astype(np.float32) / 255.0 if imgs.dtype == np.uint8 else imgs.astype(np.float32)
     c2ws = np.asarray(c2ws, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64).copy()
     box = np.asarray(aabb, dtype=np.float64).reshape(6)
-    N, H, W, _ = imgs.shape
+    H, W = np.asarray(images[0]).shape[:2]
+    size = None
     if W > max_width:
-        Hs = max(8, int(round(H * max_width / W)))
-        K[0] *= max_width / W
-        K[1] *= Hs / H
-        imgs = np.stack([cv2.resize(im, (max_width, Hs), interpolation=cv2.INTER_AREA) for im in imgs])
-        N, H, W, _ = imgs.shape
+        size = (max_width, max(8, int(round(H * max_width / W))))
+        K[0] *= size[0] / W
+        K[1] *= size[1] / H
+    # one photo at a time to float (and to the comparison's size): full-resolution photos are never copied whole
+    imgs = []
+    for im in images:
+        im = np.asarray(im)
+        im = im.astype(np.float32) / 255.0 if im.dtype == np.uint8 else im.astype(np.float32)
+        imgs.append(im if size is None else cv2.resize(im, size, interpolation=cv2.INTER_AREA))
+    imgs = np.stack(imgs)
+    N, H, W, _ = imgs.shape
     centre = (box[:3] + box[3:]) / 2
     if max_distance is None:
         max_distance = 3.0 * float(np.median(np.linalg.norm(c2ws[:, :3, 3] - centre, axis=1)))
