@@ -10,7 +10,6 @@ from torch.nn import functional as F
 from toolkit.cameras import Cameras, orbit_poses
 from toolkit.data import SceneDataset, Split, load_npz, save_npz
 from toolkit.fields import DirectionalBackground
-from toolkit.metrics import psnr
 from toolkit.pipelines.train_nerf import train_nerf
 from toolkit.rays import camera_rays
 
@@ -64,6 +63,10 @@ def test_the_mlp_presets_learn_a_background_at_a_grid_lr(tmp_path):
     assert {id(p) for p in groups[1]["params"]} == {id(p) for p in with_bg.model.background_field.parameters()}
     assert with_bg.val_psnr > 26.0, with_bg.val_psnr  # measured 28.2 (and 9.8 without a background)
     assert with_bg.val_psnr > without.val_psnr + 3.0, (with_bg.val_psnr, without.val_psnr)
+    # the box of a scene that is all background renders empty, and the run says so (once); without a
+    # background field the box paints the sky and is not empty
+    assert len(with_bg.warnings) == 1 and "the scene box renders empty" in with_bg.warnings[0], with_bg.warnings
+    assert without.warnings == []
 
 
 def test_a_dataset_asks_for_its_background_model(tmp_path):

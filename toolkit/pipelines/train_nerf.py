@@ -20,6 +20,9 @@ Written to ``out_dir``:
   first val view) at each validation; ``psnr.png``: PSNR against steps and seconds, and the
   training loss and colour MSE (log scale) against steps.
 
+A validation that finds the scene box empty (its first view nowhere 0.01 opaque, from step 50 on)
+prints a warning once and keeps it in :attr:`TrainResult.warnings` (:func:`empty_box_warning`).
+
 Under ``torchrun`` (a process group of several ranks, :mod:`toolkit.distributed`) every rank trains
 on its own ``batch_rays`` rays from its own generator, the gradients are averaged over the ranks
 before each step, and rank 0 alone writes the files above (``metrics.csv`` reports the mean loss
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,17 +55,22 @@ from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_check
                             log_corrections, make_camera_correction, refined_scene)
 from .run_folder import guarded
 
-__all__ = ["train_nerf", "TrainResult", "validate", "budget_fraction", "lr_at", "next_batch", "smallest_batch",
-           "METRICS_COLUMNS"]
+__all__ = ["train_nerf", "TrainResult", "empty_box_warning", "validate", "budget_fraction", "lr_at", "next_batch",
+           "smallest_batch", "METRICS_COLUMNS"]
 
 METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays")
+# a validation from this step on whose first view is less opaque than EMPTY_BOX_OPACITY at every
+# pixel says the scene box has gone empty (empty_box_warning)
+EMPTY_BOX_MIN_STEP = 50
+EMPTY_BOX_OPACITY = 0.01
 # with a batch_samples target, a step draws no fewer rays than this share of batch_rays
 MIN_BATCH_SHARE = 1.0 / 16
 
 
 @dataclass
 class TrainResult:
-    """What a run produced: the model, the last step, training seconds, metric rows and the last val PSNR.
+    """What a run produced: the model, the last step, training seconds, metric rows, the last val PSNR
+    and the warnings its validations gave (:func:`empty_box_warning`).
 
 
     Example:
@@ -77,6 +86,29 @@ class TrainResult:
     val_psnr: Optional[float] = None
     out_dir: Optional[Path] = None
     interrupted: bool = False
+    warnings: list = field(default_factory=list)
+
+
+def empty_box_warning(step: int, opacity: torch.Tensor, has_background_field: bool) -> Optional[str]:
+    """The warning a validation gives when the scene box renders empty, else ``None``.
+
+    ``opacity`` is the first val view's rendered opacity. From step :data:`EMPTY_BOX_MIN_STEP` on, an
+    opacity below :data:`EMPTY_BOX_OPACITY` at every pixel means the box holds nothing any ray sees and
+    the renders show the background alone: either the scene has nothing in the box, or the model's
+    density has died out (an MLP beside a capture's room: docs/capture.md).
+
+    Example:
+        >>> empty_box_warning(100, torch.zeros(4, 4, 1), True)[:40]
+        'step 100: the scene box renders empty (t'
+        >>> empty_box_warning(100, torch.full((4, 4, 1), 0.5), True) is None, empty_box_warning(10, torch.zeros(1), True)
+        (True, None)
+    """
+    if step < EMPTY_BOX_MIN_STEP or float(opacity.max()) >= EMPTY_BOX_OPACITY:
+        return None
+    painted = "the background field paints every pixel" if has_background_field else "the renders are the background colour alone"
+    return (f"step {step}: the scene box renders empty (the first val view's opacity is below {EMPTY_BOX_OPACITY:g} at "
+            f"every pixel): {painted}. Either nothing lies in the box, or the model's density has died out: on a "
+            f"real capture the MLP presets lose their box to the room this way (docs/capture.md); the fast model keeps it.")
 
 
 def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 8192, cameras=None,
@@ -393,6 +425,7 @@ def train_nerf(
     bar = tqdm(total=steps, initial=start_step, disable=not progress or not dist.is_main(), unit="step", dynamic_ncols=True,
                desc=f"train {cfg['model']}")
     step, last_val, interrupted = start_step, None, False
+    warnings: list = []
     completed = start_step  # the last step whose update was applied (what an interrupt checkpoints)
     model.train()
     # SIGTERM (a stopped job) is turned into KeyboardInterrupt so the last state is saved
@@ -449,6 +482,10 @@ def train_nerf(
                     if correction is not None:
                         log_corrections(out_dir / "cameras.csv", correction, step, seconds, dataset)
                     row["val_psnr"] = round(last_val, 3)
+                    warning = empty_box_warning(step, extras["opacity"], getattr(model, "background_field", None) is not None)
+                    if warning and not warnings:  # said once, when it is first seen (a run can then be stopped)
+                        warnings.append(warning)
+                        tqdm.write(f"warning: {warning}", file=sys.stderr)
                     (out_dir / "val").mkdir(exist_ok=True)
                     image_grid(out_dir / "val" / f"step_{step:06d}.png",
                                [renders[0], dataset.val.images[views[0]],
@@ -478,4 +515,4 @@ def train_nerf(
         curves = [dict(r, rgb_mse=10.0 ** (-float(r["train_psnr"]) / 10.0)) for r in history]
         plot_curves(out_dir / "psnr.png", curves, ["train_psnr", "val_psnr"], title=f"{cfg['model']} NeRF",
                     loss_series=["loss", "rgb_mse"])
-    return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted)
+    return TrainResult(model, step, seconds, history, last_val, out_dir, interrupted, warnings)
