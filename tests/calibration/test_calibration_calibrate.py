@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import numpy as np
 import pytest
 import torch
 
-from calibration_fixtures import (BOARD_SPEC, calibrated_camera, calibration_set, link_photos, object_set,
+from calibration_fixtures import (BOARD_SPEC, calibrated_camera, calibration_set, link_photos,
                                   write_bad_photos)
 from toolkit.calibration import synthetic as S
 from toolkit.calibration.board import grid_board, load_board, tag_object_points

@@ -6,7 +6,6 @@ import argparse
 
 import numpy as np
 import pytest
-import torch
 
 pv = pytest.importorskip("pyvista", reason="pyvista is not installed")
 

@@ -6,7 +6,6 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from toolkit.cameras import Cameras
 from toolkit.data import load_npz
 from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.models import build_model

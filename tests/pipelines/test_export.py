@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import pyvista
 import torch
-from torch import nn
 
 from pipeline_fixtures import run_toolkit, tiny_dataset
 from toolkit.cameras import Cameras, orbit_poses
