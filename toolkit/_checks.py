@@ -10,6 +10,7 @@ checks they can be switched off where the inputs are known good (a hot loop over
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from typing import Sequence
 
@@ -115,6 +116,17 @@ def check_positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return value
+
+
+def check_positive_number(name: str, value) -> float:
+    """Raise ``ValueError`` unless ``value`` is a finite number > 0; returns it as a float."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (math.isfinite(number) and number > 0):
+        raise ValueError(f"{name} must be a number > 0, got {value!r}")
+    return number
 
 
 def check_aabb(aabb, name: str = "aabb") -> torch.Tensor:

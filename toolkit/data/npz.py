@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_path
+from .._checks import check_positive_number
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from ..fields import BACKGROUND_MODELS
@@ -206,8 +207,10 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
     grid_lr_scale = None
     if "grid_lr_scale" in keys:
         grid_lr_scale = float(f"{_number(path, 'grid_lr_scale', data['grid_lr_scale']):.7g}")  # float32 -> its decimal
-        if not (np.isfinite(grid_lr_scale) and grid_lr_scale > 0):
-            raise ToolkitError(f"{path}: grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
+        try:
+            check_positive_number("grid_lr_scale", grid_lr_scale)
+        except ValueError as e:
+            raise ToolkitError(f"{path}: {e}") from None
     return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
                         background_model=background_model, view_dependence=view_dependence,
                         grid_lr_scale=grid_lr_scale, source=str(path))
@@ -261,9 +264,7 @@ def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=No
     if view_dependence is not None:
         arrays["view_dependence"] = np.array(bool(view_dependence))
     if grid_lr_scale is not None:
-        if not (np.isfinite(float(grid_lr_scale)) and float(grid_lr_scale) > 0):
-            raise ValueError(f"grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
-        arrays["grid_lr_scale"] = np.float32(grid_lr_scale)
+        arrays["grid_lr_scale"] = np.float32(check_positive_number("grid_lr_scale", grid_lr_scale))
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)

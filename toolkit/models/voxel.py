@@ -23,7 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.profiler import record_function
 
-from .._checks import check_aabb, check_nonnegative_int
+from .._checks import check_aabb, check_nonnegative_int, check_positive_number
 from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
@@ -117,9 +117,7 @@ class VoxelModel(RadianceFieldModel):
                 raise ValueError(f"{name} must be >= 0, got {v}")
         self.tv_weight, self.tv_color_weight = float(tv_weight), float(tv_color_weight)
         self.tv_vertices = check_nonnegative_int("tv_vertices", tv_vertices)
-        if not (math.isfinite(float(grid_lr_scale)) and float(grid_lr_scale) > 0):
-            raise ValueError(f"grid_lr_scale must be a number > 0, got {grid_lr_scale!r}")
-        self.grid_lr_scale = float(grid_lr_scale)
+        self.grid_lr_scale = check_positive_number("grid_lr_scale", grid_lr_scale)
         if not density_lr_scale > 0:
             raise ValueError(f"density_lr_scale must be positive, got {density_lr_scale}")
         self.density_lr_scale = float(density_lr_scale)
