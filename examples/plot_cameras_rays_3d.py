@@ -26,7 +26,6 @@ import matplotlib
 matplotlib.use("Agg")
 import imageio.v3 as iio
 import matplotlib.pyplot as plt
-import numpy as np
 import pyvista
 import torch
 
