@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_aabb, check_last_dims, check_positive_int
+from ._checks import check_aabb, check_last_dims, check_nonnegative_int, check_positive_int
 from .encodings import _C0, DenseGrid, SinusoidalEncoding, grid_corners, spherical_harmonics
 from .rendering import volume_weights
 
@@ -43,7 +43,9 @@ BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 #: is fitted by a fine one and mispredicted from new places (capture_mouse at 1000 steps: val
 #: 18.09 / 18.55 / 19.65 / 19.66 / 19.56 dB at 128 / 64 / 32 / 24 / 16 vertices; docs/capture.md),
 #: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time; its
-#: contraction's unit is 4 box half-sides (19.62 / 19.69 / 19.78 / 19.64 / 19.23 dB at 1 / 2 / 4 / 8 / 16)
+#: contraction's unit is 4 box half-sides (19.62 / 19.69 / 19.78 / 19.64 / 19.23 dB at 1 / 2 / 4 / 8 / 16).
+#: The floor (``ground``, ``room``) reflects: a 16 x 16 map by the mirrored direction and a 16 x 16
+#: gloss grid (:class:`GroundBackground`; ``reflection_resolution = 0`` makes it matte)
 BACKGROUND_DEFAULTS = {
     "background_model": "none",
     "background_resolution": [64, 128],
@@ -51,6 +53,8 @@ BACKGROUND_DEFAULTS = {
     "outer_resolution": 32,
     "outer_samples": 16,
     "outer_contraction": 4.0,
+    "reflection_resolution": 16,
+    "gloss_resolution": 16,
 }
 
 
@@ -571,8 +575,14 @@ class DirectionalBackground(nn.Module):
         check_last_dims("directions", directions, (3,))
         lead = directions.shape[:-1]
         d = F.normalize(directions.reshape(-1, 3).float(), dim=-1) @ self.frame.T
-        u = torch.atan2(d[:, 1], d[:, 0]) / (2 * math.pi) + 0.5
-        v = torch.asin(d[:, 2].clamp(-1.0, 1.0)) / math.pi + 0.5
+        # azimuth and elevation by atan2 on inputs kept off (0, 0): at the poles (straight up or
+        # down) asin's and atan2's gradients are infinite or NaN, and pose refinement reads them
+        h2 = d[:, 0] ** 2 + d[:, 1] ** 2
+        off_pole = h2 > 1e-12
+        u = torch.atan2(torch.where(off_pole, d[:, 1], torch.zeros_like(h2)),
+                        torch.where(off_pole, d[:, 0], torch.ones_like(h2))) / (2 * math.pi) + 0.5
+        elevation = torch.atan2(d[:, 2], torch.where(off_pole, h2, torch.ones_like(h2)).sqrt())
+        v = torch.where(off_pole, elevation, torch.sign(d[:, 2]) * (math.pi / 2)) / math.pi + 0.5
         return torch.sigmoid(self.grid(torch.stack([v, u], dim=-1))).reshape(*lead, 3)
 
 
@@ -588,11 +598,27 @@ class GroundBackground(nn.Module):
     by direction, the floor seen from many places stays one floor (parallax). Rays that go up (or
     run parallel to the floor) take the colour of a :class:`DirectionalBackground`.
 
+    A real floor is glossy: varnished wood shows the room's lights in a sheen that moves with the
+    camera, which a texture cannot hold (it keeps the floor's mean look). With
+    ``reflection_resolution > 0`` the floor's colour logit gets a reflection term
+    ``k(q) * m(r)``: ``m`` a bilinear map of what the floor reflects by the mirrored view direction
+    ``r = (dx, dy, -dz)`` (a ``reflection_resolution``-square grid over the stereographic projection
+    of the upper hemisphere, ``(rx, ry) / (1 + rz)`` in the unit disk; zero at the start), ``k`` a
+    ``gloss_resolution``-square grid of how glossy the floor is where the ray meets it (over the
+    texture's contracted square, 1 at the start: a printed page can turn it off). One map serves
+    every point of the floor, so the sheen seen in one photo predicts it in the next (Ref-NeRF
+    parametrises view dependence by the reflected direction for the same reason).
+    :meth:`reflection_logit` gives the term, which :class:`ContractedBackground` adds to every ray
+    that ends on the floor.
+
     Args:
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units, z up).
         resolution: grid vertices per side of the plane's contracted square.
         sky_resolution: ``(H, W)`` of the directional map for rays that do not meet the floor.
         height: the floor's ``z`` (0: the tag's plane).
+        reflection_resolution: vertices per side of the reflection map ``m`` (0: a matte floor, no
+            reflection term).
+        gloss_resolution: vertices per side of the gloss grid ``k``.
 
     Shapes: ``directions (..., 3)`` and ``origins (..., 3)`` -> ``(..., 3)`` colours in ``[0, 1]``.
 
@@ -605,17 +631,27 @@ class GroundBackground(nn.Module):
     """
 
     def __init__(self, aabb: Sequence[float], resolution: int = 256, sky_resolution: Sequence[int] = (64, 128),
-                 height: float = 0.0):
+                 height: float = 0.0, reflection_resolution: int = 0, gloss_resolution: int = 16):
         super().__init__()
         box = check_aabb(aabb)
         check_positive_int("resolution", resolution)
         if resolution < 2:
             raise ValueError(f"resolution must be >= 2, got {resolution}")
+        check_nonnegative_int("reflection_resolution", reflection_resolution)
+        if reflection_resolution:
+            check_positive_int("gloss_resolution", gloss_resolution)
+            if reflection_resolution < 2 or gloss_resolution < 2:
+                raise ValueError(f"reflection_resolution and gloss_resolution must be >= 2 (or the first 0: no "
+                                 f"reflection), got {reflection_resolution} and {gloss_resolution}")
         self.register_buffer("center", (box[:2] + box[3:5]) / 2, persistent=False)
         self.register_buffer("half_side", ((box[3:5] - box[:2]) / 2).max(), persistent=False)
         self.height = float(height)
         self.plane = DenseGrid((resolution, resolution), 3)
         self.sky = DirectionalBackground(sky_resolution)
+        self.reflection_map = self.gloss = None
+        if reflection_resolution:
+            self.reflection_map = DenseGrid((reflection_resolution, reflection_resolution), 3)
+            self.gloss = DenseGrid((gloss_resolution,) * 2, 1, init_value=1.0)
 
     def hits_floor(self, directions: torch.Tensor, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether each ray meets the floor in front of its origin (``(...)`` bool) and where: ``(..., 2)`` xy."""
@@ -633,14 +669,46 @@ class GroundBackground(nn.Module):
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
         lead, d, o = _flat_rays(directions, origins, "GroundBackground")
         hit, xy = self.hits_floor(d, o)
-        return torch.where(hit[:, None], self.floor_colour(xy), self.sky(d)).reshape(*lead, 3)
+        floor = self.floor_colour(xy)
+        if self.reflection_map is not None:
+            floor = _with_logit_added(floor, self.reflection_logit(d, xy))
+        return torch.where(hit[:, None], floor, self.sky(d)).reshape(*lead, 3)
 
-    def floor_colour(self, xy: torch.Tensor) -> torch.Tensor:
-        """Colours ``(M, 3)`` of the floor at points ``xy`` ``(M, 2)`` (world units): the contracted texture."""
+    def _texture_coords(self, xy: torch.Tensor) -> torch.Tensor:
+        """``(M, 2)`` coordinates in ``[0, 1]^2`` of floor points ``xy`` ``(M, 2)``: the contracted square."""
         p = (xy - self.center) / self.half_side
         r = p.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
         q = torch.where(r <= 1, p, (2 - 1 / r) * p / r)
-        return torch.sigmoid(self.plane(q / 4 + 0.5))
+        return q / 4 + 0.5
+
+    def floor_colour(self, xy: torch.Tensor) -> torch.Tensor:
+        """Colours ``(M, 3)`` of the floor at points ``xy`` ``(M, 2)`` (world units): the contracted texture."""
+        return torch.sigmoid(self.plane(self._texture_coords(xy)))
+
+    def reflection_logit(self, directions: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """``(M, 3)`` the floor's reflection term for rays ``directions`` ``(M, 3)`` that meet it at ``xy`` ``(M, 2)``.
+
+        ``k(xy) * m(r)``, added to the colour logit (see the class text); zeros for a matte floor.
+        """
+        if self.reflection_map is None:
+            return xy.new_zeros(xy.shape[0], 3)
+        r = F.normalize(directions, dim=-1)
+        # the mirrored direction (dx, dy, -dz) points up for every ray that meets the floor; its
+        # stereographic projection (x, y) / (1 + z) fills the unit disk, smooth everywhere (no pole,
+        # no seam: the directions' gradients stay finite for a ray straight down)
+        up = (-r[:, 2]).clamp_min(0.0)
+        disk = r[:, :2] / (1.0 + up[:, None])
+        return self.gloss(self._texture_coords(xy)) * self.reflection_map((disk.clamp(-1.0, 1.0) + 1.0) / 2)
+
+
+def _with_logit_added(rgb: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
+    """``sigmoid(logit(rgb) + logit)``: colours ``rgb`` in ``[0, 1]`` moved by a logit offset (clamped off 0 and 1).
+
+    Example:
+        >>> _with_logit_added(torch.tensor([[0.5, 0.25, 1.0]]), torch.zeros(1, 3))
+        tensor([[0.5000, 0.2500, 0.9999]])
+    """
+    return torch.sigmoid(torch.logit(rgb.clamp(1e-4, 1 - 1e-4)) + logit)
 
 
 def contract(x: torch.Tensor) -> torch.Tensor:
@@ -687,6 +755,9 @@ class ContractedBackground(nn.Module):
         density_scale, initial_density: densities per contracted unit (see :class:`VoxelField`).
         floor_resolution: ``None`` (no floor) or the texture side of the floor plane that ends
             the rays going down (a :class:`GroundBackground`'s); floor_height: its ``z``.
+        reflection_resolution, gloss_resolution: the floor's reflection term
+            (:class:`GroundBackground`), added to the colour of every ray that ends on the floor,
+            whether the texture or the voxels in front of it paint it (0: a matte floor).
         contraction: the contraction's unit in box half-sides (1: the box is the unit cube; ``k > 1``
             keeps space linear out to ``k`` half-sides and gives the far room more of the table).
 
@@ -703,7 +774,8 @@ class ContractedBackground(nn.Module):
 
     def __init__(self, aabb: Sequence[float], resolution: int = 64, num_samples: int = 32,
                  density_scale: float = 20.0, initial_density: float = 0.01, floor_resolution: Optional[int] = None,
-                 floor_height: float = 0.0, contraction: float = 1.0):
+                 floor_height: float = 0.0, contraction: float = 1.0, reflection_resolution: int = 0,
+                 gloss_resolution: int = 16):
         super().__init__()
         box = check_aabb(aabb)
         if not contraction >= 1.0:
@@ -721,7 +793,10 @@ class ContractedBackground(nn.Module):
         self.field = VoxelField([-2.0, -2.0, -2.0, 2.0, 2.0, 2.0], resolution, sh_degree=0,
                                 density_scale=density_scale, initial_density=initial_density)
         # the floor: an opaque plane that ends the rays going down (its texture a GroundBackground's)
-        self.floor = None if floor_resolution is None else GroundBackground(aabb, floor_resolution, (2, 2), floor_height)
+        if reflection_resolution and floor_resolution is None:
+            raise ValueError("reflection_resolution needs a floor (floor_resolution)")
+        self.floor = None if floor_resolution is None else GroundBackground(
+            aabb, floor_resolution, (2, 2), floor_height, reflection_resolution, gloss_resolution)
 
     def start_distance(self, directions: torch.Tensor, origins: torch.Tensor) -> torch.Tensor:
         """``(N,)`` distances along each ray where the outside begins: the box's exit, or 0 for a ray that misses it."""
@@ -769,7 +844,10 @@ class ContractedBackground(nn.Module):
             hit_xy = o[:, :2] + torch.where(on_floor, t_floor, torch.zeros_like(t_floor))[:, None] * d[:, :2]
             last = torch.where(on_floor[:, None], self.floor.floor_colour(hit_xy), rgb[:, -1])
             rgb = torch.cat([rgb[:, :-1], last[:, None]], dim=1)
-        return (weights[..., None] * rgb).sum(dim=1).reshape(*lead, 3)
+        out = (weights[..., None] * rgb).sum(dim=1)
+        if self.floor is not None and self.floor.reflection_map is not None:
+            out = torch.where(on_floor[:, None], _with_logit_added(out, self.floor.reflection_logit(d, hit_xy)), out)
+        return out.reshape(*lead, 3)
 
 
 def background_field(cfg: dict) -> Optional[nn.Module]:
@@ -791,9 +869,14 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
     if kind == "directional":
         return DirectionalBackground(cfg["background_resolution"])
     if kind == "ground":
-        return GroundBackground(cfg["aabb"], cfg["ground_resolution"], cfg["background_resolution"])
+        return GroundBackground(cfg["aabb"], cfg["ground_resolution"], cfg["background_resolution"],
+                                reflection_resolution=cfg["reflection_resolution"],
+                                gloss_resolution=cfg["gloss_resolution"])
     if kind in ("contracted", "room"):
+        room = kind == "room"
         return ContractedBackground(cfg["aabb"], cfg["outer_resolution"], cfg["outer_samples"],
-                                    floor_resolution=cfg["ground_resolution"] if kind == "room" else None,
-                                    contraction=cfg["outer_contraction"])
+                                    floor_resolution=cfg["ground_resolution"] if room else None,
+                                    contraction=cfg["outer_contraction"],
+                                    reflection_resolution=cfg["reflection_resolution"] if room else 0,
+                                    gloss_resolution=cfg["gloss_resolution"])
     raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")

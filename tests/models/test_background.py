@@ -26,6 +26,20 @@ def _sky_dataset(n=12, size=16):
                         aabb=(-1, -1, -1, 1, 1, 1))
 
 
+def test_the_direction_map_has_finite_gradients_at_its_poles():
+    """Straight up and down, azimuth and elevation are singular; the map's gradients to the
+    directions (which pose refinement follows) stay finite there."""
+    sky = DirectionalBackground((4, 8))
+    with torch.no_grad():
+        sky.grid.table.normal_()
+    poles = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1e-9, 0.0, 1.0], [0.6, 0.0, 0.8]], requires_grad=True)
+    sky(poles).sum().backward()
+    assert torch.isfinite(poles.grad).all(), poles.grad
+    # the map's pole rows hold a colour per azimuth; a pole reads the one of azimuth 0
+    near = F.normalize(torch.tensor([[1e-4, 0.0, 1.0], [1e-4, 0.0, -1.0]]), dim=-1)
+    torch.testing.assert_close(sky(near), sky(poles[:2].detach()), atol=1e-3, rtol=0)
+
+
 def test_background_shapes_and_frame():
     bg = DirectionalBackground((4, 8), up=(0, 1, 0))
     d = F.normalize(torch.randn(3, 5, 3), dim=-1)
@@ -212,3 +226,92 @@ def test_the_room_model_ends_downward_rays_on_the_floor():
     model = build_model({"model": "fast", "resolution": 8, "occupancy_resolution": 4, "background_model": "room",
                          "aabb": [-1, -1, -0.01, 1, 1, 1], "outer_resolution": 8, "ground_resolution": 8})
     assert isinstance(model.background_field, ContractedBackground) and model.background_field.floor is not None
+
+
+def _glossy_floor_views(cams):
+    """Rays of every camera and their colours over a glossy floor: a texture whose look changes
+    with the view by a highlight around one mirrored direction (a lamp reflected in varnish)."""
+    from toolkit.fields import GroundBackground
+
+    lamp = F.normalize(torch.tensor([0.4, 0.2, 1.0]), dim=0)
+    rays, colours = [], []
+    for i in range(len(cams)):
+        r = camera_rays(cams, i, 0.1, 10.0)
+        d, o = r.directions.reshape(-1, 3), r.origins.reshape(-1, 3)
+        hit, xy = GroundBackground([-1, -1, 0, 1, 1, 1]).hits_floor(d, o)
+        mirrored = d * torch.tensor([1.0, 1.0, -1.0])
+        sheen = 2.0 * torch.exp(-(1.0 - mirrored @ lamp) / 0.05)
+        colour = torch.sigmoid(torch.logit(floor_colour(xy)) + sheen[:, None])
+        keep = hit
+        rays.append((d[keep], o[keep]))
+        colours.append(colour[keep])
+    return rays, colours
+
+
+def test_a_glossy_floor_is_predicted_from_new_places_only_with_its_reflection():
+    """The floor's reflection term (one map by the mirrored direction, shared by the whole floor)
+    carries a sheen seen from the training cameras to cameras between them; a matte floor holds
+    only its mean look there."""
+    from toolkit.fields import GroundBackground
+    from toolkit.metrics import psnr
+
+    torch.manual_seed(0)
+    cams = Cameras.from_focal(24.0, orbit_poses(24, 3.0, elevation_deg=65.0), 24, 24)
+    train_idx, val_idx = list(range(0, 24, 2)), list(range(1, 24, 4))
+    rays, colours = _glossy_floor_views(cams)
+    d_tr = torch.cat([rays[i][0] for i in train_idx]); o_tr = torch.cat([rays[i][1] for i in train_idx])
+    c_tr = torch.cat([colours[i] for i in train_idx])
+    scores = {}
+    for reflection in (0, 16):
+        bg = GroundBackground([-1, -1, 0, 1, 1, 1], resolution=64, sky_resolution=(4, 8), reflection_resolution=reflection)
+        opt = torch.optim.Adam(bg.parameters(), lr=0.1)
+        for _ in range(300):
+            opt.zero_grad()
+            F.mse_loss(bg(d_tr, o_tr), c_tr).backward()
+            opt.step()
+        with torch.no_grad():
+            scores[reflection] = float(psnr(torch.cat([bg(*rays[i]) for i in val_idx]), torch.cat([colours[i] for i in val_idx])))
+    # measured: matte 20.4 dB, reflecting 40.3 dB on the held-out cameras
+    assert scores[16] > 34.0, scores
+    assert scores[16] > scores[0] + 12.0, scores
+
+
+def test_the_reflection_term_is_checked_and_finite_at_the_extremes():
+    from toolkit.fields import ContractedBackground, GroundBackground
+
+    with pytest.raises(ValueError, match="reflection_resolution"):
+        GroundBackground([-1, -1, 0, 1, 1, 1], reflection_resolution=1)
+    with pytest.raises(ValueError, match="needs a floor"):
+        ContractedBackground([-1, -1, 0, 1, 1, 1], reflection_resolution=8)
+    bg = ContractedBackground([-1, -1, -0.01, 1, 1, 1], resolution=8, num_samples=8, floor_resolution=8,
+                              reflection_resolution=4)
+    with torch.no_grad():
+        bg.floor.reflection_map.table.normal_(0.0, 30.0)  # a map far out of range saturates, never overflows
+    # straight down, grazing the floor, parallel to it, straight up
+    d = F.normalize(torch.tensor([[0.0, 0.0, -1.0], [1.0, 0.0, -1e-7], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), dim=-1)
+    d.requires_grad_(True)
+    o = torch.tensor([[3.0, 0.0, 2.0]]).expand(4, 3)
+    out = bg(d, o)
+    out.sum().backward()
+    assert torch.isfinite(out).all() and ((out >= 0) & (out <= 1)).all(), out
+    assert torch.isfinite(d.grad).all() and all(torch.isfinite(p.grad).all() for p in bg.parameters() if p.grad is not None)
+    # a matte floor leaves the room's colour as it was
+    matte = ContractedBackground([-1, -1, -0.01, 1, 1, 1], resolution=8, num_samples=8, floor_resolution=8)
+    matte.load_state_dict({k: v for k, v in bg.state_dict().items() if "reflection_map" not in k and "gloss" not in k})
+    with torch.no_grad():
+        bg.floor.reflection_map.table.zero_()
+    torch.testing.assert_close(bg.eval()(d.detach(), o), matte.eval()(d.detach(), o))
+
+
+def test_a_room_checkpoint_from_before_the_reflection_loads_matte():
+    """Checkpoints whose config predates the floor's reflection rebuild a matte floor, weights and all."""
+    from toolkit.models import build_model, model_config, stored_config
+
+    cfg = model_config("fast", resolution=8, occupancy_resolution=4, background_model="room",
+                       aabb=[-1, -1, -0.01, 1, 1, 1], outer_resolution=8, ground_resolution=8)
+    assert build_model(cfg).background_field.floor.reflection_map is not None  # reflecting by default
+    old = build_model(dict(cfg, reflection_resolution=0))
+    old_config = {k: v for k, v in cfg.items() if not k.startswith("reflection")}
+    rebuilt = build_model(stored_config(old_config))
+    rebuilt.load_state_dict(old.state_dict())  # strict: the same tables, no reflection map
+    assert rebuilt.background_field.floor.reflection_map is None
