@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_aabb, check_last_dims, check_nonnegative_int, check_positive_int
+from ._checks import check_aabb, check_last_dims, check_nonnegative_int, check_positive_int, check_positive_number
 from .encodings import _C0, DenseGrid, SinusoidalEncoding, grid_corners, spherical_harmonics
 from .rendering import volume_weights
 
@@ -44,8 +44,8 @@ BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 #: 18.09 / 18.55 / 19.65 / 19.66 / 19.56 dB at 128 / 64 / 32 / 24 / 16 vertices; docs/capture.md),
 #: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time; its
 #: contraction's unit is 4 box half-sides (19.62 / 19.69 / 19.78 / 19.64 / 19.23 dB at 1 / 2 / 4 / 8 / 16).
-#: The floor (``ground``, ``room``) reflects: a 16 x 16 map by the mirrored direction and a 16 x 16
-#: gloss grid (:class:`GroundBackground`; ``reflection_resolution = 0`` makes it matte)
+#: The floor (``ground``, ``room``) reflects: a 16 x 16 map by the mirrored direction at 0.3 of the
+#: lr, and a 16 x 16 gloss grid (:class:`GroundBackground`; ``reflection_resolution = 0`` makes it matte)
 BACKGROUND_DEFAULTS = {
     "background_model": "none",
     "background_resolution": [64, 128],
@@ -55,6 +55,7 @@ BACKGROUND_DEFAULTS = {
     "outer_contraction": 4.0,
     "reflection_resolution": 16,
     "gloss_resolution": 16,
+    "reflection_lr_scale": 0.3,
 }
 
 
@@ -619,6 +620,9 @@ class GroundBackground(nn.Module):
         reflection_resolution: vertices per side of the reflection map ``m`` (0: a matte floor, no
             reflection term).
         gloss_resolution: vertices per side of the gloss grid ``k``.
+        reflection_lr_scale: the map's table is read times this factor, so that Adam (whose steps do
+            not depend on a gradient's scale) moves ``m`` at this fraction of its group's lr; the
+            table starts at zero, so nothing else changes.
 
     Shapes: ``directions (..., 3)`` and ``origins (..., 3)`` -> ``(..., 3)`` colours in ``[0, 1]``.
 
@@ -631,7 +635,8 @@ class GroundBackground(nn.Module):
     """
 
     def __init__(self, aabb: Sequence[float], resolution: int = 256, sky_resolution: Sequence[int] = (64, 128),
-                 height: float = 0.0, reflection_resolution: int = 0, gloss_resolution: int = 16):
+                 height: float = 0.0, reflection_resolution: int = 0, gloss_resolution: int = 16,
+                 reflection_lr_scale: float = 1.0):
         super().__init__()
         box = check_aabb(aabb)
         check_positive_int("resolution", resolution)
@@ -652,6 +657,7 @@ class GroundBackground(nn.Module):
         if reflection_resolution:
             self.reflection_map = DenseGrid((reflection_resolution, reflection_resolution), 3)
             self.gloss = DenseGrid((gloss_resolution,) * 2, 1, init_value=1.0)
+        self.reflection_lr_scale = check_positive_number("reflection_lr_scale", reflection_lr_scale)
 
     def hits_floor(self, directions: torch.Tensor, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether each ray meets the floor in front of its origin (``(...)`` bool) and where: ``(..., 2)`` xy."""
@@ -698,7 +704,8 @@ class GroundBackground(nn.Module):
         # no seam: the directions' gradients stay finite for a ray straight down)
         up = (-r[:, 2]).clamp_min(0.0)
         disk = r[:, :2] / (1.0 + up[:, None])
-        return self.gloss(self._texture_coords(xy)) * self.reflection_map((disk.clamp(-1.0, 1.0) + 1.0) / 2)
+        m = self.reflection_map((disk.clamp(-1.0, 1.0) + 1.0) / 2) * self.reflection_lr_scale
+        return self.gloss(self._texture_coords(xy)) * m
 
 
 def _with_logit_added(rgb: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
@@ -755,7 +762,7 @@ class ContractedBackground(nn.Module):
         density_scale, initial_density: densities per contracted unit (see :class:`VoxelField`).
         floor_resolution: ``None`` (no floor) or the texture side of the floor plane that ends
             the rays going down (a :class:`GroundBackground`'s); floor_height: its ``z``.
-        reflection_resolution, gloss_resolution: the floor's reflection term
+        reflection_resolution, gloss_resolution, reflection_lr_scale: the floor's reflection term
             (:class:`GroundBackground`), added to the colour of every ray that ends on the floor,
             whether the texture or the voxels in front of it paint it (0: a matte floor).
         contraction: the contraction's unit in box half-sides (1: the box is the unit cube; ``k > 1``
@@ -775,7 +782,7 @@ class ContractedBackground(nn.Module):
     def __init__(self, aabb: Sequence[float], resolution: int = 64, num_samples: int = 32,
                  density_scale: float = 20.0, initial_density: float = 0.01, floor_resolution: Optional[int] = None,
                  floor_height: float = 0.0, contraction: float = 1.0, reflection_resolution: int = 0,
-                 gloss_resolution: int = 16):
+                 gloss_resolution: int = 16, reflection_lr_scale: float = 1.0):
         super().__init__()
         box = check_aabb(aabb)
         if not contraction >= 1.0:
@@ -796,7 +803,7 @@ class ContractedBackground(nn.Module):
         if reflection_resolution and floor_resolution is None:
             raise ValueError("reflection_resolution needs a floor (floor_resolution)")
         self.floor = None if floor_resolution is None else GroundBackground(
-            aabb, floor_resolution, (2, 2), floor_height, reflection_resolution, gloss_resolution)
+            aabb, floor_resolution, (2, 2), floor_height, reflection_resolution, gloss_resolution, reflection_lr_scale)
 
     def start_distance(self, directions: torch.Tensor, origins: torch.Tensor) -> torch.Tensor:
         """``(N,)`` distances along each ray where the outside begins: the box's exit, or 0 for a ray that misses it."""
@@ -871,12 +878,14 @@ def background_field(cfg: dict) -> Optional[nn.Module]:
     if kind == "ground":
         return GroundBackground(cfg["aabb"], cfg["ground_resolution"], cfg["background_resolution"],
                                 reflection_resolution=cfg["reflection_resolution"],
-                                gloss_resolution=cfg["gloss_resolution"])
+                                gloss_resolution=cfg["gloss_resolution"],
+                                reflection_lr_scale=cfg["reflection_lr_scale"])
     if kind in ("contracted", "room"):
         room = kind == "room"
         return ContractedBackground(cfg["aabb"], cfg["outer_resolution"], cfg["outer_samples"],
                                     floor_resolution=cfg["ground_resolution"] if room else None,
                                     contraction=cfg["outer_contraction"],
                                     reflection_resolution=cfg["reflection_resolution"] if room else 0,
-                                    gloss_resolution=cfg["gloss_resolution"])
+                                    gloss_resolution=cfg["gloss_resolution"],
+                                    reflection_lr_scale=cfg["reflection_lr_scale"])
     raise ValueError(f"background_model must be one of {list(BACKGROUND_MODELS)}, got {kind!r}")

@@ -281,6 +281,8 @@ def test_the_reflection_term_is_checked_and_finite_at_the_extremes():
 
     with pytest.raises(ValueError, match="reflection_resolution"):
         GroundBackground([-1, -1, 0, 1, 1, 1], reflection_resolution=1)
+    with pytest.raises(ValueError, match="reflection_lr_scale"):
+        GroundBackground([-1, -1, 0, 1, 1, 1], reflection_resolution=4, reflection_lr_scale=0.0)
     with pytest.raises(ValueError, match="needs a floor"):
         ContractedBackground([-1, -1, 0, 1, 1, 1], reflection_resolution=8)
     bg = ContractedBackground([-1, -1, -0.01, 1, 1, 1], resolution=8, num_samples=8, floor_resolution=8,
