@@ -682,10 +682,7 @@ class GroundBackground(nn.Module):
 
     def _texture_coords(self, xy: torch.Tensor) -> torch.Tensor:
         """``(M, 2)`` coordinates in ``[0, 1]^2`` of floor points ``xy`` ``(M, 2)``: the contracted square."""
-        p = (xy - self.center) / self.half_side
-        r = p.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
-        q = torch.where(r <= 1, p, (2 - 1 / r) * p / r)
-        return q / 4 + 0.5
+        return contract((xy - self.center) / self.half_side) / 4 + 0.5
 
     def floor_colour(self, xy: torch.Tensor) -> torch.Tensor:
         """Colours ``(M, 3)`` of the floor at points ``xy`` ``(M, 2)`` (world units): the contracted texture."""
