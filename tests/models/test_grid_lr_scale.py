@@ -20,9 +20,10 @@ def test_grid_lr_scale_scales_every_group():
     plain, scaled = build_model(dict(SMALL)), build_model(dict(SMALL, grid_lr_scale=0.3))
     assert np.allclose(_lrs(scaled), [0.3 * v for v in _lrs(plain)])
     assert len(_lrs(plain)) >= 2  # the density table (x density_lr_scale) and the colour table at least
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="grid_lr_scale"):
-            build_model(dict(SMALL, grid_lr_scale=bad))
+    for key in ("grid_lr_scale", "density_lr_scale", "view_lr_scale"):
+        for bad in (0.0, -1.0, float("nan"), float("inf"), "fast"):
+            with pytest.raises(ValueError, match=f"{key} must be a number > 0"):
+                build_model(dict(SMALL, **{key: bad}))
 
 
 def test_a_capture_asks_for_it_and_only_the_fast_model_takes_it(tmp_path):

@@ -118,12 +118,8 @@ class VoxelModel(RadianceFieldModel):
         self.tv_weight, self.tv_color_weight = float(tv_weight), float(tv_color_weight)
         self.tv_vertices = check_nonnegative_int("tv_vertices", tv_vertices)
         self.grid_lr_scale = check_positive_number("grid_lr_scale", grid_lr_scale)
-        if not density_lr_scale > 0:
-            raise ValueError(f"density_lr_scale must be positive, got {density_lr_scale}")
-        self.density_lr_scale = float(density_lr_scale)
-        if not view_lr_scale > 0:
-            raise ValueError(f"view_lr_scale must be positive, got {view_lr_scale}")
-        self.view_lr_scale = float(view_lr_scale)
+        self.density_lr_scale = check_positive_number("density_lr_scale", density_lr_scale)
+        self.view_lr_scale = check_positive_number("view_lr_scale", view_lr_scale)
         self.sparse_adam = bool(sparse_adam)
         # coarse-to-fine: the grids' vertex count grows geometrically from the field's start to
         # prod(final_resolution) at the upsample steps; the box may shrink once onto the occupied region
