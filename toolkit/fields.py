@@ -609,8 +609,8 @@ class GroundBackground(nn.Module):
     texture's contracted square, 1 at the start: a printed page can turn it off). One map serves
     every point of the floor, so the sheen seen in one photo predicts it in the next (Ref-NeRF
     parametrises view dependence by the reflected direction for the same reason).
-    :meth:`reflection_logit` gives the term, which :class:`ContractedBackground` adds to every ray
-    that ends on the floor.
+    :meth:`floor_logits` gives the texture's logit and the term, which :class:`ContractedBackground`
+    adds to the colour of every ray that ends on the floor.
 
     Args:
         aabb: the scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (world units, z up).
@@ -675,26 +675,25 @@ class GroundBackground(nn.Module):
     def forward(self, directions: torch.Tensor, origins: Optional[torch.Tensor] = None) -> torch.Tensor:
         lead, d, o = _flat_rays(directions, origins, "GroundBackground")
         hit, xy = self.hits_floor(d, o)
-        floor = self.floor_colour(xy)
-        if self.reflection_map is not None:
-            floor = _with_logit_added(floor, self.reflection_logit(d, xy))
+        texture, reflection = self.floor_logits(d, xy)
+        floor = torch.sigmoid(texture if reflection is None else texture + reflection)
         return torch.where(hit[:, None], floor, self.sky(d)).reshape(*lead, 3)
 
     def _texture_coords(self, xy: torch.Tensor) -> torch.Tensor:
         """``(M, 2)`` coordinates in ``[0, 1]^2`` of floor points ``xy`` ``(M, 2)``: the contracted square."""
         return contract((xy - self.center) / self.half_side) / 4 + 0.5
 
-    def floor_colour(self, xy: torch.Tensor) -> torch.Tensor:
-        """Colours ``(M, 3)`` of the floor at points ``xy`` ``(M, 2)`` (world units): the contracted texture."""
-        return torch.sigmoid(self.plane(self._texture_coords(xy)))
+    def floor_logits(self, directions: torch.Tensor, xy: torch.Tensor) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """The floor's colour logits for rays ``directions`` ``(M, 3)`` that meet it at ``xy`` ``(M, 2)`` (world units).
 
-    def reflection_logit(self, directions: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-        """``(M, 3)`` the floor's reflection term for rays ``directions`` ``(M, 3)`` that meet it at ``xy`` ``(M, 2)``.
-
-        ``k(xy) * m(r)``, added to the colour logit (see the class text); zeros for a matte floor.
+        Returns ``(texture, reflection)``, each ``(M, 3)``: the contracted texture's logit ``g(q)``, and the
+        reflection term ``k(q) * m(r)`` added to it (see the class text; ``None`` for a matte floor).
+        The floor's colour is ``sigmoid(texture + reflection)``.
         """
+        q = self._texture_coords(xy)
+        texture = self.plane(q)
         if self.reflection_map is None:
-            return xy.new_zeros(xy.shape[0], 3)
+            return texture, None
         r = F.normalize(directions, dim=-1)
         # the mirrored direction (dx, dy, -dz) points up for every ray that meets the floor; its
         # stereographic projection (x, y) / (1 + z) fills the unit disk, smooth everywhere (no pole,
@@ -702,7 +701,7 @@ class GroundBackground(nn.Module):
         up = (-r[:, 2]).clamp_min(0.0)
         disk = r[:, :2] / (1.0 + up[:, None])
         m = self.reflection_map((disk.clamp(-1.0, 1.0) + 1.0) / 2) * self.reflection_lr_scale
-        return self.gloss(self._texture_coords(xy)) * m
+        return texture, self.gloss(q) * m
 
 
 def _with_logit_added(rgb: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
@@ -844,13 +843,16 @@ class ContractedBackground(nn.Module):
         weights = volume_weights(sigma.view(n, s), deltas)
         weights = torch.cat([weights, (1 - weights.sum(dim=1, keepdim=True)).clamp_min(0.0)], dim=1)
         rgb = self.field.rgb_at(idx, w, None).view(n, s + 1, 3)
+        reflection = None
         if self.floor is not None:
             hit_xy = o[:, :2] + torch.where(on_floor, t_floor, torch.zeros_like(t_floor))[:, None] * d[:, :2]
-            last = torch.where(on_floor[:, None], self.floor.floor_colour(hit_xy), rgb[:, -1])
+            texture, reflection = self.floor.floor_logits(d, hit_xy)
+            last = torch.where(on_floor[:, None], torch.sigmoid(texture), rgb[:, -1])
             rgb = torch.cat([rgb[:, :-1], last[:, None]], dim=1)
         out = (weights[..., None] * rgb).sum(dim=1)
-        if self.floor is not None and self.floor.reflection_map is not None:
-            out = torch.where(on_floor[:, None], _with_logit_added(out, self.floor.reflection_logit(d, hit_xy)), out)
+        if reflection is not None:
+            # the floor's reflection on whatever paints it: the texture or the voxels in front of it
+            out = torch.where(on_floor[:, None], _with_logit_added(out, reflection), out)
         return out.reshape(*lead, 3)
 
 

@@ -305,6 +305,24 @@ def test_the_reflection_term_is_checked_and_finite_at_the_extremes():
     torch.testing.assert_close(bg.eval()(d.detach(), o), matte.eval()(d.detach(), o))
 
 
+def test_the_ground_floor_adds_its_reflection_to_the_texture_logit():
+    """The floor's colour is sigmoid(texture + reflection): a reflection can darken a saturated texel
+    to grey (no clamp of the texture's colour before the logits are added)."""
+    from toolkit.fields import GroundBackground
+
+    bg = GroundBackground([-1, -1, 0, 1, 1, 1], resolution=4, sky_resolution=(2, 4), reflection_resolution=4)
+    with torch.no_grad():
+        bg.plane.table.fill_(12.0)
+        bg.reflection_map.table.fill_(-12.0 / bg.reflection_lr_scale)
+    d = F.normalize(torch.tensor([[0.3, 0.2, -1.0], [0.0, 0.0, -1.0]]), dim=-1)
+    o = torch.tensor([[0.0, 0.0, 2.0]]).expand(2, 3)
+    torch.testing.assert_close(bg(d, o), torch.full((2, 3), 0.5))
+    texture, reflection = bg.floor_logits(d, bg.hits_floor(d, o)[1])
+    torch.testing.assert_close(texture, torch.full((2, 3), 12.0))
+    torch.testing.assert_close(reflection, torch.full((2, 3), -12.0))
+    assert GroundBackground([-1, -1, 0, 1, 1, 1], resolution=4).floor_logits(d, torch.zeros(2, 2))[1] is None
+
+
 def test_a_room_checkpoint_from_before_the_reflection_loads_matte():
     """Checkpoints whose config predates the floor's reflection rebuild a matte floor, weights and all."""
     from toolkit.models import build_model, model_config, stored_config
