@@ -234,17 +234,17 @@ def _glossy_floor_views(cams):
     from toolkit.fields import GroundBackground
 
     lamp = F.normalize(torch.tensor([0.4, 0.2, 1.0]), dim=0)
+    floor = GroundBackground([-1, -1, 0, 1, 1, 1])
     rays, colours = [], []
     for i in range(len(cams)):
         r = camera_rays(cams, i, 0.1, 10.0)
         d, o = r.directions.reshape(-1, 3), r.origins.reshape(-1, 3)
-        hit, xy = GroundBackground([-1, -1, 0, 1, 1, 1]).hits_floor(d, o)
+        hit, xy = floor.hits_floor(d, o)
         mirrored = d * torch.tensor([1.0, 1.0, -1.0])
         sheen = 2.0 * torch.exp(-(1.0 - mirrored @ lamp) / 0.05)
         colour = torch.sigmoid(torch.logit(floor_colour(xy)) + sheen[:, None])
-        keep = hit
-        rays.append((d[keep], o[keep]))
-        colours.append(colour[keep])
+        rays.append((d[hit], o[hit]))
+        colours.append(colour[hit])
     return rays, colours
 
 
