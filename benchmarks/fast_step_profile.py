@@ -66,7 +66,6 @@ def main(argv=None) -> None:
     from toolkit import value_checks
     from toolkit.data import PixelRaySampler, load_dataset
     from toolkit.models import build_model, model_config
-    from toolkit.pipelines.train_nerf import _make_optimizer
 
     if not Path(args.data).exists():
         sys.exit(f"no dataset at {args.data} (pass --data)")
@@ -76,7 +75,7 @@ def main(argv=None) -> None:
     ds = load_dataset(args.data)
     cfg = model_config("fast", **parse_set(args.set))
     model = build_model(cfg)
-    optimizer = _make_optimizer(model, float(cfg["lr"]))
+    optimizer = model.make_optimizer(float(cfg["lr"]))
     train = ds.split("train")
     gen = torch.Generator().manual_seed(0)
     sampler = PixelRaySampler(train.images, train.cameras, ds.near, ds.far, gen)

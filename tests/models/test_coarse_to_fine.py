@@ -12,7 +12,7 @@ from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.fields import VoxelField
 from toolkit.models import build_model
 from toolkit.models.voxel import resolution_for
-from toolkit.pipelines.train_nerf import _make_optimizer, train_nerf
+from toolkit.pipelines.train_nerf import train_nerf
 from toolkit.rays import RayBundle
 
 TINY = {"model": "fast", "resolution": 16, "occupancy_resolution": 8, "num_samples": 32}
@@ -80,7 +80,7 @@ def test_upsample_schedule_is_geometric_and_restarts_adam_on_the_tables():
     model = build_model(dict(TINY, coarse_resolution=8, upsample_steps=[3, 6]))
     assert model.field.resolution == (8, 8, 8)
     assert [model.vertices_after(k) for k in range(3)] == [512, round(512 * 8 ** 0.5), 4096]
-    opt = _make_optimizer(model, 0.1)
+    opt = model.make_optimizer(0.1)
     rays = _rays()
     target = torch.rand(256, 3)
     model.train()
@@ -121,7 +121,7 @@ def test_a_shrunk_model_loads_into_a_fresh_build_with_its_optimizer():
     """What render, eval and resume do: build from the config, load the state (box, resolution, threshold)."""
     cfg = dict(TINY, coarse_resolution=8, upsample_steps=[1])
     model = build_model(cfg)
-    opt = _make_optimizer(model, 0.1)
+    opt = model.make_optimizer(0.1)
     occ = model.sample_filter
     occ.density.fill_(0.0)
     occ.density[1:6, 2:7, 3:5] = 1e3
@@ -136,7 +136,7 @@ def test_a_shrunk_model_loads_into_a_fresh_build_with_its_optimizer():
     assert fresh.field.resolution == model.field.resolution != (16, 16, 16)
     assert torch.equal(fresh.field.aabb, model.field.aabb) and torch.equal(fresh.sample_filter.aabb, model.field.aabb)
     assert fresh.sample_filter.density_threshold == pytest.approx(occ.density_threshold)
-    fresh_opt = _make_optimizer(fresh, 0.1)
+    fresh_opt = fresh.make_optimizer(0.1)
     fresh_opt.load_state_dict(opt.state_dict())
     p = fresh.field.color_grid.table
     assert fresh_opt.state[p]["exp_avg"].shape == p.shape

@@ -13,6 +13,8 @@ never by probing attributes:
 ``model.density(positions)``                            ``(..., 3) -> (...)`` density of the final
                                                         pass's field (exporters, occupancy updates)
 ``model.param_groups(lr)``                              optimiser groups (``lr`` is the schedule's)
+``model.make_optimizer(lr)``                            the optimiser the trainer uses over those
+                                                        groups (:class:`~toolkit.optim.RowSparseAdam`)
 ``model.before_step(step, optimizer)``                  called before each training step (1-based)
 ``model.loss_dict(outputs, target)``                    named scalar losses; the trainer sums them
 ``model.render_rays(rays, outputs, chunk)``             no-grad chunked render of any bundle shape
@@ -33,6 +35,7 @@ from torch.nn import functional as F
 
 from .._checks import check_positive_int
 from ..cameras import Cameras
+from ..optim import RowSparseAdam
 from ..rays import RayBundle, camera_rays
 
 __all__ = ["Model"]
@@ -68,6 +71,25 @@ class Model(nn.Module):
     def param_groups(self, lr: float) -> list[dict]:
         """Optimiser groups: every trainable parameter at ``lr``."""
         return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
+
+    def make_optimizer(self, lr: float) -> torch.optim.Optimizer:
+        """The optimiser to train this model with: :class:`~toolkit.optim.RowSparseAdam` over
+        :meth:`param_groups` ``(lr)``.
+
+        Use this one rather than ``torch.optim.Adam(model.param_groups(lr))``: torch's Adam ignores the
+        ``skip_zero_rows`` groups a voxel model may ask for. Each group records its lr relative to ``lr``
+        as ``base_lr_scale``, so :func:`toolkit.schedule.set_lr` scales all groups together.
+
+        Example:
+            >>> opt = Model().make_optimizer(0.1)   # a model with no parameters still gets one group
+            >>> type(opt).__name__, opt.param_groups[0]["base_lr_scale"]
+            ('RowSparseAdam', 1.0)
+        """
+        groups = self.param_groups(lr)
+        for g in groups:
+            g.setdefault("lr", lr)
+            g["base_lr_scale"] = g["lr"] / lr
+        return RowSparseAdam(groups, lr=lr)
 
     def before_step(self, step: int, optimizer=None) -> None:
         """Training hook, called before step ``step`` (1-based). Nothing by default.

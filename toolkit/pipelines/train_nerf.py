@@ -49,7 +49,7 @@ from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..models import build_model, model_config, stored_config
-from ..optim import RowSparseAdam
+from ..schedule import MIN_BATCH_SHARE, budget_fraction, lr_at, next_batch, set_lr, smallest_batch
 from ..plots import colorize, image_grid, plot_curves
 from .camera_refine import (_add_camera_group, aligned_val_cameras, camera_checkpoint, camera_lr, correction_from_checkpoint,
                             log_corrections, make_camera_correction, refined_scene)
@@ -63,8 +63,6 @@ METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "r
 # pixel says the scene box has gone empty (empty_box_warning)
 EMPTY_BOX_MIN_STEP = 50
 EMPTY_BOX_OPACITY = 0.01
-# with a batch_samples target, a step draws no fewer rays than this share of batch_rays
-MIN_BATCH_SHARE = 1.0 / 16
 
 
 @dataclass
@@ -143,70 +141,6 @@ def validate(model, dataset: SceneDataset, views, background=None, chunk: int = 
         renders.append(out["rgb"])
         psnrs.append(psnr(out["rgb"], val.images[i]))
     return float(sum(psnrs) / len(psnrs)), psnrs, renders
-
-
-def budget_fraction(step: int, seconds: float, steps: Optional[int], minutes: Optional[float]) -> float:
-    """How much of the run's budget is spent: the larger of ``step / steps`` and ``seconds / (60 minutes)``.
-
-    Example:
-        >>> budget_fraction(50, 30.0, 100, None), budget_fraction(10, 90.0, None, 2.0), budget_fraction(10, 90.0, 100, 2.0)
-        (0.5, 0.75, 0.75)
-    """
-    fracs = [0.0]
-    if steps:
-        fracs.append(step / steps)
-    if minutes:
-        fracs.append(seconds / (60.0 * minutes))
-    return min(max(fracs), 1.0)
-
-
-def smallest_batch(cap: int) -> int:
-    """The fewest rays a step draws under a ``batch_samples`` target (and its first step's batch):
-    ``cap * MIN_BATCH_SHARE``, at least 1."""
-    return max(1, int(cap * MIN_BATCH_SHARE))
-
-
-def next_batch(batch_samples: int, rays: int, evaluated: Optional[int], cap: int) -> int:
-    """The rays of the next step under a ``batch_samples`` target (nerfacc's dynamic batch): as many
-    as make ``batch_samples`` field evaluations at the last step's samples per ray, within
-    ``[cap * MIN_BATCH_SHARE, cap]``. While the occupancy grid still holds most of the box, a ray
-    costs many evaluations and steps are small and cheap; once it is carved, they grow to ``cap``.
-
-    Example:
-        >>> next_batch(32768, 512, 512 * 64, 4096), next_batch(32768, 1024, 1024 * 4, 4096), next_batch(32768, 512, 0, 4096)
-        (512, 4096, 4096)
-    """
-    low = smallest_batch(cap)
-    if evaluated is None:
-        return cap
-    per_ray = evaluated / max(rays, 1)
-    if per_ray <= 0:
-        return cap
-    return int(min(cap, max(low, round(batch_samples / per_ray))))
-
-
-def lr_at(cfg: dict, fraction: float) -> float:
-    """The learning rate ``lr * (lr_final / lr) ** fraction`` at a ``fraction`` of the budget.
-
-    Example:
-        >>> round(lr_at({"lr": 1e-2, "lr_final": 1e-3}, 0.5), 6), lr_at({"lr": 1e-2, "lr_final": 1e-3}, 1.0)
-        (0.003162, 0.001)
-    """
-    lr, lr_final = float(cfg["lr"]), float(cfg.get("lr_final", cfg["lr"]))
-    return lr * (lr_final / lr) ** min(max(fraction, 0.0), 1.0)
-
-
-def _make_optimizer(model, lr0: float) -> torch.optim.Adam:
-    """Adam over ``model.param_groups(lr0)`` (:class:`~toolkit.optim.RowSparseAdam`: torch's Adam, and
-    row-sparse steps for the groups that ask for them).
-
-    Each group remembers its lr relative to ``lr0`` so the schedule scales all groups together.
-    """
-    groups = model.param_groups(lr0)
-    for g in groups:
-        g.setdefault("lr", lr0)
-        g["base_lr_scale"] = g["lr"] / lr0
-    return RowSparseAdam(groups, lr=lr0)
 
 
 def _raise_interrupt(signum, frame):
@@ -325,7 +259,7 @@ def train_nerf(
     torch.manual_seed(seed)
     model = build_model(cfg).to(device)
     lr0 = float(cfg["lr"])
-    optimizer = _make_optimizer(model, lr0)
+    optimizer = model.make_optimizer(lr0)
     generator = torch.Generator().manual_seed(dist.rank_seed(seed))
     start_step, seconds, history = 0, 0.0, []
     train = dataset.split("train")
@@ -346,7 +280,7 @@ def train_nerf(
             model.load_state_dict(ckpt["model"])
         except RuntimeError as e:
             raise ToolkitError(f"{ckpt_path} does not match its model config: {str(e).splitlines()[0]}") from None
-        optimizer = _make_optimizer(model, lr0)
+        optimizer = model.make_optimizer(lr0)
         if (ckpt.get("camera") is not None) != (correction is not None):
             raise ToolkitError(f"{ckpt_path} was trained {'with' if ckpt.get('camera') else 'without'} pose refinement; resume it the same way")
         if correction is not None:  # rebuilt as the run built it (its translation unit and pivots)
@@ -438,8 +372,7 @@ def train_nerf(
             t0 = time.perf_counter()
             step += 1
             lr = lr_at(cfg, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
-            for g in optimizer.param_groups:
-                g["lr"] = lr * g.get("base_lr_scale", 1.0)
+            set_lr(optimizer, lr)
             if correction is not None:
                 camera_lr(optimizer, pose_cfg, step, budget_fraction(step, seconds, schedule_steps, schedule_minutes))
             model.before_step(step, optimizer)
