@@ -23,6 +23,7 @@ from pipeline_fixtures import tiny_dataset
 from toolkit import distributed
 from toolkit.data import PixelRaySampler, load_dataset
 from toolkit.models import build_model
+from toolkit.pipelines import train_log, train_state
 from toolkit.pipelines import train_nerf as train_module
 
 pytestmark = pytest.mark.slow  # two spawned ranks importing torch: about 30 s on 2 cores
@@ -56,8 +57,8 @@ def _no_jitter(cfg):
 
 
 def _patch(setattr_):
-    setattr_(train_module, "PixelRaySampler", SharedRays)
-    setattr_(train_module, "build_model", _no_jitter)
+    setattr_(train_state, "PixelRaySampler", SharedRays)
+    setattr_(train_state, "build_model", _no_jitter)
 
 
 def _train(data, cfg, out, steps=STEPS, resume=False):
@@ -91,14 +92,14 @@ def _rank_main(rank, world, folder, data):
             res = _train(data, cfg, os.path.join(folder, f"run-{name}"))
             torch.save({k: v.clone() for k, v in res.model.state_dict().items()}, os.path.join(folder, f"{name}-rank{rank}.pt"))
         # with the trainer's own per-rank ray streams (and jitter): straight through, and stopped then resumed
-        train_module.PixelRaySampler, train_module.build_model = PixelRaySampler, build_model
+        train_state.PixelRaySampler, train_state.build_model = PixelRaySampler, build_model
         for name, stop in (("straight", STEPS), ("stopped", 3)):
             _train(data, CONFIGS["vanilla"], os.path.join(folder, f"run-{name}"), steps=stop)
         _train(data, CONFIGS["vanilla"], os.path.join(folder, "run-stopped"), resume=True)
         # a time budget, with validations (rank 0 only, outside the clock) that the other rank waits
         # for inside its next step: its own clock would run out steps before rank 0's
-        validate = train_module.validate
-        train_module.validate = lambda *a, **k: (time.sleep(0.2), validate(*a, **k))[1]
+        validate = train_log.validate
+        train_log.validate = lambda *a, **k: (time.sleep(0.2), validate(*a, **k))[1]
         res = train_module.train_nerf(load_dataset(data), CONFIGS["vanilla"], os.path.join(folder, "run-minutes"), steps=None,
                                       minutes=0.02, val_every=10, progress=False, checkpoint_minutes=None, device="cpu")
         torch.save({"step": res.step, "seconds": res.seconds}, os.path.join(folder, f"minutes-rank{rank}.pt"))

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-import toolkit.pipelines.train_nerf as train_module
+import toolkit.pipelines.train_state as train_module
 from toolkit.cameras import Cameras, orbit_poses
 from toolkit.data import SceneDataset, Split
 from toolkit.pipelines.train_nerf import budget_fraction, lr_at, train_nerf

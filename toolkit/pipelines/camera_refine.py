@@ -27,8 +27,9 @@ from .._atomic import atomic_path
 from ..camera_opt import PIVOTS, POSE_DEFAULTS, CameraCorrection, align_cameras, pose_errors, refined_frame_alignment
 from ..cameras import Cameras
 from ..errors import ToolkitError
+from .callbacks import TrainingCallback
 
-__all__ = ["make_camera_correction", "scene_centre", "pivot_depths", "camera_distance", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
+__all__ = ["PoseRefinement", "make_camera_correction", "add_camera_group", "scene_centre", "pivot_depths", "camera_distance", "camera_lr", "camera_checkpoint", "correction_from_checkpoint",
            "aligned_val_cameras", "aligned_cameras", "log_corrections", "refined_scene", "optimise_view_pose",
            "plot_corrections",
            "CAMERA_COLUMNS"]
@@ -112,11 +113,75 @@ def make_camera_correction(cameras: Cameras, dataset=None, refine_focal: bool = 
     return corr, cfg
 
 
-def _add_camera_group(optimizer, correction: CameraCorrection, cfg: dict, lr0: float) -> None:
-    # its own group; base_lr_scale 0 so the field's schedule leaves it alone (camera_lr sets it)
+def add_camera_group(optimizer, correction: CameraCorrection) -> None:
+    """Give ``correction`` its own optimiser group: ``base_lr_scale`` 0 so the field's schedule leaves
+    it alone (:func:`camera_lr` sets its lr), ``fused`` as the optimiser's first group.
+
+    Example:
+        >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.1)
+        >>> add_camera_group(opt, CameraCorrection(2)); opt.param_groups[1]["camera"], opt.param_groups[1]["lr"]
+        (True, 0.0)
+    """
     fused = bool(optimizer.param_groups[0].get("fused"))
     optimizer.add_param_group({"params": list(correction.parameters()), "lr": 0.0, "base_lr_scale": 0.0,
                                "camera": True, "fused": fused or None})
+
+
+class PoseRefinement(TrainingCallback):
+    """The training callback that learns a per-frame pose correction (and a shared focal scale) with the field.
+
+    Its correction (:func:`make_camera_correction`, settings :data:`~toolkit.camera_opt.POSE_DEFAULTS`
+    overridden by ``settings``) trains in its own optimiser group on its own schedule
+    (:func:`camera_lr`); each step's rays go through the corrected cameras; validation renders the val
+    cameras moved into the refined frame and logs the corrections (``cameras.csv``,
+    ``corrections.csv``); the checkpoint's ``"camera"`` entry holds it (:func:`camera_checkpoint`).
+
+    Example:
+        >>> PoseRefinement(refine_focal=True).checkpoint_key
+        'camera'
+    """
+
+    checkpoint_key = "camera"
+    description = "pose refinement"
+
+    def __init__(self, refine_focal: bool = False, settings: Optional[dict] = None):
+        self.refine_focal, self.settings = refine_focal, settings
+        self.correction: Optional[CameraCorrection] = None
+        self.cfg: Optional[dict] = None
+
+    def setup(self, state, checkpoint):
+        cameras = state.dataset.split("train").cameras
+        self.correction, self.cfg = make_camera_correction(cameras, state.dataset, self.refine_focal, self.settings)
+        if checkpoint is not None:  # rebuilt as the run built it (its translation unit and pivots)
+            self.correction = correction_from_checkpoint(checkpoint)
+            self.cfg = dict(checkpoint["camera"].get("pose_settings") or self.cfg, **(self.settings or {}))
+        self.correction = self.correction.to(state.device)
+        add_camera_group(state.optimizer, self.correction)
+        state.modules.append(self.correction)
+
+    def before_step(self, state, fraction):
+        camera_lr(state.optimizer, self.cfg, state.step, fraction)
+
+    def rays(self, state, rays, cameras):
+        return self.correction.correct_rays(rays, cameras)  # the same pixels through the corrected cameras
+
+    def loss(self, state):
+        weight = self.cfg["weight"]
+        return weight * self.correction.regularizer() if weight > 0 else None
+
+    def after_step(self, state):
+        if self.cfg.get("zero_mean"):
+            self.correction.remove_common_motion_()
+
+    def val_cameras(self, state):
+        return aligned_val_cameras(self.correction, state.dataset.split("train").cameras, state.dataset)
+
+    def on_validation(self, state, row):
+        log_corrections(state.out_dir / "cameras.csv", self.correction, state.step, state.seconds, state.dataset)
+
+    def checkpoint(self, state, payload):
+        payload["camera"] = camera_checkpoint(self.correction, self.cfg, state.dataset.split("train").cameras)
+        state.scene.update(refined_scene(payload["camera"]))
 
 
 def camera_lr(optimizer, cfg: dict, step: int, fraction: float) -> float:

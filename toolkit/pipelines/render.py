@@ -15,7 +15,7 @@ from ..errors import ToolkitError
 from ..models import build_model, stored_config
 from ..plots import colorize, to_uint8
 
-__all__ = ["model_from_checkpoint", "scene_orbit", "render_path", "write_video", "SCENE_KEYS"]
+__all__ = ["model_from_checkpoint", "model_from_payload", "scene_orbit", "render_path", "write_video", "SCENE_KEYS"]
 
 SCENE_KEYS = ("near", "far", "height", "width", "K", "train_c2ws")  # what a checkpoint's "scene" must hold
 
@@ -38,19 +38,30 @@ def model_from_checkpoint(path, device="cpu"):
         ('RadianceFieldModel', False, 6.0)
     """
     ckpt = load_checkpoint(path, map_location=device)
+    return model_from_payload(ckpt, f"checkpoint {path}", device), ckpt
+
+
+def model_from_payload(ckpt: dict, source: str = "the checkpoint", device="cpu"):
+    """The model of a loaded training checkpoint ``ckpt`` (in eval mode on ``device``); ``source``
+    names it in errors. :func:`model_from_checkpoint` reads the file; a resumed run passes the
+    checkpoint its rank 0 read.
+
+    Raises:
+        ToolkitError: not a training checkpoint, or its weights do not fit its model config.
+    """
     for key in ("config", "model", "scene"):
         if key not in ckpt:
-            raise ToolkitError(f"{path} is not a NeRF training checkpoint (no {key!r})")
+            raise ToolkitError(f"{source} is not a NeRF training checkpoint (no {key!r})")
     scene = ckpt["scene"]
     missing = [k for k in SCENE_KEYS if not isinstance(scene, dict) or k not in scene]
     if missing:
-        raise ToolkitError(f"{path} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
+        raise ToolkitError(f"{source} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
     try:
         model = build_model(stored_config(ckpt["config"], ckpt["model"]))
         model.load_state_dict(ckpt["model"])
     except (ValueError, RuntimeError, KeyError) as e:
-        raise ToolkitError(f"checkpoint {path} does not match its model config: {str(e).splitlines()[0]}") from None
-    return model.to(device).eval(), ckpt
+        raise ToolkitError(f"{source} does not match its model config: {str(e).splitlines()[0]}") from None
+    return model.to(device).eval()
 
 
 def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:
