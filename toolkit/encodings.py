@@ -14,8 +14,8 @@
 
 Why not ``torch.nn.functional.grid_sample``: on a CPU its backward (a dense scatter through a
 generic kernel) is the bottleneck. Here interpolation is one gather of the ``2^d`` corner rows of a
-channels-last table and the backward one 1-D ``scatter_add_`` into it (:func:`grid_interpolate`), 2-6x
-faster on 2 CPU cores (see ``benchmarks/encoding_throughput.py`` and ``docs/performance.md``); the
+channels-last table and the backward one 1-D ``scatter_add_`` into it (:func:`grid_interpolate`), which
+is faster on a CPU (``benchmarks/encoding_throughput.py`` and ``docs/performance.md`` give the figures); the
 same code runs on CUDA. Interpolation always runs in float32 (also under bf16/fp16 autocast).
 Gradients flow to the tables and to the coordinates (through the interpolation weights).
 """
@@ -38,6 +38,7 @@ __all__ = [
     "MultiResGridEncoding",
     "image_grid_encoding",
     "spherical_harmonics",
+    "SH_C0",
 ]
 
 
@@ -127,7 +128,7 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
     strides = torch.tensor(strides, device=x.device)
     idx = (i0 * strides).sum(-1, keepdim=True) + (_corner_offsets(d, x.device) * strides).sum(-1)
     # the weights as an outer product of the axes' (1 - f, f) pairs, first axis most significant
-    # like the corner offsets: the same products as a where/prod over (M, 2^d, d), at half the cost
+    # like the corner offsets: the same products as a where/prod over (M, 2^d, d), without forming that tensor
     w = None
     for i in range(d):
         pair = torch.cat([1.0 - frac[:, i:i + 1], frac[:, i:i + 1]], dim=1)
@@ -152,7 +153,7 @@ class _Interp(torch.autograd.Function):
         grad_table = grad_w = None
         if ctx.needs_input_grad[0]:
             # one 1-D scatter-add over the flat table (element index row * C + channel): on a CPU
-            # 2-3x faster for one channel than index_add_ of rows, and faster for 3-4 channels too
+            # faster than index_add_ of rows for the few channels these tables have
             C = grad.shape[-1]
             src = (w[..., None] * grad[:, None, :].to(w.dtype)).reshape(-1)
             flat = idx.reshape(-1) if C == 1 else (idx.reshape(-1, 1) * C + torch.arange(C, device=idx.device)).reshape(-1)
@@ -380,7 +381,9 @@ def image_grid_encoding(height: int, width: int) -> MultiResGridEncoding:
                                 log2_hashmap_size=None)
 
 
-_C0 = 0.28209479177387814
+#: ``Y_0 = 1 / (2 sqrt(pi))``, the constant degree-0 spherical harmonic (a voxel field divides its
+#: basis by it, so that a DC coefficient is the colour logit itself)
+SH_C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 
@@ -400,7 +403,7 @@ def spherical_harmonics(directions: torch.Tensor, degree: int) -> torch.Tensor:
         raise ValueError(f"degree must be 0, 1 or 2, got {degree}")
     d = directions if directions.dtype == torch.float64 else directions.float()
     x, y, z = d.unbind(-1)
-    out = [torch.full_like(x, _C0)]
+    out = [torch.full_like(x, SH_C0)]
     if degree >= 1:
         out += [-_C1 * y, _C1 * z, -_C1 * x]
     if degree >= 2:

@@ -32,7 +32,7 @@ from .rays import RayBundle
 from .rendering import transmittance_mask
 from .samplers import RaySamples
 
-__all__ = ["OccupancyGrid", "intersect_aabb", "sample_spacing"]
+__all__ = ["OccupancyGrid", "intersect_aabb", "ray_aabb_distances", "sample_spacing"]
 
 
 def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torch.Tensor]:
@@ -59,18 +59,42 @@ def intersect_aabb(rays: RayBundle, aabb: torch.Tensor) -> tuple[RayBundle, torc
     if aabb.shape != (6,):
         raise ValueError(f"aabb must have shape (6,), got {tuple(aabb.shape)}")
     aabb = aabb.to(rays.origins)
-    d = rays.directions
-    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-    t0 = (aabb[:3] - rays.origins) * inv
-    t1 = (aabb[3:] - rays.origins) * inv
-    t_enter = torch.minimum(t0, t1).amax(dim=-1, keepdim=True)
-    t_exit = torch.maximum(t0, t1).amin(dim=-1, keepdim=True)
-    near = torch.maximum(rays.near, t_enter)
-    far = torch.minimum(rays.far, t_exit)
+    t_enter, t_exit = ray_aabb_distances(rays.origins, rays.directions, aabb)
+    near = torch.maximum(rays.near, t_enter[..., None])
+    far = torch.minimum(rays.far, t_exit[..., None])
     hit = far > near
     near = torch.where(hit, near, rays.far)
     far = torch.where(hit, far, rays.far)
     return rays.with_bounds(near, far), hit
+
+
+def ray_aabb_distances(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the lines ``o + t d`` enter and leave an axis-aligned box (the slab method): ``(t_enter, t_exit)``, each ``(...)``.
+
+    Per axis, the two planes of the box are met at ``(lo - o) / d`` and ``(hi - o) / d``; the line is
+    inside the box between the largest of the nearer crossings and the smallest of the farther ones.
+    A direction component below ``1e-12`` in size is taken as ``1e-12``, so that no division is by
+    zero: a ray parallel to a slab then meets its planes at huge ``|t|``, of one sign for an origin
+    outside the slab (a miss) and of both signs for one inside it (no limit). The line misses the box
+    where ``t_exit <= t_enter``; distances may be negative (behind the origin): callers clip them to
+    their own interval.
+
+    Args:
+        origins: ``(..., 3)`` ray origins.
+        directions: ``(..., 3)`` ray directions (any length: ``t`` is in units of it).
+        aabb: ``(6,)`` box ``[xmin, ymin, zmin, xmax, ymax, zmax]``, of the rays' dtype and device.
+
+    Example:
+        >>> o = torch.tensor([[0.0, 0, -5], [0.0, 0, 0], [3.0, 0, -5]])
+        >>> d = torch.tensor([[0.0, 0, 1], [1.0, 0, 0], [0.0, 0, 1]])
+        >>> t_enter, t_exit = ray_aabb_distances(o, d, torch.tensor([-1.0, -1, -1, 1, 1, 1]))
+        >>> t_enter[:2].tolist(), t_exit[:2].tolist(), (t_exit > t_enter).tolist()   # through, from inside, beside
+        ([4.0, -1.0], [6.0, 1.0], [True, True, False])
+    """
+    inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+    t0 = (aabb[:3] - origins) * inv
+    t1 = (aabb[3:] - origins) * inv
+    return torch.minimum(t0, t1).amax(dim=-1), torch.maximum(t0, t1).amin(dim=-1)
 
 
 def sample_spacing(aabb: torch.Tensor, num_samples: int) -> float:

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int, check_positive_number
-from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
+from ..fields import BACKGROUND_DEFAULTS, VoxelField, background_field, resolution3
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, accumulate, over_background, volume_weights, weights_and_termination
@@ -124,7 +124,7 @@ class VoxelModel(RadianceFieldModel):
         # coarse-to-fine: the grids' vertex count grows geometrically from the field's start to
         # prod(final_resolution) at the upsample steps; the box may shrink once onto the occupied region
         self.start_vertices = math.prod(field.resolution)
-        self.final_vertices = math.prod(_resolution3(final_resolution)) if final_resolution is not None else self.start_vertices
+        self.final_vertices = math.prod(resolution3(final_resolution)) if final_resolution is not None else self.start_vertices
         self.upsample_steps = sorted(check_nonnegative_int("upsample_steps", int(t)) for t in upsample_steps)
         if len(set(self.upsample_steps)) != len(self.upsample_steps) or 0 in self.upsample_steps:
             raise ValueError(f"upsample_steps must be distinct steps >= 1, got {list(upsample_steps)}")
