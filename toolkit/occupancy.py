@@ -122,8 +122,8 @@ class OccupancyGrid(nn.Module):
             every cell, every time). Every occupied cell is evaluated at each update, so a cell
             the field has emptied is released as fast as with a full update, while an empty cell
             that fills is found after ``1 / update_fraction`` updates on average; a cell not drawn
-            keeps its stored density. For a field whose density is expensive (an MLP: 262k
-            evaluations of an 8x256 network at ``R = 64``, about one training step's cost).
+            keeps its stored density. For a field whose density is expensive (an MLP: a full
+            update runs the network at all ``R^3`` cells).
 
     Call: ``grid(rays, samples, density_fn=None) -> (clipped_rays, masked_samples)`` for a flat
     ``(N,)`` bundle and ``(N, S)`` samples. ``density_fn(positions (M, 3)) -> (M,)`` enables early
