@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["frustum_corners", "build_scene", "save_scene_png", "has_display", "dataset_scene"]
+__all__ = ["frustum_corners", "build_scene", "save_scene_png", "has_display", "import_pyvista", "dataset_scene"]
 
 
 def has_display() -> bool:
@@ -28,7 +28,15 @@ def has_display() -> bool:
     return True
 
 
-def _pv():
+def import_pyvista():
+    """``pyvista``, imported on first use (it is optional and slow to import), drawing offscreen
+    when :func:`has_display` finds no display, so that a headless machine can still render.
+
+    Example:
+        >>> pv = import_pyvista()
+        >>> pv.__name__, pv.OFF_SCREEN or has_display()
+        ('pyvista', True)
+    """
     import pyvista as pv
 
     if not has_display():
@@ -119,7 +127,7 @@ def build_scene(
         [64, 48]
         >>> p.close()
     """
-    pv = _pv()
+    pv = import_pyvista()
     c2ws = _np(c2ws, "c2ws", (4, 4)).reshape(-1, 4, 4)
     n = c2ws.shape[0]
     if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
@@ -212,7 +220,7 @@ def add_frustums(plotter, c2ws, K, height: int, width: int, depth: float, color=
         >>> p = build_scene(orbit_poses(2, 3.0).numpy(), K, 12, 16, off_screen=True, window_size=(64, 48))
         >>> add_frustums(p, orbit_poses(2, 3.0).numpy(), K, 12, 16, 0.5); p.close()
     """
-    pv = _pv()
+    pv = import_pyvista()
     c2ws = _np(c2ws, "c2ws", (4, 4)).reshape(-1, 4, 4)
     corners = frustum_corners(c2ws, _np(K, "K", (3, 3)), height, width, depth)
     lines = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
