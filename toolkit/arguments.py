@@ -25,7 +25,7 @@ from .errors import ToolkitError
 __all__ = [
     "ToolkitArgumentParser", "parse_floats", "positive_int", "nonnegative_int", "seed_int", "positive_float",
     "nonnegative_float", "finite_float", "fraction", "unit_float", "unit_interval_floats", "finite_floats",
-    "positive_ints", "int_at_least", "float_at_most", "check_output_file", "check_output_dir", "one_line",
+    "positive_ints", "int_at_least", "int_in_range", "float_at_most", "check_output_file", "check_output_dir", "one_line",
 ]
 
 MAX_SEED = 2 ** 63 - 1
@@ -106,6 +106,25 @@ def int_at_least(low: int, what: str | None = None):
         return value
 
     parse.__name__ = what.replace("an ", "").replace("a ", "")
+    return parse
+
+
+def int_in_range(low: int, high: int):
+    """A ``type=`` callable: an integer in ``[low, high]``.
+
+    Example:
+        >>> int_in_range(2, 2048)("256"), int_in_range(2, 2048).__name__
+        (256, 'integer in [2, 2048]')
+    """
+    what = f"an integer in [{low}, {high}]"
+
+    def parse(text):
+        value = int_at_least(low, what)(text)
+        if value > high:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {value}")
+        return value
+
+    parse.__name__ = what.replace("an ", "")
     return parse
 
 
@@ -332,11 +351,12 @@ def _as_path(path, name: str) -> Path:
 
 
 def check_output_file(path, suffixes: Sequence[str], inputs: Iterable = (), name: str = "--out",
-                      reads: Sequence[str] = ()) -> Path:
+                      reads: Sequence[str] = (), picks_format: bool = False) -> Path:
     """Check, before any work, that ``path`` can take a new file: its suffix is one of ``suffixes``,
     it is not a folder, its folder is writable, and it is none of ``inputs`` (files or folders;
     inside an input folder only if its suffix is not among ``reads``, the suffixes that folder's
-    files are read by).
+    files are read by). With ``picks_format``, the suffix chooses the file's format among
+    ``suffixes``, and a wrong one is refused in those words.
 
     Raises:
         ToolkitError: naming ``name`` and what is wrong.
@@ -350,9 +370,15 @@ def check_output_file(path, suffixes: Sequence[str], inputs: Iterable = (), name
         Traceback (most recent call last):
         ...
         toolkit.errors.ToolkitError: --out ... must end in .json, got 'IMG_1.jpg'
+        >>> check_output_file("mesh.xyz", (".ply", ".obj"), picks_format=True)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: --out mesh.xyz: the extension picks the format, one of .ply, .obj
     """
     path = _as_path(path, name)
     if path.suffix.lower() not in tuple(s.lower() for s in suffixes):
+        if picks_format:
+            raise ToolkitError(f"{name} {path}: the extension picks the format, one of {', '.join(suffixes)}")
         raise ToolkitError(f"{name} {path} must end in {' or '.join(suffixes)}, got {path.name!r}")
     if path.is_dir():
         raise ToolkitError(f"{name} {path} is a folder; give a file name ending in {' or '.join(suffixes)}")
