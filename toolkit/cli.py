@@ -9,7 +9,7 @@ import sys
 from .arguments import ToolkitArgumentParser, one_line
 from .errors import ToolkitError
 
-COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands", "toolkit.export_commands"]
+COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands", "toolkit.export.commands"]
 
 
 def build_parser() -> argparse.ArgumentParser:
