@@ -4,7 +4,8 @@ Box clipping lives beside the occupancy grid (:func:`toolkit.occupancy.intersect
 training batches beside the datasets (:class:`toolkit.data.PixelRaySampler`).
 
 Pixel coordinates ``uv`` are continuous with the origin at the image corner, so the centre of pixel
-``(row i, column j)`` is ``(u, v) = (j + 0.5, i + 0.5)`` (see :func:`pixel_centers`). Poses are
+``(row i, column j)`` is ``(u, v) = (j + 0.5, i + 0.5)`` (see :func:`pixel_centers`); a 2D field
+takes the same centres normalised to ``[0, 1]`` (:func:`image_coordinates`). Poses are
 camera-to-world in OpenCV axes (see :mod:`toolkit.cameras`).
 """
 
@@ -25,6 +26,7 @@ __all__ = [
     "pixel_to_camera",
     "pixel_to_ray",
     "pixel_centers",
+    "image_coordinates",
     "RayBundle",
     "camera_rays",
     "rays_from_pixels",
@@ -153,6 +155,27 @@ def pixel_centers(height: int, width: int, dtype=torch.float32, device=None) -> 
         indexing="ij",
     )
     return torch.stack([u, v], dim=-1)
+
+
+def image_coordinates(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Pixel centres normalised to ``[0, 1]``: ``((column + 0.5) / W, (row + 0.5) / H)``, the input of a 2D field.
+
+    Returns:
+        ``(height * width, 2)`` tensor (x then y), rows in the order of ``image.reshape(-1, C)``.
+
+    Example:
+        >>> image_coordinates(2, 2)
+        tensor([[0.2500, 0.2500],
+                [0.7500, 0.2500],
+                [0.2500, 0.7500],
+                [0.7500, 0.7500]])
+        >>> image = torch.rand(3, 4, 3)   # (H, W, 3): pair each pixel's colour with its coordinate
+        >>> coords, colours = image_coordinates(3, 4), image.reshape(-1, 3)
+        >>> coords[5].tolist(), torch.equal(colours[5], image[1, 1])
+        ([0.375, 0.5], True)
+    """
+    uv = pixel_centers(height, width, dtype=dtype, device=device)
+    return (uv / torch.tensor([width, height], dtype=uv.dtype, device=uv.device)).reshape(-1, 2)
 
 
 @dataclass

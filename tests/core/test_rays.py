@@ -17,6 +17,8 @@ from toolkit.rays import (
     broadcast_shapes,
     RayBundle,
     camera_rays,
+    image_coordinates,
+    pixel_centers,
     pixel_to_camera,
     pixel_to_ray,
     rays_from_pixels,
@@ -122,6 +124,23 @@ def _bundle(shape, gen):
 
 def _fields(b):
     return [b.origins, b.directions, b.near, b.far, b.camera_indices, b.pixels]
+
+
+def test_image_coordinates_are_normalised_pixel_centres_in_reshape_order():
+    H, W = 3, 5
+    coords = image_coordinates(H, W, dtype=D64)
+    assert coords.shape == (H * W, 2) and coords.dtype == D64
+    # row r * W + c of image.reshape(-1, C) is pixel (row r, column c): x = (c + 0.5) / W, y = (r + 0.5) / H
+    r, c = 2, 3
+    assert coords[r * W + c].tolist() == [(c + 0.5) / W, (r + 0.5) / H]
+    assert torch.allclose(coords, (pixel_centers(H, W, dtype=D64) / torch.tensor([W, H], dtype=D64)).reshape(-1, 2))
+    assert 0 < float(coords.min()) and float(coords.max()) < 1
+
+
+def test_image_coordinates_keep_their_old_import():
+    from toolkit.pipelines.fit_image import image_coordinates as old
+
+    assert old is image_coordinates
 
 
 def test_raybundle_from_tensors_broadcasts_bounds():
