@@ -1,8 +1,22 @@
 """Fit a 2D neural field to one image: PSNR against steps and seconds, snapshots, sweeps.
 
-Coordinates are pixel centres normalised to ``[0, 1]`` (``((col + 0.5) / W, (row + 0.5) / H)``);
-each step trains on ``batch`` pixels drawn at random with Adam on the MSE; PSNR is measured on the
-whole image (in eval, outside the training clock).
+Coordinates are pixel centres normalised to ``[0, 1]`` (``((col + 0.5) / W, (row + 0.5) / H)``,
+:func:`toolkit.rays.image_coordinates`); each step trains on ``batch`` pixels drawn at random with
+Adam on the MSE; PSNR is measured on the whole image (in eval, outside the training clock).
+
+A loop of one's own takes the same pieces: :func:`image_field` (the field :func:`fit_image`
+builds), :func:`toolkit.rays.image_coordinates` and :func:`predict_image` (the whole image, in chunks).
+
+Example:
+    >>> from toolkit.metrics import psnr
+    >>> image = torch.rand(8, 8, 3)
+    >>> field, coords = image_field(8, 8, hidden_width=16, num_frequencies=4), image_coordinates(8, 8)
+    >>> opt = torch.optim.Adam(field.parameters(), lr=1e-2)
+    >>> for step in range(5):
+    ...     loss = F.mse_loss(field(coords), image.reshape(-1, 3))
+    ...     opt.zero_grad(); loss.backward(); opt.step()
+    >>> isinstance(psnr(predict_image(field, coords, 8, 8), image), float)
+    True
 """
 
 from __future__ import annotations
@@ -23,9 +37,10 @@ from ..errors import ToolkitError
 from ..fields import NeuralField2D
 from ..metrics import psnr
 from ..plots import image_grid, plot_curves, to_uint8
-from ..rays import pixel_centers
+from ..rays import image_coordinates
 
-__all__ = ["FitResult", "fit_image", "load_image", "default_image", "image_coordinates"]
+# image_coordinates lives in toolkit.rays beside the other pixel functions; re-exported for old imports
+__all__ = ["FitResult", "fit_image", "image_field", "predict_image", "load_image", "default_image", "image_coordinates"]
 
 
 @dataclass
@@ -90,24 +105,48 @@ def load_image(path) -> np.ndarray:
     return to_rgb(img, f"image {p}")
 
 
-def image_coordinates(height: int, width: int) -> torch.Tensor:
-    """Normalised pixel-centre coordinates ``(H * W, 2)`` in ``[0, 1]`` (x then y).
+def image_field(height: int, width: int, encoding: str = "sinusoidal", hidden_width: int = 256, num_layers: int = 4,
+                num_frequencies: int = 10) -> NeuralField2D:
+    """The 2D field :func:`fit_image` trains on an ``height x width`` image (what ``toolkit fit-image`` builds).
+
+    ``encoding="sinusoidal"``: the positional encoding with ``num_frequencies`` (``L``) frequencies;
+    ``encoding="grid"``: :func:`toolkit.encodings.image_grid_encoding` sized to the image
+    (``num_frequencies`` unused). ``hidden_width`` and ``num_layers`` shape the MLP.
+
+    Shapes: the field maps ``(..., 2)`` coordinates in ``[0, 1]`` (:func:`toolkit.rays.image_coordinates`) to ``(..., 3)`` RGB.
 
     Example:
-        >>> image_coordinates(2, 2)
-        tensor([[0.2500, 0.2500],
-                [0.7500, 0.2500],
-                [0.2500, 0.7500],
-                [0.7500, 0.7500]])
+        >>> field = image_field(16, 16, "grid", hidden_width=8, num_layers=2)
+        >>> field(image_coordinates(16, 16)).shape, type(field.encoding).__name__
+        (torch.Size([256, 3]), 'MultiResGridEncoding')
+        >>> image_field(16, 16, num_frequencies=4, hidden_width=8).encoding.out_dim
+        18
     """
-    uv = pixel_centers(height, width)
-    return (uv / torch.tensor([width, height], dtype=uv.dtype)).reshape(-1, 2)
+    if encoding == "grid":
+        try:
+            from ..encodings import image_grid_encoding
+        except ImportError as e:
+            raise ToolkitError(f"the grid encoding is not available: {e}") from None
+        return NeuralField2D(width=hidden_width, num_layers=num_layers, encoding=image_grid_encoding(height, width))
+    if encoding == "sinusoidal":
+        return NeuralField2D(num_frequencies=num_frequencies, width=hidden_width, num_layers=num_layers)
+    raise ToolkitError(f"encoding must be 'sinusoidal' or 'grid', got {encoding!r}")
 
 
 @torch.no_grad()
-def _predict(model, coords: torch.Tensor, H: int, W: int, chunk: int = 65536) -> torch.Tensor:
+def predict_image(model: torch.nn.Module, coords: torch.Tensor, height: int, width: int, chunk: int = 65536) -> torch.Tensor:
+    """The whole ``(height, width, 3)`` image a 2D field predicts at ``coords`` ``(height * width, 2)``.
+
+    Runs in eval mode without gradients, ``chunk`` coordinates at a time (memory stays bounded on
+    large images), and puts the model back in training mode.
+
+    Example:
+        >>> field = image_field(4, 6, num_frequencies=2, hidden_width=8)
+        >>> predict_image(field, image_coordinates(4, 6), 4, 6, chunk=5).shape, field.training
+        (torch.Size([4, 6, 3]), True)
+    """
     model.eval()
-    out = torch.cat([model(c) for c in coords.split(chunk)]).reshape(H, W, 3)
+    out = torch.cat([model(c) for c in coords.split(chunk)]).reshape(height, width, 3)
     model.train()
     return out
 
@@ -156,17 +195,7 @@ def fit_image(
         raise ToolkitError(f"lr must be a positive number, got {lr}")
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
-    if encoding == "grid":
-        try:
-            from ..encodings import image_grid_encoding
-        except ImportError as e:
-            raise ToolkitError(f"the grid encoding is not available: {e}") from None
-        model = NeuralField2D(width=width, num_layers=num_layers, encoding=image_grid_encoding(H, W))
-    elif encoding == "sinusoidal":
-        model = NeuralField2D(num_frequencies=num_frequencies, width=width, num_layers=num_layers)
-    else:
-        raise ToolkitError(f"encoding must be 'sinusoidal' or 'grid', got {encoding!r}")
-    model = model.to(device)
+    model = image_field(H, W, encoding, width, num_layers, num_frequencies).to(device)
     coords = image_coordinates(H, W).to(device)
     colours = target.reshape(-1, 3).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -187,13 +216,13 @@ def fit_image(
         opt.step()
         seconds += time.perf_counter() - t0
         if step % log_every == 0 or step == steps or step == 1 or step in snapshots:
-            pred = _predict(model, coords, H, W)
+            pred = predict_image(model, coords, H, W)
             history.append({"step": step, "seconds": round(seconds, 4), "psnr": round(psnr(pred, target.to(device)), 4),
                             "loss": float(f"{loss.item():.6g}")})
             bar.set_postfix(psnr=history[-1]["psnr"])
             if step in snapshots or step == steps:
                 snaps[step] = pred.cpu()
-    final = _predict(model, coords, H, W).cpu()
+    final = predict_image(model, coords, H, W).cpu()
     result = FitResult(model, history, final, history[-1]["psnr"], seconds)
     if out is not None:
         import imageio.v3 as iio
