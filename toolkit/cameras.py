@@ -352,6 +352,25 @@ class Cameras:
     def __len__(self) -> int:
         return self.c2w.shape[0]
 
+    def __repr__(self) -> str:
+        """A one-line summary (the matrices are ``.K`` and ``.c2w``): count, size, focal, device.
+
+        Example:
+            >>> Cameras.from_focal(100.0, orbit_poses(4, 4.0), 64, 80)
+            Cameras(n=4, 64x80, fx=100, device=cpu)
+            >>> Cameras.from_focal(torch.tensor([90.0, 110.0]), orbit_poses(2, 4.0, dtype=torch.float64), 8, 8)
+            Cameras(n=2, 8x8, fx=90..110, device=cpu, dtype=torch.float64)
+        """
+        parts = [f"n={len(self)}", f"{self.height}x{self.width}"]
+        if len(self):
+            fx = self.K[:, 0, 0]
+            lo, hi = float(fx.min()), float(fx.max())
+            parts.append(f"fx={lo:.6g}" if lo == hi else f"fx={lo:.6g}..{hi:.6g}")
+        parts.append(f"device={self.device}")
+        if self.c2w.dtype != torch.float32:
+            parts.append(f"dtype={self.c2w.dtype}")
+        return f"Cameras({', '.join(parts)})"
+
     def __getitem__(self, index) -> "Cameras":
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)

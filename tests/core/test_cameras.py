@@ -292,6 +292,13 @@ def test_interpolate_poses_endpoints_and_midpoint_of_rotation_about_target():
     assert interpolate_poses(a, b, torch.zeros(0)).shape == (0, 4, 4)
 
 
+def test_repr_is_one_short_line_whatever_the_count():
+    cams = Cameras.from_focal(138.0, orbit_poses(100, 4.0), 200, 200)
+    text = repr(cams)
+    assert text == "Cameras(n=100, 200x200, fx=138, device=cpu)"
+    assert repr(cams[:0]) == "Cameras(n=0, 200x200, device=cpu)"
+
+
 # ---------------------------------------------------------------------------------------------
 # real data
 

@@ -34,6 +34,33 @@ class Split:
     def __len__(self) -> int:
         return len(self.cameras)
 
+    def __repr__(self) -> str:
+        """A one-line summary: the cameras' and the images' shape, never their values.
+
+        Example:
+            >>> from toolkit.cameras import orbit_poses
+            >>> Split(Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8), torch.zeros(3, 8, 8, 3))
+            Split(cameras=Cameras(n=3, 8x8, fx=20, device=cpu), images=(3, 8, 8, 3) float32)
+        """
+        images = "None" if self.images is None else f"{tuple(self.images.shape)} {str(self.images.dtype).replace('torch.', '')}"
+        return f"Split(cameras={self.cameras!r}, images={images})"
+
+    def summary(self) -> str:
+        """``"N views HxW"`` for a split with images, ``"N poses HxW"`` for a pose-only one.
+
+        Example:
+            >>> from toolkit.cameras import orbit_poses
+            >>> Split(Cameras.from_focal(20.0, orbit_poses(5, 4.0), 8, 6)).summary()
+            '5 poses 8x6'
+        """
+        kind = "poses" if self.images is None else "views"
+        return f"{len(self)} {kind} {self.cameras.height}x{self.cameras.width}"
+
+
+def _numbers(values) -> str:
+    """``[-1.5, 0, 2]``: a box or a colour, each number in its shortest form."""
+    return "[" + ", ".join(f"{float(v):g}" for v in values) + "]"
+
 
 @dataclass
 class SceneDataset:
@@ -82,6 +109,31 @@ class SceneDataset:
     grid_lr_scale: Optional[float] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        """A one-line summary: each split's size, the scene facts that are set, the source.
+
+        Example:
+            >>> from toolkit.cameras import orbit_poses
+            >>> cams = Cameras.from_focal(20.0, orbit_poses(3, 4.0), 8, 8)
+            >>> SceneDataset(train=Split(cams, torch.zeros(3, 8, 8, 3)), test=Split(cams), near=2.0, far=6.0,
+            ...              aabb=(-1, -1, -1, 1, 1, 1), background=(1.0, 1.0, 1.0), source="lego.npz")
+            SceneDataset(train=3 views 8x8, test=3 poses 8x8, near=2, far=6, aabb=[-1, -1, -1, 1, 1, 1], background=[1, 1, 1], source='lego.npz')
+        """
+        parts = [f"{name}={s.summary()}" for name, s in (("train", self.train), ("val", self.val), ("test", self.test))
+                 if s is not None]
+        parts += [f"near={float(self.near):g}", f"far={float(self.far):g}"]
+        for name in ("aabb", "background"):
+            if getattr(self, name) is not None:
+                parts.append(f"{name}={_numbers(getattr(self, name))}")
+        for name in ("background_model", "view_dependence", "grid_lr_scale"):
+            if getattr(self, name) is not None:
+                parts.append(f"{name}={getattr(self, name)!r}")
+        if self.source:
+            parts.append(f"source={self.source!r}")
+        if self.extras:
+            parts.append(f"extras={sorted(self.extras)}")
+        return f"SceneDataset({', '.join(parts)})"
 
     def split(self, name: str) -> Split:
         s = getattr(self, name, None) if name in ("train", "val", "test") else None
