@@ -347,20 +347,24 @@ def pose_errors(estimated: torch.Tensor, reference: torch.Tensor, align: bool = 
     reference's (the joint problem fixes the frame only up to one), as BARF reports.
 
     Returns:
-        ``{"rotation_deg": (N,), "translation": (N,)}`` (translation in the reference's units).
+        ``{"rotation_deg": (N,), "translation": (N,)}`` (translation in the reference's units), in
+        the inputs' floating dtype (float64 for other inputs).
 
     Example:
         >>> from toolkit.cameras import orbit_poses
         >>> ref = orbit_poses(6, 4.0)
         >>> err = pose_errors(perturb_poses(ref, 2.0, 0.0, seed=0), ref, align=False)
-        >>> [round(v, 4) for v in err["rotation_deg"].tolist()]
-        [2.0, 2.0, 2.0, 2.0, 2.0, 2.0]
+        >>> [round(v, 4) for v in err["rotation_deg"].tolist()], err["rotation_deg"].dtype
+        ([2.0, 2.0, 2.0, 2.0, 2.0, 2.0], torch.float32)
     """
+    dtype = torch.promote_types(estimated.dtype, reference.dtype)
+    dtype = dtype if dtype.is_floating_point else torch.float64
+    # aligned and compared in float64: the Umeyama fit and small angles need it; returned in the inputs' dtype
     est, ref = estimated.double(), reference.double()
     if align:
         est = align_cameras(est, *align_umeyama(est[:, :3, 3], ref[:, :3, 3]))
-    return {"rotation_deg": rotation_angle_deg(est[:, :3, :3], ref[:, :3, :3]).double(),
-            "translation": (est[:, :3, 3] - ref[:, :3, 3]).norm(dim=-1)}
+    return {"rotation_deg": rotation_angle_deg(est[:, :3, :3], ref[:, :3, :3]).to(dtype),
+            "translation": (est[:, :3, 3] - ref[:, :3, 3]).norm(dim=-1).to(dtype)}
 
 
 def perturb_poses(c2w: torch.Tensor, rotation_deg: float, translation_fraction: float, seed: int = 0,

@@ -220,6 +220,20 @@ def test_alignment_maps_given_cameras_into_the_refined_frame():
     assert float(err["rotation_deg"].max()) < 1e-6 and float(err["translation"].max()) < 1e-9
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pose_errors_keep_the_input_dtype(dtype):
+    c2w = orbit_poses(6, 4.0, dtype=dtype)
+    noisy = perturb_poses(c2w, 2.0, 0.02, seed=0)
+    for align in (False, True):
+        err = pose_errors(noisy, c2w, align=align)
+        assert err["rotation_deg"].dtype == dtype and err["translation"].dtype == dtype
+    # computed in float64 either way: the float32 answer is the float64 one, rounded
+    exact = pose_errors(noisy.double(), c2w.double(), align=False)
+    err = pose_errors(noisy, c2w, align=False)
+    assert torch.equal(err["rotation_deg"], exact["rotation_deg"].to(dtype))
+    assert torch.equal(err["translation"], exact["translation"].to(dtype))
+
+
 def test_perturbation_has_the_asked_size_and_the_correction_can_undo_it():
     c2w = orbit_poses(8, 4.0, dtype=torch.float64)
     noisy = perturb_poses(c2w, 3.0, 0.03, seed=0)
