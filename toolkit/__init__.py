@@ -3,10 +3,11 @@
 Compose the modules in your own code::
 
     from toolkit.cameras import Cameras
-    from toolkit.rays import camera_rays
+    from toolkit.rays import camera_rays, image_coordinates
     from toolkit.data import load_dataset, PixelRaySampler
     from toolkit.samplers import StratifiedSampler, PDFSampler
     from toolkit.fields import NeRFField, NeuralField2D
+    from toolkit.models import query_field
     from toolkit.rendering import VolumeRenderer, volume_weights
 
 or run the pipelines behind the ``toolkit`` command (``toolkit --help``). Value checks on inputs (NaN,
