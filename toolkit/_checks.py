@@ -142,3 +142,103 @@ def check_aabb(aabb, name: str = "aabb") -> torch.Tensor:
     if box is None or box.shape != (6,) or not bool(torch.isfinite(box).all()) or bool((box[3:] <= box[:3]).any()):
         raise ValueError(f"{name} must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {aabb!r}")
     return box
+
+
+def check_int_at_least(name: str, value, low: int) -> int:
+    """Raise ``ValueError`` unless ``value`` is an integer >= ``low``.
+
+    >>> check_int_at_least("width", 3, 8)
+    Traceback (most recent call last):
+    ...
+    ValueError: width must be an integer >= 8, got 3
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def check_in_interval(name: str, value, low: float, high: float = math.inf, closed: str = "left") -> float:
+    """Raise ``ValueError`` unless ``value`` is a number in the interval from ``low`` to ``high``;
+    ``closed`` names the ends that belong to it: ``"left"`` (``[low, high)``), ``"right"``,
+    ``"both"`` or ``"neither"``. Returns the value as a float.
+
+    >>> check_in_interval("val_fraction", 0.2, 0.0, 1.0)
+    0.2
+    >>> check_in_interval("val_fraction", 1.0, 0.0, 1.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: val_fraction must lie in [0, 1), got 1.0
+    >>> check_in_interval("oversample", 0.5, 1.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: oversample must be >= 1, got 0.5
+    """
+    if closed not in ("left", "right", "both", "neither"):
+        raise ValueError(f"closed must be 'left', 'right', 'both' or 'neither', got {closed!r}")
+    low_in, high_in = closed in ("left", "both"), closed in ("right", "both")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    above = number >= low if low_in else number > low
+    below = number <= high if high_in else number < high
+    if not (above and below):
+        if math.isinf(high):
+            want = f"be {'>=' if low_in else '>'} {low:g}"
+        else:
+            want = f"lie in {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+        raise ValueError(f"{name} must {want}, got {value!r}")
+    return number
+
+
+def check_dict(name: str, value, keys: Sequence[str] = (), non_empty: bool = False, what: str = "a dict") -> dict:
+    """Raise ``ValueError`` unless ``value`` is a dict holding every key of ``keys`` (and, with
+    ``non_empty``, at least one entry); ``what`` words the dict the message asks for.
+
+    >>> check_dict("camera", {"K": 1}, ("K", "dist", "image_size"))
+    Traceback (most recent call last):
+    ...
+    ValueError: camera must be a dict with K, dist and image_size (missing dist, image_size)
+    """
+    keys = list(keys)
+    listed = ", ".join(keys[:-1]) + " and " + keys[-1] if len(keys) > 1 else "".join(keys)
+    want = f"{what} with {listed}" if keys else what
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be {want}, got {type(value).__name__}")
+    missing = [k for k in keys if k not in value]
+    if missing:
+        raise ValueError(f"{name} must be {want} (missing {', '.join(missing)})")
+    if non_empty and not value:
+        raise ValueError(f"{name} must be {want}, got an empty dict")
+    return value
+
+
+def check_not_empty(name: str, items, why: str):
+    """Raise ``ValueError(f"{name}: {why}")`` when ``items`` (a sequence or array) holds nothing.
+
+    >>> check_not_empty("photos", [], "no image files given")
+    Traceback (most recent call last):
+    ...
+    ValueError: photos: no image files given
+    """
+    if len(items) == 0:
+        raise ValueError(f"{name}: {why}")
+    return items
+
+
+def check_array_shape(name: str, x, shape: Sequence):
+    """Raise ``ValueError`` unless the array ``x`` has ``shape``, where a string entry (``"N"``)
+    stands for any size. Returns ``x``.
+
+    >>> import numpy as np
+    >>> check_array_shape("c2ws", np.zeros((2, 4, 4)), ("N", 4, 4)).shape
+    (2, 4, 4)
+    >>> check_array_shape("K", np.eye(4), (3, 3))
+    Traceback (most recent call last):
+    ...
+    ValueError: K must have shape (3, 3), got (4, 4)
+    """
+    got = tuple(getattr(x, "shape", ()))
+    if len(got) != len(shape) or any(not isinstance(w, str) and g != w for g, w in zip(got, shape)):
+        raise ValueError(f"{name} must have shape ({', '.join(str(w) for w in shape)}), got {got}")
+    return x
