@@ -20,7 +20,7 @@ from ..cameras import K_from_opencv, K_to_opencv, pixels_to_opencv
 from .board import grid_board, infer_board, refine_board, tag_object_points
 from .camera_io import CAMERA_FORMAT
 from .detection import TagDetection, get_dictionary
-from .photos import _common_size, detect_in_photos, list_images
+from .photos import common_size, detect_in_photos, list_images
 from .undistort import distortion_validity
 
 __all__ = ["MODELS", "CalibrationResult", "calibrate_camera", "held_out_error", "compare_models", "choose_model",
@@ -385,7 +385,7 @@ def calibrate_photos(
     t0 = time.perf_counter()
     records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, progress=progress)
     t1 = time.perf_counter()
-    size, records = _common_size(records, skipped)
+    size, records = common_size(records, skipped)
     if board is not None:
         for r in list(records):
             if not any(d.tag_id in board for d in r["detections"]):

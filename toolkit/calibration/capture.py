@@ -32,7 +32,7 @@ from .._atomic import atomic_path
 from .camera_io import load_camera
 from .consistency import exposure_check
 from .detection import get_dictionary
-from .photos import _common_size, detect_in_photos, list_images, read_image
+from .photos import common_size, detect_in_photos, list_images, read_image
 from .poses import correct_flips, pose_outliers, rotation_error_deg, solve_board_pose, solve_tag_pose
 from .undistort import distortion_validity, resize, undistort, undistort_camera
 
@@ -312,7 +312,7 @@ def capture_dataset(
     records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, tag_ids=wanted,
                                         progress=progress)
     t_detect = time.perf_counter() - t0
-    size, records = _common_size(records, skipped)
+    size, records = common_size(records, skipped)
     if size is not None and size != (cam_w, cam_h):
         if abs(size[0] / size[1] - cam_w / cam_h) < 1e-3:
             s = size[0] / cam_w

@@ -17,8 +17,6 @@ from ..errors import ToolkitError
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "check_camera"]
 
 
-
-
 def report_path_for(out: str) -> str:
     """The capture report written beside a dataset: ``dataset.npz`` -> ``dataset.report.json``.
 
@@ -68,14 +66,6 @@ def _board_arg(path):
         raise ToolkitError(str(exc)) from None
 
 
-def _parser():
-    import argparse
-
-    p = argparse.ArgumentParser(prog="toolkit")
-    register(p.add_subparsers(dest="command"))
-    return p
-
-
 def calibrate_command(args) -> int:
     """``toolkit calibrate PHOTOS --tag-size M --out camera.json``: detect, calibrate, write camera.json.
 
@@ -83,8 +73,9 @@ def calibrate_command(args) -> int:
 
     Example:
         >>> import tempfile
+        >>> from toolkit.cli import build_parser
         >>> d = tempfile.mkdtemp()
-        >>> args = _parser().parse_args(["calibrate", d, "--tag-size", "0.04", "--out", d + "/c.json"])
+        >>> args = build_parser().parse_args(["calibrate", d, "--tag-size", "0.04", "--out", d + "/c.json"])
         >>> calibrate_command(args)
         Traceback (most recent call last):
         ...
@@ -136,8 +127,9 @@ def capture_command(args) -> int:
     poses, undistortion, packaging; writes the npz and ``<out>.report.json``.
 
     Example:
-        >>> args = _parser().parse_args(["capture", ".", "--camera", "/nonexistent.json", "--tag-size", "0.06",
-        ...                               "--out", "d.npz"])
+        >>> from toolkit.cli import build_parser
+        >>> args = build_parser().parse_args(["capture", ".", "--camera", "/nonexistent.json", "--tag-size", "0.06",
+        ...                                   "--out", "d.npz"])
         >>> capture_command(args)
         Traceback (most recent call last):
         ...
@@ -212,7 +204,8 @@ def show_command(args) -> int:
     """``toolkit show DATA --out view.png``: cameras, images, rays and samples (and the tag) in 3D.
 
     Example:
-        >>> args = _parser().parse_args(["show", "/nonexistent.npz", "--out", "v.png"])
+        >>> from toolkit.cli import build_parser
+        >>> args = build_parser().parse_args(["show", "/nonexistent.npz", "--out", "v.png"])
         >>> show_command(args)
         Traceback (most recent call last):
         ...

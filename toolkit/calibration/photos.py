@@ -11,7 +11,7 @@ import numpy as np
 
 from .detection import detect_tags, identify_dictionary, sharpness
 
-__all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "detect_in_photos"]
+__all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "detect_in_photos", "common_size"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -132,7 +132,17 @@ def detect_in_photos(paths, dictionary="DICT_4X4_50", max_side=2000, min_sharpne
     return records, skipped
 
 
-def _common_size(records, skipped):
+def common_size(records, skipped):
+    """The photos' most common size ``(W, H)`` and the records of that size; every other record is
+    appended to ``skipped`` with its reason (rotated, or another size). ``(None, records)`` when
+    there is no record.
+
+    Example:
+        >>> skipped = []
+        >>> common_size([{"file": "a", "size": (4, 3)}, {"file": "b", "size": (4, 3)},
+        ...              {"file": "c", "size": (3, 4)}], skipped)[0], skipped[0]["file"]
+        ((4, 3), 'c')
+    """
     sizes = {}
     for r in records:
         sizes[r["size"]] = sizes.get(r["size"], 0) + 1

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from ..cameras import K_to_opencv, pixels_from_opencv
 from .detection import get_dictionary
-from .undistort import _within_valid, distortion_validity
+from .undistort import distortion_validity, within_valid
 
 __all__ = [
     "Sphere",
@@ -199,7 +199,7 @@ def _camera_dirs(K, dist, height, width, num_iters):
         back = distort_points(xy[None], K_to_opencv(K_t)[None], d_t[None], new_K=eye)[0]
         val = distortion_validity(K_t.numpy(), d_t.numpy(), width, height)
         bad = ~torch.isfinite(back).all(-1) | ((back - pts).norm(dim=-1) > 0.05)
-        bad |= torch.from_numpy(~_within_valid(xy.numpy(), val["radius_per_dir"]))
+        bad |= torch.from_numpy(~within_valid(xy.numpy(), val["radius_per_dir"]))
         xy = torch.where(bad[:, None], torch.full_like(xy, float("nan")), xy)
     else:
         Kc = K_to_opencv(K_t)

@@ -24,8 +24,8 @@ import torch
 
 from ..cameras import pixels_to_opencv
 
-__all__ = ["distort_normalized", "distortion_validity", "undistort_camera", "undistort", "valid_box", "crop", "resize",
-           "undistort_crop_resize"]
+__all__ = ["distort_normalized", "distortion_validity", "within_valid", "undistort_camera", "undistort", "valid_box",
+           "crop", "resize", "undistort_crop_resize"]
 
 
 def _as_float_chw(image):
@@ -185,8 +185,15 @@ def distortion_validity(K, dist, width: int, height: int, n_dirs: int = 360, n_r
     }
 
 
-def _within_valid(xy, radius_per_dir):
-    """Whether normalized undistorted points ``(..., 2)`` lie inside the per-direction valid radius."""
+def within_valid(xy, radius_per_dir):
+    """Whether normalized undistorted points ``xy`` ``(..., 2)`` lie inside the valid radius of their
+    direction (``radius_per_dir`` ``(D,)``, over the angles ``2 pi k / D``, as
+    :func:`distortion_validity` returns it); a ``(...)`` bool array.
+
+    Example:
+        >>> within_valid(np.array([[0.1, 0.0], [2.0, 0.0]]), np.full(8, 1.0))
+        array([ True, False])
+    """
     n = radius_per_dir.shape[0]
     ang = np.mod(np.arctan2(xy[..., 1], xy[..., 0]), 2 * np.pi) * (n / (2 * np.pi))
     k0 = np.floor(ang).astype(int) % n
@@ -203,7 +210,7 @@ def _source_map(K, dist, K_new, out_w, out_h, radius_per_dir, width, height):
     uv = pixel_centers(out_h, out_w, dtype=torch.float64).numpy()
     xy = (uv - K_new[:2, 2]) / np.array([K_new[0, 0], K_new[1, 1]])
     src = distort_normalized(xy, dist) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
-    valid = _within_valid(xy, radius_per_dir)
+    valid = within_valid(xy, radius_per_dir)
     valid &= (src[..., 0] >= 0.5) & (src[..., 0] <= width - 0.5) & (src[..., 1] >= 0.5) & (src[..., 1] <= height - 0.5)
     return src, valid
 
@@ -252,7 +259,7 @@ def undistort_camera(K, dist, width: int, height: int, alpha: float = 0.0, out_s
     gx, gy = np.meshgrid(g, g)
     xy = np.stack([gx, gy], -1)
     src = distort_normalized(xy, dist) * f + K[:2, 2]
-    M = _within_valid(xy, rpd) & (src[..., 0] >= 0.5) & (src[..., 0] <= width - 0.5) & (src[..., 1] >= 0.5) \
+    M = within_valid(xy, rpd) & (src[..., 0] >= 0.5) & (src[..., 0] <= width - 0.5) & (src[..., 1] >= 0.5) \
         & (src[..., 1] <= height - 0.5)
     if not M.any():
         raise ValueError("dist: no pixel of the photo lies where the distortion model holds (check the calibration)")
@@ -272,7 +279,7 @@ def undistort_camera(K, dist, width: int, height: int, alpha: float = 0.0, out_s
         return S[i1, j1] - S[i0, j1] - S[i1, j0] + S[i0, j0] == 0
 
     aspect = (out_h / f[1]) / (out_w / f[0])  # normalized height / width of the output
-    centre = np.array([0.0, 0.0]) if _within_valid(np.zeros(2), rpd) else np.array([g[ix].mean(), g[iy].mean()])
+    centre = np.array([0.0, 0.0]) if within_valid(np.zeros(2), rpd) else np.array([g[ix].mean(), g[iy].mean()])
     lo, hi = 0.0, lim
     for _ in range(40):
         mid = 0.5 * (lo + hi)
@@ -337,7 +344,7 @@ def undistort(image, K, dist, new_K=None, camera=None):
         mp, valid = camera["map"], camera["valid"]
     mcv = pixels_to_opencv(mp)
     mcv[~valid] = -10.0  # outside: zeros
-    if was_np:  # numpy photos: OpenCV's remap (same bilinear sampling, several times faster on uint8)
+    if was_np:  # numpy photos: OpenCV's remap (same bilinear sampling, the quicker path for uint8)
         import cv2
 
         m32 = mcv.astype(np.float32)
