@@ -16,6 +16,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from .._checks import check_not_empty, check_positive_number
 from ..cameras import K_from_opencv, K_to_opencv, pixels_to_opencv
 from .board import grid_board, infer_board, refine_board, tag_object_points
 from .camera_io import CAMERA_FORMAT
@@ -324,6 +325,102 @@ def choose_model(candidates: list, simpler_within: float = 0.02) -> tuple:
     return pick, why
 
 
+def _usable_records(records, skipped, board, n_photos: int) -> tuple:
+    """``(size, records)``: the photos of the most common size (with a board, only those showing
+    one of its tags), the others appended to ``skipped``; too few for a calibration is an error."""
+    size, records = common_size(records, skipped)
+    if board is not None:
+        for r in list(records):
+            if not any(d.tag_id in board for d in r["detections"]):
+                records.remove(r)
+                skipped.append({"file": r["file"], "reason": "none of its tags belongs to the board"})
+    min_needed = 3 if board is not None else 2
+    if len(records) < min_needed:
+        why = "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:5])
+        raise ValueError(f"photos: {len(records)} usable photo(s) out of {n_photos}, calibration needs at least "
+                         f"{min_needed}" + (f" (skipped: {why})" if why else ""))
+    return size, records
+
+
+def _inferred_layout(dets, size, res, tag_size, model: str):
+    """``(result, layout)`` of a calibration on the sheet layout inferred from the photos (twice:
+    the second inference uses the first one's intrinsics), or None when no layout is found or its
+    RMS is not below ``max(1 px, 3 x`` the per-tag RMS)."""
+    try:
+        cand, res2 = None, None
+        K_i, d_i = res.K, res.dist
+        for _ in range(2):
+            cand = infer_board(dets, K_i, d_i, float(tag_size))
+            if len(cand) < 2:
+                break
+            res2 = calibrate_camera(dets, size, board=cand, model=model)
+            K_i, d_i = res2.K, res2.dist
+        if res2 is not None and res2.rms < max(1.0, 3.0 * res.rms) and len(cand) >= 2:
+            return res2, cand
+    except ValueError:
+        pass
+    return None
+
+
+def _view_w2cs(res, n_photos: int) -> list:
+    """Each photo's world-to-camera ``(4, 4)`` from a calibration's per-view rvecs/tvecs."""
+    w2cs = [None] * n_photos
+    for rv, tv, ow in zip(res.rvecs, res.tvecs, res.view_owner):
+        w2cs[ow] = np.eye(4)
+        w2cs[ow][:3, :3] = cv2.Rodrigues(rv)[0]
+        w2cs[ow][:3, 3] = np.asarray(tv).reshape(3)
+    return w2cs
+
+
+def _refined_layout(dets, size, layout, res, model: str):
+    """``(result, layout)`` with the sheet's real shape (every corner triangulated from the posed
+    photos, recalibrated, up to three times while the RMS falls), or None unless that lowers the
+    RMS by more than 20 % (only when the layout was a real error source)."""
+    best, best_layout, cur = res, layout, layout
+    for _ in range(3):
+        cur = refine_board(dets, cur, best.K, best.dist, _view_w2cs(best, len(dets)))
+        try:
+            r3 = calibrate_camera(dets, size, board=cur, model=model, init=(best.K, best.dist))
+        except (ValueError, cv2.error):
+            break
+        if not r3.rms < best.rms:
+            break
+        best, best_layout = r3, cur
+    return (best, best_layout) if best.rms < 0.8 * res.rms else None
+
+
+def _one_to_one_model(res, dets, size, tag_size, board, model: str, folds: int, init) -> tuple:
+    """``(result, validity, warnings, selection)``: when the fitted distortion folds back inside
+    the frame, a warning, and with ``model="auto"`` the models refitted and chosen by held-out
+    error (``selection`` says how; None when no comparison ran)."""
+    W, H = int(size[0]), int(size[1])
+    validity = distortion_validity(res.K, res.dist, W, H)
+    if validity["covers_frame"]:
+        return res, validity, [], None
+    warnings = [
+        f"the fitted distortion ({res.model}: k1 {res.dist[0]:.3f}, k2 {res.dist[1]:.3f}) folds back inside the frame: "
+        f"it is one-to-one only up to {validity['valid_radius_px']:.0f} px from the principal point, the farthest "
+        f"corner is {validity['frame_radius_px']:.0f} px away (the photos do not constrain the image's outer "
+        "part: photograph the sheet in the corners of the frame too)"
+        + ("; refitting other models, chosen by held-out error" if model == "auto" else "")]
+    if model != "auto":
+        return res, validity, warnings, None
+    try:
+        cands = compare_models(dets, size, tag_size, board, ("k1", "k1k2", "rational"), folds=folds, init=init)
+    except (ValueError, cv2.error) as exc:
+        warnings.append(f"model comparison failed ({exc}); keeping {res.model}")
+        return res, validity, warnings, None
+    pick, why = choose_model(cands)
+    res = pick["result"]
+    validity = distortion_validity(res.K, res.dist, W, H)
+    selection = {"chosen": pick["model"], "reason": why, "folds": folds,
+                 "candidates": [{k: v for k, v in c.items() if k != "result"} for c in cands]}
+    if not validity["covers_frame"]:
+        warnings.append(f"the chosen model {pick['model']} still folds inside the frame; the modelled "
+                        f"area ends {validity['valid_radius_px']:.0f} px from the principal point")
+    return res, validity, warnings, selection
+
+
 def calibrate_photos(
     photos,
     tag_size: float | None = None,
@@ -376,26 +473,14 @@ def calibrate_photos(
     if model != "auto" and model not in MODELS:
         raise ValueError(f"model must be 'auto' or one of {', '.join(MODELS)}, got {model!r}")
     first_model = model if model != "auto" else ("k1k2" if fix_k3 else "k1k2k3")
-    paths = list_images(photos)
-    if not paths:
-        raise ValueError("photos: no image files given")
-    if board is None and not (isinstance(tag_size, (int, float)) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number of metres, got {tag_size!r}")
+    paths = check_not_empty("photos", list_images(photos), "no image files given")
+    if board is None:
+        check_positive_number("tag_size", tag_size)
     get_dictionary(dictionary)
     t0 = time.perf_counter()
     records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, progress=progress)
     t1 = time.perf_counter()
-    size, records = common_size(records, skipped)
-    if board is not None:
-        for r in list(records):
-            if not any(d.tag_id in board for d in r["detections"]):
-                records.remove(r)
-                skipped.append({"file": r["file"], "reason": "none of its tags belongs to the board"})
-    min_needed = 3 if board is not None else 2
-    if len(records) < min_needed:
-        why = "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:5])
-        raise ValueError(f"photos: {len(records)} usable photo(s) out of {len(paths)}, calibration needs at least "
-                         f"{min_needed}" + (f" (skipped: {why})" if why else ""))
+    size, records = _usable_records(records, skipped, board, len(paths))
     dets = [r["detections"] for r in records]
     try:
         res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3, model=first_model)
@@ -404,72 +489,21 @@ def calibrate_photos(
     target = "board" if board is not None else "per-tag"
     inferred = None
     if board is None and infer_layout and sum(len(d) >= 2 for d in dets) >= 3:
-        try:
-            cand, res2 = None, None
-            K_i, d_i = res.K, res.dist
-            for _ in range(2):
-                cand = infer_board(dets, K_i, d_i, float(tag_size))
-                if len(cand) < 2:
-                    break
-                res2 = calibrate_camera(dets, size, board=cand, model=first_model)
-                K_i, d_i = res2.K, res2.dist
-            if res2 is not None and res2.rms < max(1.0, 3.0 * res.rms) and len(cand) >= 2:
-                res, target, inferred = res2, "inferred-board", cand
-        except ValueError:
-            pass
-    used_board = board if board is not None else inferred
+        found = _inferred_layout(dets, size, res, tag_size, first_model)
+        if found is not None:
+            (res, inferred), target = found, "inferred-board"
     init, refined = None, False
     if inferred is not None and refine_layout:
-        # the sheet's real shape: triangulate every corner from the posed photos, recalibrate, repeat
-        cur, best = inferred, res
-        for _ in range(3):
-            w2cs = [None] * len(dets)
-            for rv, tv, ow in zip(best.rvecs, best.tvecs, best.view_owner):
-                w2cs[ow] = np.eye(4)
-                w2cs[ow][:3, :3] = cv2.Rodrigues(rv)[0]
-                w2cs[ow][:3, 3] = np.asarray(tv).reshape(3)
-            cur = refine_board(dets, cur, best.K, best.dist, w2cs)
-            try:
-                r3 = calibrate_camera(dets, size, board=cur, model=first_model, init=(best.K, best.dist))
-            except (ValueError, cv2.error):
-                break
-            if not r3.rms < best.rms:
-                break
-            best, used_board = r3, cur
-        if best.rms < 0.8 * res.rms:  # only when the layout was a real error source
-            res, inferred, refined, init = best, used_board, True, (best.K, best.dist)
-        else:
-            used_board = inferred
-    W, H = int(size[0]), int(size[1])
-    validity = distortion_validity(res.K, res.dist, W, H)
-    warnings, selection = [], None
-    if not validity["covers_frame"]:
-        warnings.append(
-            f"the fitted distortion ({res.model}: k1 {res.dist[0]:.3f}, k2 {res.dist[1]:.3f}) folds back inside the frame: "
-            f"it is one-to-one only up to {validity['valid_radius_px']:.0f} px from the principal point, the farthest "
-            f"corner is {validity['frame_radius_px']:.0f} px away (the photos do not constrain the image's outer "
-            "part: photograph the sheet in the corners of the frame too)"
-            + ("; refitting other models, chosen by held-out error" if model == "auto" else ""))
-        if model == "auto":
-            try:
-                cands = compare_models(dets, size, tag_size if used_board is None else None, used_board,
-                                       ("k1", "k1k2", "rational"), folds=folds, init=init)
-            except (ValueError, cv2.error) as exc:
-                warnings.append(f"model comparison failed ({exc}); keeping {res.model}")
-            else:
-                pick, why = choose_model(cands)
-                res = pick["result"]
-                validity = distortion_validity(res.K, res.dist, W, H)
-                selection = {"chosen": pick["model"], "reason": why, "folds": folds,
-                             "candidates": [{k: v for k, v in c.items() if k != "result"} for c in cands]}
-                if not validity["covers_frame"]:
-                    warnings.append(f"the chosen model {pick['model']} still folds inside the frame; the modelled "
-                                    f"area ends {validity['valid_radius_px']:.0f} px from the principal point")
+        better = _refined_layout(dets, size, inferred, res, first_model)
+        if better is not None:
+            (res, inferred), refined, init = better, True, (better[0].K, better[0].dist)
+    used_board = board if board is not None else inferred
+    res, validity, warnings, selection = _one_to_one_model(res, dets, size, tag_size if used_board is None else None,
+                                                           used_board, model, folds, init)
     t2 = time.perf_counter()
-    per_photo = []
-    for r, e in zip(records, res.view_errors):
-        per_photo.append({"file": r["file"], "tags": [d.tag_id for d in r["detections"]],
-                          "rms_px": None if not np.isfinite(e) else round(e, 4), "sharpness": round(r["sharpness"], 3)})
+    per_photo = [{"file": r["file"], "tags": [d.tag_id for d in r["detections"]],
+                  "rms_px": None if not np.isfinite(e) else round(e, 4), "sharpness": round(r["sharpness"], 3)}
+                 for r, e in zip(records, res.view_errors)]
     dropped = [{"file": records[d["photo"]]["file"], "tag_id": d["tag_id"], "error_px": round(d["error_px"], 2)}
                for d in res.dropped_tags]
     n = len(paths)
