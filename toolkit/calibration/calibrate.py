@@ -440,8 +440,9 @@ def calibrate_photos(
     Without ``board``, every tag is first its own 4-corner target; then, when ``infer_layout`` and
     the photos show several tags together, the tags are assumed to lie on one rigid flat sheet,
     its layout is inferred (:func:`infer_board`) and the calibration is run again with it (kept
-    only if its RMS stays below ``max(1 px, 3 x`` the per-tag RMS)). On the synthetic set this
-    takes the principal-point error from about 8 px to about 0.5 px. Pass ``infer_layout=False``
+    only if its RMS stays below ``max(1 px, 3 x`` the per-tag RMS)): the whole sheet constrains the
+    principal point far better than its tags one by one (the bars it meets:
+    ``tests/calibration/test_calibration_calibrate.py``). Pass ``infer_layout=False``
     for tags that are not on one sheet. An inferred layout is then re-measured (:func:`refine_board`:
     every corner triangulated from the posed photos, a bent sheet's real shape) and kept when that
     lowers the RMS by more than 20 %.
