@@ -80,13 +80,13 @@ class SceneDataset:
             going down end on the floor ``z = 0``; see :class:`toolkit.fields.ContractedBackground`).
         view_dependence: whether a model should learn view-dependent colour from these photos:
             ``None`` (the model's default) or ``False`` (a phone capture: a view term there fits each
-            photo's exposure and pose error, not the scene; on ``capture_mouse`` the fast model's
-            view grid cost 0.2 dB val at equal steps, docs/capture.md). ``False`` turns the fast
-            model's view grid off (``view_sh_degree = 0``).
+            photo's exposure and pose error, not the scene: it lowers the val PSNR there,
+            benchmarks/results/capture_mouse_history.md). ``False`` turns the fast model's view
+            grid off (``view_sh_degree = 0``).
         grid_lr_scale: the ``fast`` model's learning rate relative to its preset's, or ``None`` (the
             preset's). A phone capture asks for ``0.3``: its val PSNR peaks early and then falls as
-            the grids fit what differs from photo to photo (capture_mouse, 5 minutes: 19.8 dB against
-            19.4 at the preset's lr; docs/capture.md).
+            the grids fit what differs from photo to photo
+            (benchmarks/results/capture_mouse_history.md).
         source: where it was loaded from.
 
     Example:
