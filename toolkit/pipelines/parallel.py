@@ -8,7 +8,7 @@ batch, and rank 0 alone writes files. The loop itself has no ``if distributed`` 
 Example:
     >>> ranks = Ranks()
     >>> ranks.is_main, ranks.world, ranks.sync_step(1.5, True, 64), ranks.mean(2.0, 4.0)
-    (True, 1, (1.5, True, 64), (2.0, 4.0))
+    (True, 1, (1.5, True, 64, False), (2.0, 4.0))
 """
 
 from __future__ import annotations
@@ -43,12 +43,12 @@ class Ranks:
             trained += list(module.parameters())
         self.reduce_grads = dist.GradientAllReduce(trained)
 
-    def sync_step(self, seconds: float, due: bool, batch: int) -> tuple:
-        """Rank 0's clock, checkpoint verdict and next batch, on every rank."""
+    def sync_step(self, seconds: float, due: bool, batch: int, stop: bool = False) -> tuple:
+        """Rank 0's clock, checkpoint verdict, next batch and stop request, on every rank."""
         if not dist.is_distributed():
-            return seconds, due, batch
-        seconds, due, batch = dist.broadcast_floats(seconds, float(due), float(batch))
-        return seconds, bool(due), int(batch)
+            return seconds, due, batch, stop
+        seconds, due, batch, stop = dist.broadcast_floats(seconds, float(due), float(batch), float(stop))
+        return seconds, bool(due), int(batch), bool(stop)
 
     def mean(self, *values: float) -> tuple:
         """The mean of each number over the ranks."""

@@ -181,19 +181,22 @@ def train_nerf(dataset: SceneDataset, config: dict, out_dir, steps: Optional[int
 def run_loop(state: TrainState, opts: TrainOptions, log: TrainLog, callbacks: Callbacks, ranks: Ranks) -> bool:
     """Train until ``opts``' budget is spent, logging and checkpointing on the way; ``True`` if interrupted.
 
-    Ctrl-C and SIGTERM stop it between steps (the step in flight is not applied: ``state.step`` falls
-    back to the last completed one) and the caller writes the last checkpoint.
+    A callback may end it early by setting ``state.stop``: set in ``before_step`` or ``after_step``,
+    that step is the last (and validated); set in ``on_log`` or ``on_validation``, the next one is.
+    Ctrl-C and SIGTERM stop it between steps (the step in flight is not applied: ``state.step``
+    falls back to the last completed one) and the caller writes the last checkpoint.
     """
     last_checkpoint = time.monotonic()
     state.model.train()
     try:
         with _sigterm_as_interrupt():
-            while not opts.spent(state.step, state.seconds):
+            stop = False
+            while not stop and not opts.spent(state.step, state.seconds):
                 loss, mse, rays = train_step(state, opts, callbacks, ranks)
                 due = opts.checkpoint_minutes is not None and time.monotonic() - last_checkpoint >= 60 * opts.checkpoint_minutes
-                # rank 0's clock decides the budget, the schedule, timed checkpoints and the batch
-                state.seconds, due, state.batch = ranks.sync_step(state.seconds, due, state.batch)
-                _report(state, opts, log, callbacks, ranks, (loss, mse), rays)
+                # rank 0's clock decides the budget, the schedule, timed checkpoints, the batch and a stop
+                state.seconds, due, state.batch, stop = ranks.sync_step(state.seconds, due, state.batch, state.stop)
+                _report(state, opts, log, callbacks, ranks, (loss, mse), rays, last=stop)
                 if state.step % opts.checkpoint_every == 0 or due:
                     last_checkpoint = time.monotonic()
                     save_state(state, callbacks, ranks)
@@ -233,10 +236,12 @@ def train_step(state: TrainState, opts: TrainOptions, callbacks: Callbacks, rank
 
 
 def _report(state: TrainState, opts: TrainOptions, log: TrainLog, callbacks: Callbacks, ranks: Ranks, losses: tuple,
-            rays: int) -> None:
-    """The step's metrics row (every ``log_every`` steps, step 1 and validations), with a validation where due."""
+            rays: int, last: bool = False) -> None:
+    """The step's metrics row (every ``log_every`` steps, step 1 and validations), with a validation
+    where due (every ``val_every`` steps and the ``last``)."""
     step = state.step
-    validating = log.has_val and (step % opts.val_every == 0 or opts.spent(step, state.seconds))
+    last = last or opts.spent(step, state.seconds)
+    validating = log.has_val and (step % opts.val_every == 0 or last)
     if not (step % opts.log_every == 0 or validating or step == 1):
         return
     loss, mse = ranks.mean(*(float(t.item()) for t in losses))

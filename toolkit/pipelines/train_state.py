@@ -36,7 +36,8 @@ class TrainState:
 
     ``cfg`` is the run's full flat config (model and trainer settings); ``modules`` lists what trains
     beside the model (a pose correction), so that ranks share and average it too; ``batch`` is the
-    next step's ray count; ``completed`` the last step whose update was applied.
+    next step's ray count; ``completed`` the last step whose update was applied. A callback sets
+    ``stop`` to end the run early (:func:`~toolkit.pipelines.train_nerf.run_loop`; rank 0's word counts).
     """
 
     dataset: SceneDataset
@@ -56,6 +57,7 @@ class TrainState:
     batch: int = 0
     lr: float = 0.0
     completed: int = 0
+    stop: bool = False
 
     @property
     def ckpt_path(self) -> Path:
