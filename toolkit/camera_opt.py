@@ -43,6 +43,7 @@ from torch import nn
 from ._checks import check_last_dims, check_positive_int, check_tensor
 from .cameras import Cameras
 from .rays import RayBundle, pixel_to_ray
+from .settings import POSE_DEFAULTS, POSE_SETTINGS  # the camera optimiser's settings, declared with the others
 
 __all__ = [
     "CameraCorrection",
@@ -56,18 +57,9 @@ __all__ = [
     "perturb_poses",
 ]
 
-#: The camera optimiser's settings (chosen on Lego perturbed by 3°/3 % and on the generated scene,
-#: clean and perturbed by 2°/2 %; the tables are in ``docs/pose_refinement.md``): Adam lr for the
-#: tangent (radians and translation-scale units per step), decayed to ``lr_final`` over the run like
-#: the field's; ``warmup_steps``: the camera lr ramps linearly from 0 so the field first fits
-#: something to align to; ``weight``: the regulariser ``weight * mean |δ|²``; ``pivot``: see
-#: :data:`PIVOTS`; ``zero_mean``: after each step the frames' mean tangent is removed
-#: (:meth:`CameraCorrection.remove_common_motion_`).
-POSE_DEFAULTS = {"lr": 1e-3, "lr_final": 1e-4, "warmup_steps": 100, "weight": 0.0, "pivot": "scene", "zero_mean": False}
-
 #: Where a frame's correction turns the camera: ``"scene"``, about the point of its optical axis
 #: nearest the scene centre; ``"camera"``, about its own centre.
-PIVOTS = ("scene", "camera")
+PIVOTS = POSE_SETTINGS["pivot"].choices
 
 
 class CameraCorrection(nn.Module):

@@ -37,26 +37,9 @@ __all__ = ["MLP", "NeuralField2D", "FieldOutputs", "NeRFField", "VoxelField", "D
 #: outside ended by the floor plane (a capture on a floor: what ``toolkit capture`` asks for)
 BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
 
-#: the background settings every preset takes (:func:`background_field` reads them): the model,
-#: the direction map's (H, W), the floor texture's side, the contracted field's vertices per axis and
-#: samples per ray. The contracted field is coarse on purpose: a room seen from a few dozen photos
-#: is fitted by a fine one and mispredicted from new places (capture_mouse at 1000 steps: val
-#: 18.09 / 18.55 / 19.65 / 19.66 / 19.56 dB at 128 / 64 / 32 / 24 / 16 vertices; docs/capture.md),
-#: and 16 samples a ray hold it as well as 32 (19.62 against 19.65 dB) in 0.7 of the step time; its
-#: contraction's unit is 4 box half-sides (19.62 / 19.69 / 19.78 / 19.64 / 19.23 dB at 1 / 2 / 4 / 8 / 16).
-#: The floor (``ground``, ``room``) reflects: a 16 x 16 map by the mirrored direction at 0.3 of the
-#: lr, and a 16 x 16 gloss grid (:class:`GroundBackground`; ``reflection_resolution = 0`` makes it matte)
-BACKGROUND_DEFAULTS = {
-    "background_model": "none",
-    "background_resolution": [64, 128],
-    "ground_resolution": 256,
-    "outer_resolution": 32,
-    "outer_samples": 16,
-    "outer_contraction": 4.0,
-    "reflection_resolution": 16,
-    "gloss_resolution": 16,
-    "reflection_lr_scale": 0.3,
-}
+#: the background settings every preset takes (:func:`background_field` reads them), declared in
+#: :mod:`toolkit.settings` with the others
+from .settings import BACKGROUND_DEFAULTS  # noqa: E402
 
 
 class MLP(nn.Module):

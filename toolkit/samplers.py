@@ -102,7 +102,9 @@ class StratifiedSampler(nn.Module):
         num_samples: ``S`` (0 gives empty samples).
         jitter: jitter in training mode.
 
-    Call: ``sampler(rays, generator=None) -> RaySamples`` for a flat ``(N,)`` bundle.
+    Call: ``sampler(rays, generator=None, num_samples=None) -> RaySamples`` for a flat ``(N,)``
+    bundle; ``num_samples`` takes another ``S`` for this call (a model that samples fewer while its
+    occupancy grid warms up), the sampler's own otherwise.
 
     Example:
         >>> rays = RayBundle.from_tensors(torch.zeros(3, 3), torch.tensor([[1.0, 0, 0]]).expand(3, 3), 2.0, 6.0)
@@ -116,9 +118,10 @@ class StratifiedSampler(nn.Module):
         self.num_samples = check_nonnegative_int("num_samples", num_samples)
         self.jitter = jitter
 
-    def forward(self, rays: RayBundle, generator: torch.Generator | None = None) -> RaySamples:
+    def forward(self, rays: RayBundle, generator: torch.Generator | None = None, num_samples: int | None = None) -> RaySamples:
         _check_flat_rays(rays)
-        N, S = rays.origins.shape[0], self.num_samples
+        N = rays.origins.shape[0]
+        S = self.num_samples if num_samples is None else check_nonnegative_int("num_samples", num_samples)
         dtype, dev = rays.origins.dtype, rays.origins.device
         if S == 0:
             empty = torch.zeros(N, 0, dtype=dtype, device=dev)

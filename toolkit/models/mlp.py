@@ -23,81 +23,32 @@ the reference path (64 samples on ``[near, far]``, every one evaluated). The gri
 
 from __future__ import annotations
 
+from abc import ABCMeta
 from typing import Callable, Iterable, Optional
 
 import torch
 from torch import nn
 from torch.nn import functional as F
-from torch.utils.checkpoint import checkpoint
 
-from .._checks import check_aabb, check_nonnegative_int
-from ..fields import BACKGROUND_DEFAULTS, FieldOutputs, NeRFField, background_field, field_frame
-from ..occupancy import OccupancyGrid, sample_spacing
+from ..fields import NeRFField, field_frame
+from ..occupancy import OccupancyGrid
 from ..rays import RayBundle
-from ..rendering import VolumeRenderer, volume_weights
-from ..samplers import PDFSampler, RaySamples, StratifiedSampler
-from .base import Model
+from ..samplers import PDFSampler, RaySamples
+from ..settings import NERF_DEFAULTS, preset_defaults
+from .parts import SampledModel, background_parts, occupancy_grid, query_field
 
 __all__ = ["query_field", "RadianceFieldModel", "occupancy_filter", "MLP_PRESETS", "NERF_DEFAULTS"]
-
-
-def _evaluate(field: nn.Module, positions: torch.Tensor, directions: torch.Tensor, need_rgb: bool) -> torch.Tensor:
-    """``(M, 1)`` density, or ``(M, 4)`` density and rgb, of ``field`` at flat positions/directions."""
-    if need_rgb:
-        out = field(positions, directions)
-        return torch.cat([out.density[:, None], out.rgb.to(out.density.dtype)], dim=-1)
-    return field.density(positions)[:, None]
-
-
-def query_field(field: nn.Module, samples: RaySamples, need_rgb: bool = True, grad_chunk: int = 0) -> FieldOutputs:
-    """Evaluate ``field`` at the samples' positions, only where ``samples.mask`` is set.
-
-    Returns :class:`FieldOutputs` with ``density`` ``(N, S)`` and ``rgb`` ``(N, S, 3)`` (``rgb`` is
-    ``None`` when ``need_rgb`` is False: only the density branch runs).
-
-    ``grad_chunk > 0`` bounds the memory of a masked evaluation under autograd: when more than
-    ``grad_chunk`` samples are evaluated with gradients on, the field runs on chunks of that many
-    under activation checkpointing (:func:`torch.utils.checkpoint.checkpoint`): each chunk keeps
-    only its inputs, and its activations are recomputed in the backward pass (one more forward,
-    about a third more time; same values and gradients).
-
-    Example:
-        >>> rays = RayBundle.from_tensors(torch.zeros(2, 3), torch.tensor([[0.0, 0, 1]]).expand(2, 3), 2.0, 6.0)
-        >>> samples = StratifiedSampler(4, jitter=False)(rays)
-        >>> mask = torch.tensor([[True, False, False, False], [False, False, False, False]])
-        >>> out = query_field(NeRFField(width=16, depth=2, skips=()), samples.with_mask(mask))
-        >>> out.density.shape, out.rgb.shape, float(out.density[1].detach().abs().sum())
-        (torch.Size([2, 4]), torch.Size([2, 4, 3]), 0.0)
-    """
-    N, S = samples.t_starts.shape
-    positions = samples.positions
-    directions = samples.directions[:, None, :].expand(N, S, 3)
-    mask = samples.mask
-    if mask is None:
-        if need_rgb:
-            return field(positions, directions)
-        return FieldOutputs(field.density(positions), None)
-    density = torch.zeros(N, S, dtype=positions.dtype, device=positions.device)
-    rgb = torch.zeros(N, S, 3, dtype=positions.dtype, device=positions.device) if need_rgb else None
-    if bool(mask.any()):
-        p, d = positions[mask], directions[mask]
-        if grad_chunk > 0 and p.shape[0] > grad_chunk and torch.is_grad_enabled():
-            out = torch.cat([checkpoint(_evaluate, field, p[i:i + grad_chunk], d[i:i + grad_chunk], need_rgb,
-                                        use_reentrant=False, preserve_rng_state=False)
-                             for i in range(0, p.shape[0], grad_chunk)])
-        else:
-            out = _evaluate(field, p, d, need_rgb)
-        density = density.to(out.dtype).index_put((mask,), out[:, 0])
-        if need_rgb:
-            rgb = rgb.to(out.dtype).index_put((mask,), out[:, 1:])
-    return FieldOutputs(density, rgb)
 
 
 EARLY_STOP_RETRY = 16  # steps a pass skips a pre-pass that did not pay before measuring again
 
 
-class RadianceFieldModel(Model):
+class RadianceFieldModel(SampledModel, metaclass=ABCMeta):
     """Stratified sampling, a radiance field and volume rendering, with an optional fine pass.
+
+    The parts (sampler, filter, renderer, background) are :class:`~toolkit.models.parts.SampledModel`'s.
+    It is an abstract base class only so that the other radiance-field family (``VoxelModel``, which
+    shares the parts, not this forward) can register as one: ``isinstance(model, RadianceFieldModel)``.
 
     Args:
         field: the (coarse) radiance field: ``field(positions, directions) -> FieldOutputs`` and
@@ -114,8 +65,8 @@ class RadianceFieldModel(Model):
             With gradients off it is skipped: the pre-pass then costs more than it saves, because
             the density is most of an MLP's forward.
         early_stop_min_drop: the pre-pass pays only if it drops more samples than its own cost
-            (a no-grad density pass of an 8x256 MLP costs about 0.37 of a forward and backward,
-            measured on a CPU): when a pass's pre-pass drops less than this share of its samples
+            (a no-grad density pass is a sizeable share of an MLP's forward and backward;
+            ``docs/performance.md``): when a pass's pre-pass drops less than this share of its samples
             (early in training, when nothing is opaque yet), that pass skips it for the next
             ``EARLY_STOP_RETRY`` steps (counted by :meth:`before_step`), then measures again. 0: always.
         grad_chunk: evaluate more than this many samples under autograd in checkpointed chunks of
@@ -154,7 +105,7 @@ class RadianceFieldModel(Model):
         early_stop_min_drop: float = 0.0,
         background_lr_scale: float = 1.0,
     ):
-        super().__init__()
+        super().__init__(field, num_samples, sample_filter, background, background_field, grad_chunk)
         self.early_termination = bool(early_termination)
         if not 0.0 <= early_stop_min_drop <= 1.0:
             raise ValueError(f"early_stop_min_drop must lie in [0, 1], got {early_stop_min_drop}")
@@ -162,15 +113,8 @@ class RadianceFieldModel(Model):
         self.step = 0  # the training step, as before_step last saw it
         self._early_stop_skip_until = {"coarse": 0, "fine": 0}
         self.early_stop_drop = {}  # per pass: the share of samples its last pre-pass dropped
-        self._samples_evaluated = 0  # field evaluations of the last forward, every pass (samples_evaluated)
-        self.grad_chunk = check_nonnegative_int("grad_chunk", grad_chunk)
-        self.field = field
         self.fine_field = fine_field
-        self.sampler = StratifiedSampler(num_samples)
         self.pdf_sampler = PDFSampler(num_fine_samples) if fine_field is not None else None
-        self.sample_filter = sample_filter
-        self.renderer = VolumeRenderer(background)
-        self.background_field = background_field
         if not background_lr_scale > 0:
             raise ValueError(f"background_lr_scale must be > 0, got {background_lr_scale}")
         self.background_lr_scale = float(background_lr_scale)
@@ -184,26 +128,10 @@ class RadianceFieldModel(Model):
             groups.append({"params": [p for p in params if id(p) in bg], "lr": lr * self.background_lr_scale})
         return groups
 
-    def ray_background(self, rays: RayBundle, background=None):
-        """The colour behind each ray: the background field's ``(N, 3)`` if the model has one, else ``background``."""
-        if self.background_field is not None:
-            return self.background_field(rays.directions, rays.origins)
-        return background
-
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """The density ``(...)`` of the final pass's field at world ``positions`` ``(..., 3)``."""
         field = self.fine_field if self.fine_field is not None else self.field
         return field.density(positions)
-
-    def render_pass(self, field, rays: RayBundle, samples: RaySamples, outputs, background) -> dict:
-        """Query ``field`` on ``samples`` and render ``outputs`` (weights always included)."""
-        need_rgb = "rgb" in outputs
-        self._samples_evaluated += samples.t_starts.numel() if samples.mask is None else int(samples.mask.sum())
-        out = query_field(field, samples, need_rgb=need_rgb, grad_chunk=self.grad_chunk)
-        weights = volume_weights(out.density, samples.deltas)
-        result = self.renderer(out.density, out.rgb, samples, outputs=tuple(outputs), background=background, weights=weights)
-        result["weights"] = weights
-        return result
 
     def filter_samples(self, field, rays: RayBundle, samples: RaySamples, name: str = "coarse") -> tuple[RayBundle, RaySamples]:
         """Apply the sample filter, then (training, when it pays) early termination by ``field``'s density."""
@@ -226,14 +154,10 @@ class RadianceFieldModel(Model):
         if isinstance(self.sample_filter, OccupancyGrid):
             self.sample_filter.update(step, self.field.density)
 
-    def samples_evaluated(self) -> int:
-        """The samples the last forward queried its fields on (coarse and fine passes; not the pre-passes)."""
-        return self._samples_evaluated
-
     def forward(self, rays: RayBundle, outputs: Iterable[str] = ("rgb",), background=None, generator=None) -> dict:
         outputs = tuple(outputs)
         rays = rays.flatten()
-        self._samples_evaluated = 0
+        self.evaluations = 0
         if "rgb" in outputs:
             background = self.ray_background(rays, background)
         samples = self.sampler(rays, generator=generator)
@@ -274,31 +198,20 @@ def _nerf_field(cfg: dict) -> NeRFField:
 
 
 def occupancy_filter(cfg: dict) -> Optional[OccupancyGrid]:
-    """The MLP presets' sample filter from their config: an :class:`~toolkit.occupancy.OccupancyGrid`, or
-    ``None`` when ``cfg["occupancy"]`` is false (the reference path).
-
-    Its ``step_size`` (which turns ``occupancy_alpha_threshold`` into a density) is the box diagonal
-    over ``num_samples``, the longest step a clipped ray can take.
+    """The MLP presets' sample filter from their config: an :class:`~toolkit.occupancy.OccupancyGrid`
+    (:func:`~toolkit.models.parts.occupancy_grid`), or ``None`` when ``cfg["occupancy"]`` is false (the
+    reference path).
 
     Example:
         >>> grid = occupancy_filter(dict(NERF_DEFAULTS, occupancy_resolution=8))
         >>> grid.resolution, grid.update_fraction, occupancy_filter(dict(NERF_DEFAULTS, occupancy=False))
         (8, 0.125, None)
     """
-    if not cfg.get("occupancy", False):
-        return None
-    box = check_aabb(cfg["aabb"])
-    num_samples = check_nonnegative_int("num_samples", cfg["num_samples"])
-    step = sample_spacing(box, num_samples)
-    return OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=step,
-                         alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
-                         update_every=cfg["occupancy_update_every"], warmup_steps=cfg["occupancy_warmup_steps"],
-                         early_stop_eps=cfg["early_stop_eps"], update_fraction=cfg["occupancy_update_fraction"])
+    return occupancy_grid(cfg) if cfg.get("occupancy", False) else None
 
 
 def _background_settings(cfg: dict) -> dict:
-    return {"background": cfg.get("background"), "background_field": background_field(cfg),
-            "background_lr_scale": cfg["background_lr"] / cfg["lr"]}
+    return {**background_parts(cfg), "background_lr_scale": cfg["background_lr"] / cfg["lr"]}
 
 
 def _filter_settings(cfg: dict, grid: Optional[OccupancyGrid]) -> dict:
@@ -327,61 +240,12 @@ def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
     )
 
 
-NERF_DEFAULTS = {
-    "position_frequencies": 10,
-    "direction_frequencies": 4,
-    "width": 256,
-    "depth": 8,
-    "skips": [4],
-    "density_activation": "relu",
-    "view_dependent": True,
-    "num_samples": 64,
-    "background": None,
-    # what lies outside the box (toolkit.fields.background_field; a capture asks for "room"), its
-    # tables learning at a voxel grid's lr (the fast preset's), not the network's
-    **BACKGROUND_DEFAULTS,
-    "background_lr": 0.1,
-    # the sample filter (toolkit.occupancy.OccupancyGrid, as the fast preset's); occupancy: false is
-    # the reference path, every one of the num_samples samples on [near, far] evaluated
-    "occupancy": True,
-    "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
-    # the network sees the box centred and its largest half-width as this many of its units (1.5:
-    # Lego's box, on which it sees world units, as the seeds' network does); a capture in metres is
-    # scaled up to the same size, densities scaled back (toolkit.fields.field_frame); null: world units
-    "field_extent": 1.5,
-    "occupancy_resolution": 64,
-    "occupancy_alpha_threshold": 1e-3,
-    "occupancy_decay": 0.95,
-    "occupancy_update_every": 16,
-    "occupancy_warmup_steps": 128,
-    "occupancy_update_fraction": 0.125,
-    "early_stop_eps": 1e-4,
-    "early_stop_min_drop": 0.35,
-    # with the filter on, more samples than this under autograd are evaluated in checkpointed chunks
-    # (bounds training memory while the grid is still all occupied; 0: never)
-    "grad_chunk": 0,
-    # training defaults (CS180): 4096 rays a step, Adam 5e-4 (the seeds keep it constant), here
-    # decaying by 2x over the run
-    "batch_rays": 4096,
-    # with the filter, a step's field evaluations the trainer aims at (0: always batch_rays rays):
-    # fewer rays while the occupancy grid still holds most of the box (64 samples a ray: 640 rays),
-    # batch_rays once it is carved (about 9 a ray); toolkit.pipelines.train_nerf.next_batch.
-    # Measured on Lego side by side, 1 thread each: 16.33 against 12.04 dB at 5 minutes, 17.65 against
-    # 13.78 at 10; alone on 2 threads 22.25 dB at 20 minutes (docs/performance.md)
-    "batch_samples": 40960,
-    "lr": 5e-4,
-    # 2x, not 10x: over a 20-minute run on a CPU (about 1600 steps) a 10x decay had the train PSNR flat
-    # from step 1000; on Lego, alone on 2 threads, 22.25 -> 24.04 dB at 20 minutes (docs/performance.md)
-    "lr_final": 2.5e-4,
-}
-
 # what a config written before a setting existed means by its absence (a checkpoint of the reference
 # path, from before the MLP presets had a sample filter, is rebuilt without one)
 MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0, "field_extent": None}
 
+# the presets' defaults are declared in toolkit.settings (PRESETS), with every setting's doc and range
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
     "vanilla": (dict(NERF_DEFAULTS), _build_vanilla),
-    # hierarchical keeps a fixed batch until a batch_samples target is measured for it (its fine pass
-    # evaluates most of its 192 samples a ray even in a carved box)
-    "hierarchical": (dict(NERF_DEFAULTS, num_fine_samples=128, grad_chunk=131072, batch_samples=0), _build_hierarchical),
+    "hierarchical": (preset_defaults("hierarchical"), _build_hierarchical),
 }

@@ -1,8 +1,9 @@
 """The voxel radiance-field model (preset ``fast``): dense grids, empty-space skipping, early termination.
 
-:class:`VoxelModel` is a :class:`~toolkit.models.RadianceFieldModel` whose field is a
-:class:`~toolkit.fields.VoxelField` and whose sample filter is an
-:class:`~toolkit.occupancy.OccupancyGrid` (box clipping and empty-space skipping). It computes the
+:class:`VoxelModel` composes the parts the MLP models use (:class:`~toolkit.models.parts.SampledModel`:
+sampler, sample filter, renderer, background) with a :class:`~toolkit.fields.VoxelField` as its field
+and an :class:`~toolkit.occupancy.OccupancyGrid` as its filter (box clipping and empty-space skipping),
+and a forward of its own. It computes the
 occupied samples' grid corners and densities once, uses the densities for early ray termination
 (:func:`~toolkit.rendering.weights_and_termination`), reads colours only for the samples that are kept,
 and renders them packed with the one rendering kernel (:mod:`toolkit.rendering`). Training hooks:
@@ -24,11 +25,13 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .._checks import check_aabb, check_nonnegative_int, check_positive_number
-from ..fields import BACKGROUND_DEFAULTS, VoxelField, _resolution3, background_field
+from ..fields import VoxelField, _resolution3, background_field  # noqa: F401  (background_field: importable here)
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, accumulate, over_background, volume_weights, weights_and_termination
+from ..settings import VOXEL_DEFAULTS, starts_coarse
 from .mlp import RadianceFieldModel
+from .parts import SampledModel, background_parts, occupancy_grid
 
 __all__ = ["VoxelModel", "build_voxel_model", "background_field", "resolution_for", "starts_coarse", "VOXEL_DEFAULTS",
            "VOXEL_PRESETS"]
@@ -51,22 +54,12 @@ def resolution_for(vertices: int, aabb: torch.Tensor) -> tuple[int, int, int]:
     return tuple(max(2, round(float(side) / voxel)) for side in sides)
 
 
-def starts_coarse(cfg: dict) -> bool:
-    """Whether a config's grids start at ``coarse_resolution^3`` vertices: it is set and below ``resolution``'s count.
-
-    Example:
-        >>> starts_coarse({"coarse_resolution": 64, "resolution": 128}), starts_coarse({"coarse_resolution": 128, "resolution": [64, 64, 512]})
-        (True, False)
-    """
-    coarse, res = cfg.get("coarse_resolution") or 0, cfg["resolution"]
-    return bool(coarse) and coarse ** 3 < (res ** 3 if isinstance(res, int) else math.prod(res))
-
-
-class VoxelModel(RadianceFieldModel):
+class VoxelModel(SampledModel):
     """A single-pass voxel radiance field whose samples are filtered by an occupancy grid.
 
     Same call as :class:`~toolkit.models.RadianceFieldModel`: ``model(rays, outputs=("rgb",),
     background=None, generator=None) -> dict`` of ``(N, 3)``/``(N, 1)``/``(N, S)`` tensors.
+    :meth:`samples_evaluated` counts the occupied samples whose density the last forward looked up.
 
     Args:
         field: the :class:`~toolkit.fields.VoxelField`.
@@ -157,16 +150,17 @@ class VoxelModel(RadianceFieldModel):
             background = self.ray_background(rays, background)
         with record_function("voxel.sample_filter"):
             # the warm-up's coarse sampling is for training only: a render always takes num_samples
-            self.sampler.num_samples = S = self.train_samples if self.training else self.num_samples
+            S = self.train_samples if self.training else self.num_samples
             N = rays.shape[0]
             # only the rays that cross the box are sampled (a render's background rays cost nothing)
             hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
             crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
             sub = rays if crossing is None else rays[crossing]
-            samples = self.sampler(sub, generator=generator)  # (n, S) on [near, far]
+            samples = self.sampler(sub, generator=generator, num_samples=S)  # (n, S) on [near, far]
             clipped, samples = occ(sub, samples, density_fn=None)  # clip to the box, mask empty cells
             # the kept samples as flat indices: 1-D gathers (a 2-D advanced index costs twice as much)
             flat = samples.mask.reshape(-1).nonzero().squeeze(1)
+            self.evaluations = flat.numel()  # each kept sample's density is looked up once
             sub_idx = flat.div(S, rounding_mode="floor")
             samp_idx = flat - sub_idx * S
             edges = samples.edges.reshape(-1)  # (n, S + 1): a sample's ends are edges flat + row, + 1
@@ -336,71 +330,6 @@ class VoxelModel(RadianceFieldModel):
         return groups
 
 
-VOXEL_DEFAULTS = {
-    # field
-    "aabb": [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5],
-    "resolution": 128,
-    "sh_degree": 0,
-    # view-dependent colour: SH bands 1 .. view_sh_degree on a coarse grid of its own (view_resolution
-    # vertices a side, lr times view_lr_scale), added once per ray at its mean depth (deferred, as
-    # SNeRG does); 0: diffuse. Measured on Lego at equal steps (1745): 30.87 dB against 29.91
-    # diffuse; SH1 30.59-30.62; lr scale 1 learnt direction where it should learn colour (26.5 dB
-    # at step 1000); per sample (not deferred) the step cost 2.2x (docs/performance.md)
-    "view_sh_degree": 2,
-    "view_resolution": 32,
-    "view_lr_scale": 0.03,
-    # coarse-to-fine (DVGO, Plenoxels): the grids start at coarse_resolution^3 vertices (0, or not
-    # below resolution^3: no coarse start) and grow geometrically to resolution^3 at the
-    # upsample_steps (measured: +1.8 dB at 30 s, +0.8 dB at 5 min on Lego); at shrink_step (0:
-    # never) the box shrinks onto the occupied region (cells where one voxel is >= shrink_alpha
-    # opaque, padded by shrink_margin occupancy cells) with as many vertices as before: finer
-    # voxels once the surfaces have settled (+0.6 dB at 5 min; at step 150 it cost 2.4 dB)
-    "coarse_resolution": 64,
-    "upsample_steps": [150],
-    "shrink_step": 600,
-    "shrink_alpha": 0.1,
-    "shrink_margin": 2,
-    # densities per box side (divided by the box's longest side): the same opacities whatever the
-    # scene's units (Lego's 3-unit box: 25 and 0.01 per unit; a 0.3 m capture: 250 and 0.1 per metre)
-    "box_density_scale": 75.0,
-    "box_initial_density": 0.03,
-    # sampling and empty-space skipping
-    "num_samples": 192,
-    "occupancy_resolution": 64,
-    "occupancy_alpha_threshold": 1e-3,
-    "occupancy_decay": 0.95,
-    "occupancy_update_every": 16,
-    "occupancy_warmup_steps": 64,
-    "warmup_samples": 48,
-    "sparsity_weight": 1e-2,
-    # total variation of the raw density and colour tables over tv_vertices random vertices a step
-    # (Plenoxels, DVGO): smooths what few rays constrain (real captures)
-    "tv_weight": 0.0,
-    "tv_color_weight": 0.0,
-    "tv_vertices": 65536,
-    "early_stop_eps": 1e-4,
-    "background": None,
-    # what lies outside the box (toolkit.fields.BACKGROUND_MODELS): "none" (a colour: black or the
-    # dataset's), "directional" (a learned colour by view direction), "ground" (the floor z = 0 as a
-    # contracted texture, the room by direction), "contracted" (a voxel field over mip-NeRF 360's
-    # contracted space) or "room" (that field, downward rays ending on the floor: a capture's choice)
-    **BACKGROUND_DEFAULTS,
-    # training (read by toolkit.pipelines.train_nerf)
-    "batch_rays": 4096,
-    "lr": 0.1,
-    "lr_final": 0.01,
-    # every table's lr relative to lr (the schedule's shape unchanged); a phone capture's npz asks
-    # for 0.3 (toolkit capture): there the val PSNR peaks early and falls as the grids fit what
-    # differs from photo to photo (capture_mouse, 5 minutes alone: 19.79 dB against 19.43; docs/capture.md)
-    "grid_lr_scale": 1.0,
-    # the density table's lr relative to lr: the raw density starts near softplus^-1(1e-4), and
-    # Adam moves it about one lr a step, so at 1x the first ~80 steps only climb towards surfaces
-    # (measured: 3x gives +2.8 dB at 30 s and +1.6 dB at 5 min on Lego; docs/performance.md)
-    "density_lr_scale": 3.0,
-    "sparse_adam": False,  # Adam moves only the table rows a step's samples touched (toolkit.optim)
-}
-
-
 def build_voxel_model(cfg: dict) -> VoxelModel:
     """Build the ``"fast"`` preset from a config dict (missing keys take :data:`VOXEL_DEFAULTS`).
 
@@ -426,13 +355,10 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
     start = cfg["coarse_resolution"] if coarse else cfg["resolution"]
     field = VoxelField(cfg["aabb"], start, cfg["sh_degree"], cfg["box_density_scale"] / side, cfg["box_initial_density"] / side,
                        view_sh_degree=cfg["view_sh_degree"], view_resolution=cfg["view_resolution"])
-    occ = OccupancyGrid(cfg["aabb"], cfg["occupancy_resolution"], step_size=sample_spacing(box, cfg["num_samples"]),
-                        alpha_threshold=cfg["occupancy_alpha_threshold"], decay=cfg["occupancy_decay"],
-                        update_every=cfg["occupancy_update_every"],
-                        warmup_steps=cfg["occupancy_warmup_steps"], early_stop_eps=cfg["early_stop_eps"])
-    return VoxelModel(field, occ, num_samples=cfg["num_samples"], background=cfg.get("background"),
+    occ = occupancy_grid(cfg)
+    return VoxelModel(field, occ, num_samples=cfg["num_samples"], **background_parts(cfg),
                       warmup_samples=cfg["warmup_samples"], sparsity_weight=cfg["sparsity_weight"],
-                      background_field=background_field(cfg), tv_weight=cfg["tv_weight"], grid_lr_scale=cfg["grid_lr_scale"],
+                      tv_weight=cfg["tv_weight"], grid_lr_scale=cfg["grid_lr_scale"],
                       tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
                       final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
@@ -440,4 +366,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                       view_lr_scale=cfg["view_lr_scale"])
 
 
-VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}
+VOXEL_PRESETS = {"fast": (VOXEL_DEFAULTS, build_voxel_model)}  # its defaults: toolkit.settings (PRESETS)
+
+# the fast model is a radiance-field model too (isinstance), with the parts, not the MLP forward
+RadianceFieldModel.register(VoxelModel)

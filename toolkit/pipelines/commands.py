@@ -5,13 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from pathlib import Path
 
 from ..arguments import (check_output_dir, float_at_most, int_at_least, nonnegative_float, nonnegative_int,
                          positive_float, positive_int, positive_ints, seed_int, unit_float, unit_interval_floats)
+from .. import settings
 from ..errors import ToolkitError
+from ..settings import POSITIVE_SETTINGS, SETTING_RANGES  # noqa: F401  (importable from here, as before)
 
-__all__ = ["register"]
+__all__ = ["register", "validate_config", "SETTING_RANGES", "POSITIVE_SETTINGS"]
 
 
 # ---------------------------------------------------------------- fit-image
@@ -112,24 +115,10 @@ def _settings(items) -> dict:
     return out
 
 
-# ranges of the model settings (``--set`` and the flags): the rest must have their default's type
-SETTING_RANGES = {
-    **{k: (int, 1, None) for k in ("width", "depth", "num_samples", "num_fine_samples", "batch_rays",
-                                    "occupancy_update_every")},
-    **{k: (int, 1, 512) for k in ("resolution", "occupancy_resolution")},
-    "coarse_resolution": (int, 0, 512),
-    **{k: (int, 0, None) for k in ("position_frequencies", "direction_frequencies", "occupancy_warmup_steps",
-                                    "warmup_samples", "grad_chunk", "shrink_step", "shrink_margin")},
-    "sh_degree": (int, 0, 2),
-    **{k: (float, 0.0, None) for k in ("box_initial_density", "sparsity_weight", "early_stop_eps",
-                                        "occupancy_alpha_threshold")},
-    **{k: (float, 0.0, 1.0) for k in ("occupancy_decay", "occupancy_update_fraction", "early_stop_min_drop", "shrink_alpha")},
-}
-POSITIVE_SETTINGS = ("lr", "lr_final", "box_density_scale", "density_lr_scale")
-
-
 def validate_config(cfg: dict) -> dict:
-    """Check a model config's values (from ``--set`` and the flags) before any work.
+    """Check a model config's values (from ``--set`` and the flags) before any work: each setting
+    against its declaration (:func:`toolkit.settings.validate_config`), and the MLP presets, cheap to
+    build, through their constructors' own checks too.
 
     Raises:
         ToolkitError: naming the setting, its value and what was expected.
@@ -143,55 +132,10 @@ def validate_config(cfg: dict) -> dict:
         ...
         toolkit.errors.ToolkitError: --set batch_rays must be an integer >= 1, got 0
     """
-    import math
-
-    from .._checks import check_aabb
     from ..models import MODEL_PRESETS, build_model
-    from ..models.voxel import starts_coarse
 
-    defaults = MODEL_PRESETS[cfg["model"]][0]
-    for k, v in cfg.items():
-        if k == "model":
-            continue
-        d = defaults.get(k)
-        if k in SETTING_RANGES or k in POSITIVE_SETTINGS:
-            kind, low, high = SETTING_RANGES.get(k, (float, 0.0, None))
-            ok = not isinstance(v, bool) and isinstance(v, int if kind is int else (int, float))
-            ok = ok and math.isfinite(v) and (v > 0 if k in POSITIVE_SETTINGS else v >= low) and (high is None or v <= high)
-            if not ok:
-                what = "a positive number" if k in POSITIVE_SETTINGS else (
-                    f"an integer >= {low}" if kind is int else f"a number >= {low:g}") + (f" and <= {high}" if high is not None else "")
-                raise ToolkitError(f"--set {k} must be {what}, got {v!r}")
-        elif k == "aabb":
-            try:
-                check_aabb(v)
-            except ValueError as e:
-                raise ToolkitError(f"--set {e}") from None
-        elif k == "background":
-            if v is not None and not (isinstance(v, list) and len(v) == 3 and all(
-                    isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in v)):
-                raise ToolkitError(f"--set background must be [r, g, b] in [0, 1] or null, got {v!r}")
-        elif k == "upsample_steps":
-            if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)
-                    and len(set(v)) == len(v)):
-                raise ToolkitError(f"--set upsample_steps must be a list of distinct steps (integers >= 1), got {v!r}")
-            if not v and starts_coarse(cfg):
-                raise ToolkitError("--set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
-        elif k == "field_extent":
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0):
-                raise ToolkitError(f"--set field_extent must be a positive number or null (world units), got {v!r}")
-        elif k == "skips":
-            if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)):
-                raise ToolkitError(f"--set skips must be a list of layer indices (integers >= 0), got {v!r}")
-        elif d is not None and not (isinstance(v, type(d)) or (isinstance(d, float) and isinstance(v, int))) \
-                or (isinstance(d, int) and isinstance(v, bool) and not isinstance(d, bool)):
-            raise ToolkitError(f"--set {k} must be {type(d).__name__} like its default {d!r}, got {v!r}")
-    if cfg["model"] != "fast":  # the MLP models are cheap to build: their own checks speak too
-        try:
-            build_model(cfg)
-        except (ValueError, TypeError, KeyError) as e:
-            raise ToolkitError(f"--set: {e}") from None
-    return cfg
+    build = build_model if cfg["model"] != "fast" else None
+    return settings.validate_config(cfg, MODEL_PRESETS[cfg["model"]][0], build)
 
 
 def _train(args) -> int:
@@ -241,6 +185,15 @@ def _train(args) -> int:
 
 POSE_FLAGS = {"pose_lr": "lr", "pose_lr_final": "lr_final", "pose_warmup_steps": "warmup_steps", "pose_weight": "weight",
               "pose_pivot": "pivot", "pose_zero_mean": "zero_mean"}
+
+
+def _pose_help(key: str) -> str:
+    """A ``--pose-*`` flag's help: the setting's doc and its default, as 1e-3, 100, 0 or on/off."""
+    s = settings.POSE_SETTINGS[key]
+    v = s.default
+    said = ("on" if v else "off") if isinstance(v, bool) else (f"{v:.0e}".replace("e-0", "e-") if v else "0") \
+        if isinstance(v, float) else str(v)
+    return f"{s.doc} (default {said})"
 
 
 def _pose_settings(args) -> dict:
@@ -370,9 +323,11 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_fit_image)
 
-    p = subparsers.add_parser("train", help="train a NeRF on a dataset",
-                              description="Train a NeRF on a CS180 .npz or a Blender folder. Stops after --steps or "
-                              "--minutes, whichever comes first; --resume continues from DIR/checkpoint.pt.")
+    p = subparsers.add_parser("train", help="train a NeRF on a dataset", formatter_class=argparse.RawDescriptionHelpFormatter,
+                              description=textwrap.fill("Train a NeRF on a CS180 .npz or a Blender folder. Stops after "
+                                                        "--steps or --minutes, whichever comes first; --resume continues "
+                                                        "from DIR/checkpoint.pt.", 80),
+                              epilog=settings.settings_help())
     p.add_argument("data", help="CS180-layout .npz or a folder with transforms_*.json")
     p.add_argument("--out", required=True)
     p.add_argument("--model", default="vanilla", help="vanilla (the CS180 network), hierarchical (coarse+fine) or fast; the MLP presets skip empty "
@@ -390,21 +345,21 @@ def register(subparsers) -> None:
     p.add_argument("--near", type=nonnegative_float)
     p.add_argument("--far", type=positive_float)
     for k in TRAIN_FLAGS:
-        p.add_argument("--" + k.replace("_", "-"), type=positive_float if k.startswith("lr") else positive_int, dest=k)
-    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any model setting, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
+        p.add_argument("--" + k.replace("_", "-"), type=positive_float if k.startswith("lr") else positive_int, dest=k,
+                       help=f"--set {k}: {settings.SETTINGS[k].doc}")
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any setting listed below, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
     p.add_argument("--log-every", type=positive_int, default=10, help="steps between metrics.csv rows")
     p.add_argument("--no-view-dependence", action="store_true",
                    help="diffuse colour: no direction input (MLP presets), no view grid (fast)")
     p.add_argument("--refine-poses", action="store_true", help="learn a per-frame pose correction with the field")
     p.add_argument("--refine-focal", action="store_true", help="learn a focal scale shared by all frames (with the poses)")
-    p.add_argument("--pose-lr", type=positive_float, help="camera lr (default 1e-3), decays to --pose-lr-final")
-    p.add_argument("--pose-lr-final", type=positive_float, help="default 1e-4")
-    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help="camera lr ramps up over these steps (default 100)")
-    p.add_argument("--pose-weight", type=nonnegative_float, help="weight of the mean |correction|^2 regulariser (default 0)")
-    p.add_argument("--pose-pivot", choices=["scene", "camera"],
+    p.add_argument("--pose-lr", type=positive_float, help=_pose_help("lr"))
+    p.add_argument("--pose-lr-final", type=positive_float, help=_pose_help("lr_final"))
+    p.add_argument("--pose-warmup-steps", type=nonnegative_int, help=_pose_help("warmup_steps"))
+    p.add_argument("--pose-weight", type=nonnegative_float, help=_pose_help("weight"))
+    p.add_argument("--pose-pivot", choices=list(settings.POSE_SETTINGS["pivot"].choices),
                    help="turn each camera about the point of its axis nearest the scene centre (default) or its own centre")
-    p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None,
-                   help="keep the frames' corrections free of a motion they all share (default off)")
+    p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None, help=_pose_help("zero_mean"))
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
