@@ -25,6 +25,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
@@ -110,7 +111,11 @@ class Setting:
 
 
 def _number(value, integer: bool = False) -> bool:
-    return not isinstance(value, bool) and isinstance(value, int if integer else (int, float)) and math.isfinite(value)
+    if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+        return False
+    if isinstance(value, int):  # math.isfinite would overflow on a long int; a number must fit a float
+        return integer or abs(value) <= sys.float_info.max
+    return math.isfinite(value)
 
 
 def _in_range(s: Setting, v) -> bool:
