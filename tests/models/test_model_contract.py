@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from toolkit.models import MODEL_PRESETS, Model, RadianceFieldModel, VoxelModel, build_model
+from toolkit.models import MODEL_PRESETS, Model, RadianceFieldModel, SampledModel, VoxelModel, build_model
 from toolkit.rays import RayBundle
 
 TINY = {
@@ -109,4 +109,5 @@ def test_voxel_model_needs_a_voxel_field():
     model = build_model(TINY["fast"])
     with pytest.raises(TypeError, match="VoxelField"):
         VoxelModel(build_model(TINY["vanilla"]).field, model.sample_filter)
-    assert isinstance(model, RadianceFieldModel)
+    # it composes the radiance-field parts (sampler, filter, renderer, background); it is not an MLP model
+    assert isinstance(model, SampledModel) and not isinstance(model, RadianceFieldModel)

@@ -19,6 +19,9 @@ from .._checks import check_aabb, check_last_dims, check_nonnegative_int, check_
 from ..encodings import DenseGrid
 from ..occupancy import ray_aabb_distances
 from ..rendering import volume_weights
+# the background settings every preset takes (background_field reads them) are declared with every
+# other setting, their defaults, ranges and reasons, in toolkit.settings
+from ..settings import BACKGROUND_DEFAULTS, BACKGROUND_MODEL_CHOICES
 from .contraction import contract
 from .voxel import VoxelField
 
@@ -28,27 +31,7 @@ __all__ = ["DirectionalBackground", "GroundBackground", "ContractedBackground", 
 #: what a model may put outside its scene box (``background_model``): nothing (a colour), a colour by
 #: direction, the floor plane + a colour by direction, a contracted 3D outside, or the contracted
 #: outside ended by the floor plane (a capture on a floor: what ``toolkit capture`` asks for)
-BACKGROUND_MODELS = ("none", "directional", "ground", "contracted", "room")
-
-#: the background settings every preset takes (:func:`background_field` reads them): the model,
-#: the direction map's (H, W), the floor texture's side, the contracted field's vertices per axis and
-#: samples per ray. The contracted field is coarse on purpose: a room seen from a few dozen photos
-#: is fitted by a fine one and mispredicted from new places; a few samples a ray hold it as well as
-#: more at less cost, and a contraction unit of a few box half-sides keeps the near room linear
-#: (the runs behind each value: docs/capture.md, "Training on a capture").
-#: The floor (``ground``, ``room``) reflects: a map by the mirrored direction at a fraction of the
-#: lr, and a gloss grid (:class:`GroundBackground`; ``reflection_resolution = 0`` makes it matte)
-BACKGROUND_DEFAULTS = {
-    "background_model": "none",
-    "background_resolution": [64, 128],
-    "ground_resolution": 256,
-    "outer_resolution": 32,
-    "outer_samples": 16,
-    "outer_contraction": 4.0,
-    "reflection_resolution": 16,
-    "gloss_resolution": 16,
-    "reflection_lr_scale": 0.3,
-}
+BACKGROUND_MODELS = BACKGROUND_MODEL_CHOICES
 
 
 def _flat_rays(directions: torch.Tensor, origins: Optional[torch.Tensor], who: str):
