@@ -13,6 +13,8 @@ import sys
 
 import numpy as np
 
+from ._checks import check_aabb
+
 __all__ = ["frustum_corners", "build_scene", "save_scene_png", "has_display", "import_pyvista", "dataset_scene"]
 
 
@@ -197,9 +199,7 @@ def build_scene(
         pl.add_mesh(pv.Plane(center=(0, 0, 0), direction=(0, 0, 1), i_size=2 * half, j_size=2 * half),
                     color="lightgrey", opacity=0.35)
     if aabb is not None:
-        box = np.asarray(aabb, dtype=np.float64).reshape(-1)
-        if box.shape != (6,) or not np.all(box[3:] > box[:3]):
-            raise ValueError(f"aabb must be [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
+        box = check_aabb(aabb).double().numpy()
         pl.add_mesh(pv.Box(bounds=(box[0], box[3], box[1], box[4], box[2], box[5])), style="wireframe",
                     color="darkorange", line_width=3)
     if show_axes:

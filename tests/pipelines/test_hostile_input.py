@@ -374,7 +374,7 @@ def test_overwrite_replaces_and_resume_continues(F, tmp_path, capsys):
 
 
 def test_failed_run_leaves_the_folder_as_it_was(F, tmp_path, monkeypatch, capsys):
-    import toolkit.pipelines.train_nerf as tn
+    import toolkit.pipelines.train_log as tn
 
     def boom(*a, **k):
         raise RuntimeError("disk on fire")

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_path
-from .._checks import check_positive_number
+from .._checks import check_aabb, check_positive_number
 from ..cameras import Cameras, intrinsics_from_focal
 from ..errors import ToolkitError
 from ..fields import BACKGROUND_MODELS
@@ -189,8 +189,10 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
     if "aabb" in keys:
         box = np.asarray(data["aabb"]).reshape(-1)
         box = box.astype(np.float64) if box.dtype.kind in "iuf" else np.zeros(0)
-        if box.shape != (6,) or not np.isfinite(box).all() or (box[3:] <= box[:3]).any():
-            raise ToolkitError(f"{path}: aabb must be 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min, got {box.tolist()}")
+        try:
+            check_aabb(box.tolist(), f"{path}: aabb")
+        except ValueError as e:
+            raise ToolkitError(str(e)) from None
         aabb = tuple(float(v) for v in box)
     background_model = None
     if "background_model" in keys:
