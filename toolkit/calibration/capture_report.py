@@ -129,13 +129,13 @@ def dataset_arrays(parts: CaptureParts) -> dict:
         "far": np.float32(lay.far),
         "aabb": np.asarray(lay.box["aabb"], dtype=np.float32),
         # a real capture sees the floor and the room beyond any box: models learn the room as a
-        # contracted voxel field and the floor (the tag's plane) as a texture (docs/capture.md)
+        # contracted voxel field and the floor (the tag's plane) as a texture (benchmarks/results/capture_mouse_history.md)
         "background_model": np.array("room"),
         # phone photos differ in exposure and carry their tag's pose error: a view-dependent term
-        # fits those instead of the scene (docs/capture.md)
+        # fits those instead of the scene (benchmarks/results/capture_mouse_history.md)
         "view_dependence": np.array(False),
         # and the fast model's grids learn at 0.3 of its lr: at the preset's, the val PSNR peaks
-        # early and falls while the grids fit those differences (docs/capture.md)
+        # early and falls while the grids fit those differences (benchmarks/results/capture_mouse_history.md)
         "grid_lr_scale": np.float32(0.3),
     }
 

@@ -136,7 +136,7 @@ def exposure_check(images, c2ws, K, aabb, close: float = 0.15, min_pairs: int = 
 
     Only neighbours closer than ``close`` x the median camera distance to the box's centre judge the
     exposure: from further apart a glossy floor's look changes with the view too (figures for the
-    mouse capture in docs/capture.md), which no exposure lock removes.
+    mouse capture in benchmarks/results/capture_mouse_history.md), which no exposure lock removes.
 
     Returns ``{"pairs", "median_camera_distance", "median_psnr_db", "median_abs_log_gain",
     "close_pairs", "exposure_varies"}``: ``exposure_varies`` is whether the median gain between

@@ -296,7 +296,7 @@ class VoxelModel(SampledModel):
         if optimizer is not None:
             # Adam starts afresh on the new tables (as DVGO does): moments carried over from larger
             # voxels, whose gradients summed more samples, would hold the finer grid's steps far
-            # below the lr for hundreds of steps (measured: docs/performance.md)
+            # below the lr for hundreds of steps (benchmarks/results/performance_history.md)
             for grid in replaced:
                 optimizer.state.pop(grid.table, None)
 

@@ -19,7 +19,7 @@ __all__ = ["register", "validate_config", "SETTING_RANGES", "POSITIVE_SETTINGS"]
 
 # ---------------------------------------------------------------- fit-image
 # defaults per encoding: CS180's for the sinusoidal MLP; for the grid a small decoder, a larger lr
-# and large batches (measured in benchmarks/image_psnr_vs_time.py: 30 dB on 512x512 in ~7 s)
+# and large batches, chosen by benchmarks/image_psnr_vs_time.py (its results: docs/performance.md)
 FIT_DEFAULTS = {
     "sinusoidal": {"steps": 2000, "width": 256, "layers": 4, "lr": 1e-2, "batch": 10000},
     "grid": {"steps": 300, "width": 32, "layers": 2, "lr": 3e-2, "batch": 65536},
