@@ -252,6 +252,22 @@ def test_mesh_formats_read_back(tmp_path, coloured_mesh, ext):
     assert sorted(os.listdir(tmp_path)) == [f"mesh{ext}"]  # no temporary file left
 
 
+def test_a_glb_is_the_binary_container(tmp_path, coloured_mesh):
+    import json
+    import struct
+
+    raw = (save_mesh(coloured_mesh, tmp_path / "mesh.glb")).read_bytes()
+    magic, version, length = struct.unpack("<4sII", raw[:12])
+    assert (magic, version, length) == (b"glTF", 2, len(raw))
+    size, kind = struct.unpack("<I4s", raw[12:20])
+    gltf = json.loads(raw[20:20 + size])
+    bin_size, bin_kind = struct.unpack("<I4s", raw[20 + size:28 + size])
+    assert kind == b"JSON" and bin_kind == b"BIN\0" and 28 + size + bin_size == len(raw)
+    assert gltf["buffers"] == [{"byteLength": bin_size}]  # no data URI left: the buffers are in the BIN chunk
+    positions = gltf["accessors"][gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+    assert positions["count"] == coloured_mesh.n_points
+
+
 def test_point_cloud_ply_keeps_every_point_and_colour(tmp_path):
     cams = Cameras.from_focal(12.0, orbit_poses(2, 4.0), 12, 12)
     cloud = extract_points(SphereRayModel(128), cams, 2.0, 6.0, acc_thresh=0.5)

@@ -11,12 +11,16 @@ a toolkit point ``(x, y, z)`` to glTF ``(X, Y, Z) = (y, z, x)``: the toolkit's u
 up (Y), its x glTF's Z and its y glTF's X. That is a rotation (-90 degrees about x, then -90 about
 z, no mirror), so a viewer that applies node matrices shows the scene upright; back to the
 toolkit's axes: ``(x, y, z) = (Z, X, Y)``. VTK writes the JSON form of glTF 2.0 with its buffers
-inline (base64), under the ``.glb`` name it is given.
+inline (base64); :func:`pack_glb` turns that into the binary container a ``.glb`` is (a JSON chunk
+and one BIN chunk holding every buffer), which is what viewers expect of the extension.
 """
 
 from __future__ import annotations
 
+import base64
+import json
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +30,7 @@ from ..errors import ToolkitError
 from ..viz import import_pyvista
 from .scene import scene_polydata
 
-__all__ = ["MESH_FORMATS", "SCENE_FORMATS", "save_mesh", "save_scene"]
+__all__ = ["MESH_FORMATS", "SCENE_FORMATS", "save_mesh", "save_scene", "pack_glb"]
 
 MESH_FORMATS = (".ply", ".obj", ".stl", ".vtk", ".glb")
 SCENE_FORMATS = (".glb", ".ply", ".obj", ".stl", ".vtk")
@@ -53,6 +57,50 @@ def _atomic_write(path, writer) -> Path:
     return path
 
 
+def pack_glb(gltf: dict) -> bytes:
+    """The binary glTF 2.0 container (``.glb``) of a JSON glTF whose buffers are base64 data URIs.
+
+    Every buffer moves into the one BIN chunk (each at a 4-byte boundary; the buffer views are
+    re-pointed at it); images and everything else stay as they are.
+
+    Example:
+        >>> data = "data:application/octet-stream;base64," + base64.b64encode(b"abc").decode()
+        >>> glb = pack_glb({"asset": {"version": "2.0"}, "buffers": [{"byteLength": 3, "uri": data}],
+        ...                 "bufferViews": [{"buffer": 0, "byteLength": 3}]})
+        >>> glb[:4], struct.unpack("<I", glb[4:8])[0], len(glb) % 4, b"abc" in glb
+        (b'glTF', 2, 0, True)
+    """
+    gltf = json.loads(json.dumps(gltf))  # a copy
+    blob, offsets = bytearray(), []
+    for buffer in gltf.get("buffers", []):
+        uri = buffer.pop("uri", "")
+        if not uri.startswith("data:"):
+            raise ToolkitError("pack_glb needs the buffers inline (data URIs)")
+        offsets.append(len(blob))
+        blob += base64.b64decode(uri.split(",", 1)[1])
+        blob += b"\0" * (-len(blob) % 4)
+    for view in gltf.get("bufferViews", []):
+        view["byteOffset"] = view.get("byteOffset", 0) + offsets[view.get("buffer", 0)]
+        view["buffer"] = 0
+    if offsets:
+        gltf["buffers"] = [{"byteLength": len(blob)}]
+    text = json.dumps(gltf, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<I4s", len(text), b"JSON") + text
+    if blob:
+        chunks += struct.pack("<I4s", len(blob), b"BIN\0") + bytes(blob)
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+def _export_glb(plotter, path: str) -> None:
+    """``plotter``'s scene as a binary ``.glb`` at ``path`` (VTK's JSON glTF, packed)."""
+    plotter.export_gltf(path)
+    with open(path, "rb") as fh:
+        gltf = json.load(fh)
+    with open(path, "wb") as fh:
+        fh.write(pack_glb(gltf))
+
+
 def _write_gltf(mesh, path: str) -> None:
     """``mesh`` alone in an offscreen plotter, exported as glTF (axes: see the module's docstring)."""
     pl = import_pyvista().Plotter(off_screen=True)
@@ -61,7 +109,7 @@ def _write_gltf(mesh, path: str) -> None:
             pl.add_mesh(mesh, scalars="rgb", rgb=True)
         else:
             pl.add_mesh(mesh, color="lightgrey")
-        pl.export_gltf(path)
+        _export_glb(pl, path)
     finally:
         pl.close()
 
@@ -128,6 +176,6 @@ def save_scene(plotter, path) -> Path:
     """
     ext = _check_format(path, SCENE_FORMATS)
     if ext == ".glb":
-        return _atomic_write(path, plotter.export_gltf)
+        return _atomic_write(path, lambda tmp: _export_glb(plotter, tmp))
     merged = scene_polydata(plotter)
     return _atomic_write(path, lambda tmp: merged.save(tmp, texture="rgb", binary=True) if ext == ".ply" else merged.save(tmp))
