@@ -115,7 +115,7 @@ def lego(checkpoint: str, resolution: int, views: int, fractions, figure=None) -
     from toolkit.data import load_dataset
     from toolkit.errors import ToolkitError
     from toolkit.export import default_level, mesh_from_volume, render_mesh, sample_density
-    from toolkit.export_commands import scene_box
+    from toolkit.export.commands import scene_box
     from toolkit.pipelines.render import model_from_checkpoint
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
