@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from pathlib import Path
+
+# mkstemp's names: the prefix, 8 characters of tempfile's alphabet, the suffix
+_TEMP_CHARS = r"[a-z0-9_]{8}"
+TEMP_SUFFIX = ".tmp"
 
 
 def current_umask() -> int:
@@ -51,7 +56,7 @@ def atomic_path(path):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=TEMP_SUFFIX)
     try:
         os.fchmod(fd, 0o666 & ~current_umask())
     finally:
@@ -62,3 +67,26 @@ def atomic_path(path):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def temp_files(folder, names) -> list:
+    """The temporary files :func:`atomic_path` made in ``folder`` for the targets ``names``, sorted.
+
+    A process killed while it writes leaves them behind (``checkpoint.ptXXXXXXXX.tmp``); nothing else
+    has their names, so whoever owns the folder may delete them.
+
+    Example:
+        >>> import tempfile, os
+        >>> d = tempfile.mkdtemp()
+        >>> for name in ("checkpoint.ptab_12xyz.tmp", "checkpoint.pt", "notes.tmp", "metrics.csvq1w2e3r4.tmp"):
+        ...     _ = open(os.path.join(d, name), "w").write("")
+        >>> [p.name for p in temp_files(d, ["checkpoint.pt", "metrics.csv"])]
+        ['checkpoint.ptab_12xyz.tmp', 'metrics.csvq1w2e3r4.tmp']
+    """
+    folder = Path(folder)
+    pattern = re.compile("(?:" + "|".join(map(re.escape, names)) + ")" + _TEMP_CHARS + re.escape(TEMP_SUFFIX))
+    try:
+        found = os.listdir(folder)
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    return [folder / n for n in sorted(found) if pattern.fullmatch(n)]

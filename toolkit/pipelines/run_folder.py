@@ -6,10 +6,13 @@
 * While a run writes to the folder it holds ``.lock`` (``fcntl.flock``, the file holds the PID):
   a second run into the same folder is refused and told which process holds it. The kernel
   releases the lock when its process dies, so a lock left by a killed run is simply taken over.
-* A run that fails (an exception) leaves the folder as it was: the previous run's files are moved
-  (``overwrite``) or copied (``resume``) aside first (into ``.previous-run/``) and put back; a folder
-  the run created is removed. Should the run be killed before it wrote anything, the next run into
-  the folder puts the previous run back first.
+* The folder is a transaction log (:mod:`~toolkit.pipelines.run_journal`): the previous run is set
+  aside (moved for ``overwrite``, copied for ``resume``) into ``.previous-run/`` and kept until this run
+  has written its first checkpoint (:func:`checkpoint_written`), then deleted. A run that fails before
+  that leaves the folder as it was (a folder it created is removed); one that fails after it keeps its
+  last checkpoint and says how to continue. A killed run is finished by the next run into the folder.
+* Every entry is looked at first: a symbolic link or an entry of the wrong kind is refused, so a
+  folder from someone else cannot make a run write outside it.
 * ``resume`` is refused when the checkpoint cannot be continued: entries missing, or another dataset.
 
 :func:`guarded` applies all of this to :func:`toolkit.pipelines.train_nerf.train_nerf`. Under torchrun
@@ -19,27 +22,30 @@ only rank 0 holds the folder (the lock, the checks, the undo); the other ranks w
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import errno
 import fcntl
 import functools
 import inspect
 import json
 import os
 import shutil
+import stat
 from pathlib import Path
+from typing import Optional
 
 import torch
 
 from .. import distributed
+from ..arguments import one_line
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
+from .run_journal import (BACKUP_NAME, LOCK_NAME, RUN_ENTRIES, check_folder, checkpoint_signature, discard, put_back,
+                          recover, refuse_entry, set_aside)
 
 __all__ = ["RUN_ENTRIES", "RunLock", "run_folder", "existing_run", "check_dataset", "check_resume",
-           "check_resume_settings", "guarded"]
+           "check_resume_settings", "guarded", "checkpoint_written"]
 
-# what a run writes (a pose-refined run also its camera logs, which are appended to like metrics.csv)
-RUN_ENTRIES = ("checkpoint.pt", "metrics.csv", "psnr.png", "val", "cameras.csv", "corrections.csv", "corrections.png")
-LOCK_NAME = ".lock"
-BACKUP_NAME = ".previous-run"
 RESUME_KEYS = ("config", "model", "optimizer", "step", "seconds", "history", "scene", "generator_state", "torch_rng_state")
 
 
@@ -53,11 +59,14 @@ def existing_run(folder) -> list:
         (['metrics.csv'], [])
     """
     folder = Path(folder)
-    return [e for e in RUN_ENTRIES if (folder / e).exists()] if folder.is_dir() else []
+    return [e for e in RUN_ENTRIES if os.path.lexists(folder / e)] if folder.is_dir() else []
 
 
 class RunLock:
     """An exclusive lock on a run folder: ``folder/.lock``, locked with ``fcntl.flock``, holding the PID.
+
+    The lock file is opened with ``O_NOFOLLOW``: a ``.lock`` that is a symbolic link, not a regular
+    file, or a hard link to another file is refused, never written through.
 
     Example:
         >>> import tempfile
@@ -67,12 +76,30 @@ class RunLock:
         Traceback (most recent call last):
         ...
         toolkit.errors.ToolkitError: --out ... is in use by another run (process ...); wait for it to end or give another --out
+        >>> os.symlink("/etc/hostname", os.path.join(d, ".lock")); RunLock(d).acquire()
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: .../.lock is a symbolic link; a run folder holds only the files a run writes: remove it or give another --out
     """
 
     def __init__(self, folder):
         self.folder = Path(folder)
         self.path = self.folder / LOCK_NAME
         self.fd = None
+
+    def _open(self) -> int:
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(self.path, flags, 0o666)
+        except OSError as e:
+            if e.errno == errno.ELOOP:
+                refuse_entry(self.path, "is a symbolic link")
+            raise
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+            os.close(fd)
+            refuse_entry(self.path, "is not a regular file of its own")
+        return fd
 
     def acquire(self) -> "RunLock":
         """Take the lock (writing this process's PID into the lock file) or raise :class:`ToolkitError`.
@@ -85,7 +112,7 @@ class RunLock:
             >>> lock.release()
         """
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            fd = self._open()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -96,7 +123,7 @@ class RunLock:
                 raise ToolkitError(f"--out {self.folder} is in use by another run (process {pid}, lock file {self.path}); "
                                    "wait for it to end or give another --out") from None
             try:  # the file we locked must still be the one at the path (a releasing run unlinks it)
-                current = os.path.samestat(os.fstat(fd), os.stat(self.path))
+                current = os.path.samestat(os.fstat(fd), os.lstat(self.path))
             except FileNotFoundError:
                 current = False
             if current:
@@ -130,31 +157,91 @@ class RunLock:
         self.release()
 
 
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
+class _Run:
+    """What :func:`run_folder` knows of the run it holds: its checkpoint at the start, and the state
+    of the trainer that told it of a checkpoint since (:func:`checkpoint_written`)."""
+
+    def __init__(self, out: Path):
+        self.out, self.start = out, checkpoint_signature(out / "checkpoint.pt")
+        self.state, self.saved_step = None, None
+
+    def checkpointed(self) -> bool:
+        return self.saved_step is not None or checkpoint_signature(self.out / "checkpoint.pt") not in (None, self.start)
+
+    def kept_message(self, error: BaseException) -> str:
+        step = self.saved_step
+        if step is None:  # a checkpoint written without telling us: ask the file
+            with contextlib.suppress(ToolkitError):
+                step = load_checkpoint(self.out / "checkpoint.pt").get("step")
+        at = f" at step {self.state.step}" if self.state is not None else ""
+        kept = "the checkpoint it wrote" if step is None else f"the checkpoint of step {step}"
+        return (f"the run in {self.out} failed{at} ({type(error).__name__}: {one_line(error)}): {kept} is kept; "
+                "continue with --resume")
 
 
-def _copy_aside(src: Path, dst: Path) -> None:
-    if src.is_dir():
-        shutil.copytree(src, dst)
-    elif src.name == "checkpoint.pt":  # only ever replaced by a rename: a hard link keeps the old one
-        try:
-            os.link(src, dst)
-        except OSError:
-            shutil.copy2(src, dst)
-    else:  # metrics.csv is appended to in place
-        shutil.copy2(src, dst)
+_ACTIVE: contextvars.ContextVar[Optional[_Run]] = contextvars.ContextVar("toolkit_run_folder", default=None)
+
+
+def checkpoint_written(state) -> None:
+    """Tell the run folder held for ``state``'s run (``state.ckpt_path``, ``state.step``) that its checkpoint
+    is on disk: from now on a failure keeps it, and the previous run set aside is deleted.
+
+    A no-op outside :func:`run_folder` (or for a checkpoint elsewhere).
+
+    Example:
+        >>> import tempfile, types
+        >>> out = Path(tempfile.mkdtemp()); _ = (out / "metrics.csv").write_text("old")
+        >>> with run_folder(out, overwrite=True):
+        ...     _ = (out / "checkpoint.pt").write_text("new")
+        ...     checkpoint_written(types.SimpleNamespace(ckpt_path=out / "checkpoint.pt", step=5))
+        ...     sorted(os.listdir(out))
+        ['.lock', 'checkpoint.pt']
+    """
+    run = _ACTIVE.get()
+    if run is None or os.path.abspath(Path(state.ckpt_path).parent) != os.path.abspath(run.out):
+        return
+    run.state, run.saved_step = state, state.step
+    with contextlib.suppress(OSError):  # left, it is discarded at the next start (a newer checkpoint is beside it)
+        discard(run.out)
+
+
+def _make_folder(out: Path):
+    """Create ``out``; returns the topmost folder created (``None`` if it existed), or refuses a file."""
+    if out.exists() and not out.is_dir():
+        raise ToolkitError(f"--out {out} is a file; give a folder")
+    if out.exists():
+        check_folder(out)  # before the lock is taken: nothing is written into a folder that is refused
+        return None
+    top = out
+    while not top.parent.exists():
+        top = top.parent
+    out.mkdir(parents=True)
+    return top
+
+
+def _begin(out: Path, resume: bool, overwrite: bool, check) -> None:
+    """Finish a killed run, apply the resume/overwrite rules, and set the previous run aside."""
+    recover(out)
+    existing = existing_run(out)
+    if existing and not (resume or overwrite):
+        raise ToolkitError(f"--out {out} already holds a run ({', '.join(existing)}); continue it with --resume "
+                           "or replace it with --overwrite")
+    if resume and not (out / "checkpoint.pt").is_file():
+        raise ToolkitError(f"nothing to resume: {out / 'checkpoint.pt'} does not exist")
+    if check is not None:
+        check(out)
+    if existing:
+        set_aside(out, existing, copy=resume)
 
 
 @contextlib.contextmanager
 def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=None):
-    """Hold ``out_dir`` for one run: lock it, apply the resume/overwrite rules, and undo a failed run.
+    """Hold ``out_dir`` for one run: lock it, apply the resume/overwrite rules, and undo or keep a failed run.
 
     ``check`` (optional) is called after the lock is taken and before anything is moved: it may
-    raise to refuse the run. On an exception from the body the folder is put back as it was.
+    raise to refuse the run. On an exception from the body before this run's first checkpoint the
+    folder is put back as it was; after it the checkpoint is kept, and an ``Exception`` is raised
+    again as a one-line :class:`ToolkitError` saying so.
 
     Example:
         >>> import tempfile, os
@@ -174,71 +261,45 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
         ...     pass
         >>> open(os.path.join(out, "metrics.csv")).read(), sorted(os.listdir(out))
         ('step\\n', ['metrics.csv'])
+        >>> with run_folder(out, overwrite=True):
+        ...     _ = open(os.path.join(out, "checkpoint.pt"), "w").write("step 3")
+        ...     raise RuntimeError("crash")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: the run in ... failed (RuntimeError: crash): the checkpoint it wrote is kept; continue with --resume
+        >>> sorted(os.listdir(out))
+        ['checkpoint.pt']
     """
     out = Path(out_dir)
     if resume and overwrite:
         raise ToolkitError("--resume and --overwrite exclude each other: continue the run or replace it")
-    if out.exists() and not out.is_dir():
-        raise ToolkitError(f"--out {out} is a file; give a folder")
-    top = None
-    if not out.exists():
-        top = out
-        while not top.parent.exists():
-            top = top.parent
-        out.mkdir(parents=True)
+    top = _make_folder(out)
     lock = RunLock(out)
     try:
         lock.acquire()
+        _begin(out, resume, overwrite, check)
     except BaseException:
-        if top is not None:
-            shutil.rmtree(top, ignore_errors=True)
-        raise
-    backup = out / BACKUP_NAME
-    try:
-        if backup.is_dir() and not existing_run(out):  # a killed --overwrite that wrote nothing: the old run comes back
-            for e in os.listdir(backup):
-                os.replace(backup / e, out / e)
-            shutil.rmtree(backup)
-        existing = existing_run(out)
-        if existing and not (resume or overwrite):
-            raise ToolkitError(f"--out {out} already holds a run ({', '.join(existing)}); continue it with --resume "
-                               "or replace it with --overwrite")
-        if resume and not (out / "checkpoint.pt").is_file():
-            raise ToolkitError(f"nothing to resume: {out / 'checkpoint.pt'} does not exist")
-        if check is not None:
-            check(out)
-        if backup.exists():  # left by a killed run that wrote a run of its own: the one it kept was to be replaced
-            shutil.rmtree(backup)
-        backup.mkdir()
-        for e in existing:
-            (_copy_aside if resume else os.replace)(out / e, backup / e)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            if backup.exists():
-                for e in os.listdir(backup):
-                    if not (out / e).exists():
-                        os.replace(backup / e, out / e)
-                shutil.rmtree(backup)
         lock.release()
         if top is not None:
             shutil.rmtree(top, ignore_errors=True)
         raise
+    run = _Run(out)
+    token = _ACTIVE.set(run)
     try:
         yield out
-    except BaseException:
-        if top is not None:
-            lock.release()
+    except BaseException as e:
+        _ACTIVE.reset(token)
+        kept = run.checkpointed()
+        (discard if kept else put_back)(out)
+        lock.release()
+        if not kept and top is not None:
             shutil.rmtree(top, ignore_errors=True)
-        else:
-            for e in RUN_ENTRIES:
-                _remove(out / e)
-            for e in os.listdir(backup):
-                os.replace(backup / e, out / e)
-            shutil.rmtree(backup)
-            lock.release()
+        if kept and isinstance(e, Exception):
+            raise ToolkitError(run.kept_message(e)) from e
         raise
     else:
-        shutil.rmtree(backup, ignore_errors=True)
+        _ACTIVE.reset(token)
+        discard(out)
         lock.release()
 
 

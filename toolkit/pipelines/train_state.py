@@ -26,6 +26,7 @@ from ..schedule import smallest_batch
 from .callbacks import Callbacks
 from .parallel import Ranks
 from .render import model_from_payload
+from .run_folder import checkpoint_written
 
 __all__ = ["TrainState", "run_config", "start_state", "save_state", "checkpoint_payload"]
 
@@ -184,3 +185,4 @@ def save_state(state: TrainState, callbacks: Callbacks, ranks: Ranks, gather: bo
     states = ranks.gather(state.generator.get_state()) if gather or ranks.world == 1 else None
     if ranks.is_main:
         save_checkpoint(state.ckpt_path, checkpoint_payload(state, states, callbacks, ranks.world))
+        checkpoint_written(state)  # the run folder keeps it from now on, whatever happens next
