@@ -373,7 +373,9 @@ def test_overwrite_replaces_and_resume_continues(F, tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.csv", "psnr.png", "val"]
 
 
-def test_failed_run_leaves_the_folder_as_it_was(F, tmp_path, monkeypatch, capsys):
+def test_failed_run_keeps_the_checkpoint_it_wrote(F, tmp_path, monkeypatch, capsys):
+    # was test_failed_run_leaves_the_folder_as_it_was: a failure after this run's checkpoint now keeps it
+    # (a failure before it still leaves the folder as it was: tests/pipelines/test_run_folder_faults.py)
     import toolkit.pipelines.train_log as tn
 
     def boom(*a, **k):
@@ -382,14 +384,16 @@ def test_failed_run_leaves_the_folder_as_it_was(F, tmp_path, monkeypatch, capsys
     monkeypatch.setattr(tn, "plot_curves", boom)  # fails after the steps ran and the checkpoint was written
     for flag in ("--overwrite", "--resume"):
         out = _copy_run(F, tmp_path / flag.strip("-"))
-        before = snapshot(out)
-        with pytest.raises(RuntimeError, match="disk on fire"):
-            main([str(a) for a in ["train", F / "good.npz", "--out", out, "--steps", "4", "--val-every", "2", flag, *TINY]])
-        assert snapshot(out) == before, flag
+        rc, _, err = run_cli(["train", F / "good.npz", "--out", out, "--steps", "4", "--val-every", "2", flag, *TINY], capsys)
+        assert rc == 2 and len(err) == 1 and "failed at step 4 (RuntimeError: disk on fire)" in err[0], (flag, err)
+        assert "the checkpoint of step 4 is kept; continue with --resume" in err[0], err
+        assert torch.load(out / "checkpoint.pt", weights_only=True)["step"] == 4, flag
+        kept = ["checkpoint.pt", "metrics.csv"] + (["psnr.png"] if flag == "--resume" else []) + ["val"]  # resumed: its plot of step 2
+        assert sorted(p.name for p in out.iterdir()) == kept, flag
     fresh = tmp_path / "fresh" / "run"
-    with pytest.raises(RuntimeError):
-        main([str(a) for a in ["train", F / "good.npz", "--out", fresh, "--steps", "1", *TINY]])
-    assert not fresh.parent.exists()  # the folders the run created are gone
+    rc, _, err = run_cli(["train", F / "good.npz", "--out", fresh, "--steps", "1", *TINY], capsys)
+    assert rc == 2 and len(err) == 1 and "the checkpoint of step 1 is kept" in err[0], err
+    assert sorted(p.name for p in fresh.iterdir()) == ["checkpoint.pt", "metrics.csv", "val"]  # the folder it created stays
 
 
 def test_a_run_killed_before_it_wrote_anything_gives_the_previous_run_back(F, tmp_path, capsys):
