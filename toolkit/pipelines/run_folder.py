@@ -41,7 +41,7 @@ from ..arguments import one_line
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
 from .run_journal import (BACKUP_NAME, LOCK_NAME, RUN_ENTRIES, check_folder, checkpoint_signature, discard, put_back,
-                          recover, refuse_entry, set_aside)
+                          recover, recovered_checkpoint, refuse_entry, set_aside)
 
 __all__ = ["RUN_ENTRIES", "RunLock", "run_folder", "existing_run", "check_dataset", "check_resume",
            "check_resume_settings", "guarded", "checkpoint_written"]
@@ -373,6 +373,9 @@ def check_resume_settings(ckpt_path, settings: dict) -> None:
         toolkit.errors.ToolkitError: --resume continues ... with the settings it began with: width=64 differs from the checkpoint's width=16 (start afresh with --overwrite)
     """
     path = Path(ckpt_path)
+    if path.parent.is_dir():  # the checkpoint a killed run set aside comes back first: that one is continued
+        check_folder(path.parent)
+        path = recovered_checkpoint(path.parent) or path
     if not path.is_file():
         return  # reported by the run folder: nothing to resume
     cfg = load_checkpoint(path).get("config") or {}

@@ -32,7 +32,8 @@ from .._atomic import temp_files
 from ..errors import ToolkitError
 
 __all__ = ["RUN_ENTRIES", "LOCK_NAME", "BACKUP_NAME", "PARTIAL_NAME", "DISCARD_NAME", "refuse_entry", "check_entry",
-           "check_folder", "recover", "set_aside", "put_back", "discard", "newer_checkpoint", "checkpoint_signature"]
+           "check_folder", "recover", "set_aside", "put_back", "discard", "newer_checkpoint", "checkpoint_signature",
+           "recovered_checkpoint"]
 
 # what a run writes (a pose-refined run also its camera logs, which are appended to like metrics.csv)
 RUN_ENTRIES = ("checkpoint.pt", "metrics.csv", "psnr.png", "val", "cameras.csv", "corrections.csv", "corrections.png")
@@ -258,3 +259,19 @@ def recover(out) -> None:
     _remove(out / DISCARD_NAME)
     for tmp in temp_files(out, FILE_ENTRIES):
         tmp.unlink()
+
+
+def recovered_checkpoint(out):
+    """The ``checkpoint.pt`` that ``out`` holds once :func:`recover` has run (``None``: none), without
+    changing anything: the one beside, or the one a killed run set aside.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()); (d / BACKUP_NAME).mkdir(); _ = (d / BACKUP_NAME / "checkpoint.pt").write_text("c")
+        >>> recovered_checkpoint(d).relative_to(d).as_posix()
+        '.previous-run/checkpoint.pt'
+    """
+    for where in (Path(out), Path(out) / PARTIAL_NAME, Path(out) / BACKUP_NAME):
+        if (where / "checkpoint.pt").is_file():
+            return where / "checkpoint.pt"
+    return None
