@@ -12,6 +12,8 @@ whose photos do not support view-dependent colour: :class:`~toolkit.data.SceneDa
 
 from __future__ import annotations
 
+import difflib
+import sys
 import zipfile
 import zlib
 from pathlib import Path
@@ -26,10 +28,14 @@ from ..errors import ToolkitError
 from ..fields import BACKGROUND_MODELS
 from .dataset import SceneDataset, Split
 from .images import to_rgb, to_unit_float
+from .npz_headers import check_npz_sizes, npz_members
 
-__all__ = ["load_npz", "save_npz", "check_intrinsics"]
+__all__ = ["load_npz", "save_npz", "check_intrinsics", "unknown_keys", "KNOWN_KEYS"]
 
 SPLITS = ("train", "val", "test")
+KNOWN_KEYS = tuple(f"{kind}_{split}" for split in SPLITS for kind in ("images", "c2ws")) + (
+    "focal", "K", "near", "far", "aabb", "background_model", "view_dependence", "grid_lr_scale")
+LAYOUT = "a CS180 dataset has images_train, c2ws_train, focal, and the val/test splits"
 
 
 def _images_to_float(name: str, images: np.ndarray) -> torch.Tensor:
@@ -49,17 +55,13 @@ def _number(path, name: str, value) -> float:
     return float(a.reshape(-1)[0])
 
 
-def _read_members(path: Path) -> dict:
-    """Every array of the archive, read now, so a corrupt member is reported here with its name."""
-    if not path.is_file():
-        raise ToolkitError(f"no such file: {path}")
-    if not zipfile.is_zipfile(path):
-        raise ToolkitError(f"{path} is not an .npz file (not a zip archive of arrays)")
+def _read_members(path: Path, names) -> dict:
+    """The arrays ``names`` of the archive, read now, so a corrupt member is reported here with its name."""
     name = None
     try:
         with np.load(path, allow_pickle=False) as data:
             out = {}
-            for name in data.files:
+            for name in names:
                 out[name] = data[name]
             return out
     except ValueError as e:
@@ -70,6 +72,34 @@ def _read_members(path: Path) -> dict:
     except (OSError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as e:
         where = f"member {name!r}" if name else "the archive"
         raise ToolkitError(f"cannot read {path}: {where} is corrupt ({e})") from None
+
+
+def unknown_keys(keys) -> dict:
+    """Each of ``keys`` that :func:`load_npz` does not read, with the known key it nearly spells
+    and the file lacks (``None``: no near miss).
+
+    Example:
+        >>> unknown_keys(["images_train", "c2ws_train", "focal", "imgs_val", "notes"])
+        {'imgs_val': 'images_val', 'notes': None}
+    """
+    absent = [k for k in KNOWN_KEYS if k not in keys]
+    return {k: next(iter(difflib.get_close_matches(k, absent, n=1)), None) for k in sorted(keys) if k not in KNOWN_KEYS}
+
+
+def _open(path: Path) -> tuple:
+    """``(arrays, notes)``: the known arrays of ``path``, read once their headers passed
+    :func:`~toolkit.data.npz_headers.check_npz_sizes`, and a warning for each unknown key. A near
+    miss of a required key is an error: the file would load as something it is not."""
+    members = npz_members(path)
+    unknown = unknown_keys(members)
+    required = ["images_train", "c2ws_train"] + ([] if "K" in members else ["focal"])
+    for key, guess in unknown.items():
+        if guess in required:
+            raise ToolkitError(f"{path} lacks {guess!r} but holds {key!r}: did you mean {guess!r}? ({LAYOUT})")
+    known = [k for k in members if k not in unknown]
+    check_npz_sizes(path, {k: members[k] for k in known})
+    notes = [f"{path}: unknown key {k!r} ignored" + (f" (did you mean {g!r}?)" if g else "") for k, g in unknown.items()]
+    return _read_members(path, known), notes
 
 
 def _cameras(name: str, c2ws: np.ndarray, K: torch.Tensor, height: int, width: int) -> Cameras:
@@ -124,9 +154,14 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
     file holding only a test split loads too (``toolkit eval --split test`` on a held-out file).
     Which split a job needs is checked where it is used (``SceneDataset.split``).
 
+    Each member's header is read first (:mod:`toolkit.data.npz_headers`): arrays too large for the
+    machine, truncated or inflating like a zip bomb are refused before any is loaded. A key the
+    layout does not know is not loaded and gets a warning on stderr (naming the key it nearly
+    spells); a near miss of a required key (``imgs_train``) is an error.
+
     Raises:
         ToolkitError: no focal/K, no split, no split with images, images and poses of different
-            counts, bad poses.
+            counts, bad poses, arrays that do not fit in memory, a misspelt required key.
 
     Example:
         >>> import tempfile, os
@@ -139,9 +174,9 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
         ((4, 6), 5.0, 1.0, 2, True)
     """
     path = Path(path)
-    data = _read_members(path)
+    data, notes = _open(path)
     keys = set(data)
-    layout = "a CS180 dataset has images_train, c2ws_train, focal, and the val/test splits"
+    layout = LAYOUT
     present = [name for name in SPLITS if f"c2ws_{name}" in keys or f"images_{name}" in keys]
     missing = [f"c2ws_{name}" for name in present if f"c2ws_{name}" not in keys]
     if "K" not in keys and "focal" not in keys:
@@ -213,9 +248,12 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
             check_positive_number("grid_lr_scale", grid_lr_scale)
         except ValueError as e:
             raise ToolkitError(f"{path}: {e}") from None
-    return SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
-                        background_model=background_model, view_dependence=view_dependence,
-                        grid_lr_scale=grid_lr_scale, source=str(path))
+    ds = SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
+                      background_model=background_model, view_dependence=view_dependence,
+                      grid_lr_scale=grid_lr_scale, source=str(path))
+    for note in notes:  # once the file loaded: a refused file gets its one error line only
+        print(f"warning: {note}", file=sys.stderr)
+    return ds
 
 
 def save_npz(path, images_train, c2ws_train, focal, images_val=None, c2ws_val=None, c2ws_test=None,
