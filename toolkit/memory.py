@@ -54,9 +54,9 @@ def _cgroup_available() -> Optional[int]:
     return None
 
 
-def available_bytes(device=None) -> int:
+def available_bytes(device=None, meminfo: str = "/proc/meminfo") -> int:
     """The bytes that can still be allocated: on a CUDA ``device`` its free memory; else the host's
-    ``MemAvailable`` (``/proc/meminfo``; where absent, the free physical pages from ``os.sysconf``),
+    ``MemAvailable`` (from ``meminfo``; where absent, the free physical pages from ``os.sysconf``),
     at most what a cgroup memory limit leaves.
 
     Example:
@@ -66,7 +66,7 @@ def available_bytes(device=None) -> int:
     device = torch.device(device) if device is not None else None
     if device is not None and device.type == "cuda":
         return int(torch.cuda.mem_get_info(device)[0])
-    free = _meminfo_available()
+    free = _meminfo_available(meminfo)
     if free is None:
         try:
             free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

@@ -19,7 +19,8 @@ import numpy as np
 from numpy.lib import format as npy_format
 
 from ..errors import ToolkitError
-from ..memory import available_bytes, check_fits, format_bytes
+from .. import memory
+from ..memory import check_fits, format_bytes
 
 __all__ = ["NpzMember", "npz_members", "check_npz_sizes", "MAX_INFLATION", "INFLATION_MIN_BYTES"]
 
@@ -143,7 +144,7 @@ def check_npz_sizes(path, members: dict, available: Optional[int] = None) -> int
         ...
         toolkit.errors.ToolkitError: zeros.npz: loading images_train of shape (600, 256, 256, 3) uint8 (with its float32 copy) needs 590 MB of memory, more than this machine can spare (200 MB available)
     """
-    avail = available_bytes() if available is None else int(available)
+    avail = memory.available_bytes() if available is None else int(available)
     costs = {name: _load_cost(m) for name, m in members.items()}
     for name, m in sorted(members.items(), key=lambda item: -costs[item[0]]):
         copy = " (with its float32 copy)" if costs[name] > m.nbytes else ""

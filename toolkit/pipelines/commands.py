@@ -132,10 +132,14 @@ def validate_config(cfg: dict) -> dict:
         ...
         toolkit.errors.ToolkitError: --set batch_rays must be an integer >= 1, got 0
     """
+    from ..memory import big_tensors_on_meta
     from ..models import MODEL_PRESETS, build_model
 
-    build = build_model if cfg["model"] != "fast" else None
-    return settings.validate_config(cfg, MODEL_PRESETS[cfg["model"]][0], build)
+    def build(c):  # the constructors' checks; their large tensors on the meta device, so a huge width costs nothing
+        with big_tensors_on_meta():
+            return build_model(c)
+
+    return settings.validate_config(cfg, MODEL_PRESETS[cfg["model"]][0], build if cfg["model"] != "fast" else None)
 
 
 def _train(args) -> int:

@@ -12,6 +12,7 @@ from .. import distributed as dist
 from ..cameras import Cameras, orbit_poses
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
+from ..memory import check_fits, render_bytes
 from ..models import build_model, stored_config
 from ..plots import colorize, to_uint8
 
@@ -104,7 +105,9 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
 
     Depth (normalised by opacity) is shown with a colour map over the 1st-99th percentile of the
     video's depths, the same range for every frame; rays whose opacity is below ``acc_thresh``
-    (default 1e-3) are masked (black). Returns ``{output: [paths]}``.
+    (default 1e-3) are masked (black). Returns ``{output: [paths]}``. A render whose frames and chunk
+    need more memory than the machine has is refused before the first frame
+    (:func:`~toolkit.memory.render_bytes`).
 
     Under torchrun (:mod:`toolkit.distributed`) the ranks render every ``world``-th frame each, and
     rank 0 gathers them and writes the same files one process writes; the other ranks return ``{}``.
@@ -120,6 +123,8 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
     import imageio.v3 as iio
     from tqdm import tqdm
 
+    check_fits(f"rendering {len(cameras)} frames of {cameras.height}x{cameras.width} ({', '.join(outputs)}, chunk {chunk})",
+               render_bytes(model, len(cameras), cameras.height, cameras.width, outputs, chunk))
     out_dir = Path(out_dir)
     need = set(outputs) | ({"opacity"} if "depth" in outputs else set())
     frames: dict[str, list] = {k: [] for k in outputs}

@@ -21,6 +21,7 @@ import torch
 from ..checkpoints import load_checkpoint, save_checkpoint
 from ..data import PixelRaySampler, SceneDataset
 from ..errors import ToolkitError
+from ..memory import check_fits, training_bytes
 from ..models import build_model, model_config, stored_config
 from ..schedule import smallest_batch
 from .callbacks import Callbacks
@@ -100,9 +101,11 @@ def start_state(dataset: SceneDataset, config: dict, out_dir: Path, callbacks: C
     """The run's state: built fresh, or (``resume``) continued from ``out_dir/checkpoint.pt``.
 
     Rank 0 reads the checkpoint and hands it to the others (the run folder need not be shared); every
-    rank then starts from rank 0's weights.
+    rank then starts from rank 0's weights. A model too large for the memory available is refused
+    first, before anything is allocated (:func:`~toolkit.memory.training_bytes`).
     """
     cfg = run_config(dataset, config)
+    check_fits(f"training the {cfg['model']} model (its parameters, gradients and Adam moments)", training_bytes(cfg), device)
     ckpt_path = Path(out_dir) / "checkpoint.pt"
     ckpt = ranks.broadcast(load_checkpoint(ckpt_path) if resume and ranks.is_main and ckpt_path.exists() else None)
     if resume and ckpt is None:
