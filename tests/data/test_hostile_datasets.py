@@ -239,3 +239,13 @@ def test_check_fits_names_the_work_and_both_sizes():
     with pytest.raises(ToolkitError, match=r"^a render needs 8.6 GB of memory, more than this machine can spare \(1 GB available\)$"):
         memory.check_fits("a render", 8_600_000_000, available=10 ** 9)
     assert memory.check_fits("a render", 700_000_000, available=10 ** 9) == 700_000_000
+
+
+def test_the_real_lego_file_passes_its_checks_without_a_warning(capsys):
+    from conftest import LEGO_FILE, data_dir
+
+    path = data_dir() / LEGO_FILE
+    if not path.is_file():
+        pytest.skip(f"real data {path} not found (set TOOLKIT_DATA to the folder holding {LEGO_FILE})")
+    ds = load_npz(path)
+    assert capsys.readouterr().err == "" and ds.train.images is not None and ds.val is not None
