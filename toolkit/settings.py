@@ -35,7 +35,7 @@ from .errors import ToolkitError
 __all__ = ["Setting", "SETTINGS", "POSE_SETTINGS", "PRESETS", "GROUPS", "preset_defaults", "NERF_DEFAULTS",
            "VOXEL_DEFAULTS", "BACKGROUND_DEFAULTS", "POSE_DEFAULTS", "BACKGROUND_MODEL_CHOICES", "SETTING_RANGES",
            "POSITIVE_SETTINGS",
-           "validate_config", "check_setting", "starts_coarse", "model_settings", "trainer_settings", "settings_help",
+           "validate_config", "check_setting", "check_lr_pair", "starts_coarse", "model_settings", "trainer_settings", "settings_help",
            "markdown_table"]
 
 #: the groups, in the order help and docs list them
@@ -309,11 +309,12 @@ def starts_coarse(cfg: dict) -> bool:
     return bool(coarse) and coarse ** 3 < (res ** 3 if isinstance(res, int) else math.prod(res))
 
 
-def check_setting(name: str, value, default=None) -> None:
+def check_setting(name: str, value, default=None, where: str = "--set ") -> None:
     """Raise :class:`~toolkit.errors.ToolkitError` unless ``value`` is allowed for setting ``name``.
 
     A name the table does not declare (a registered preset's own setting) must have the type of its
-    ``default`` (an int where the default is a float is fine; ``None``: anything).
+    ``default`` (an int where the default is a float is fine; ``None``: anything). ``where`` begins
+    the message: ``"--set "`` for the command line, ``"checkpoint.pt: config "`` for a stored config.
 
     Example:
         >>> check_setting("width", 16)
@@ -321,22 +322,45 @@ def check_setting(name: str, value, default=None) -> None:
         Traceback (most recent call last):
         ...
         toolkit.errors.ToolkitError: --set occupancy_decay must be a number >= 0 and <= 1.0, got 1.5
+        >>> check_setting("width", -1, where="c.pt: config ")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: c.pt: config width must be an integer >= 1, got -1
     """
     setting = SETTINGS.get(name)
     if setting is not None:
         expected = setting.check(value)
         if expected is not None:
-            raise ToolkitError(f"--set {name} must be {expected}, got {value!r}")
+            raise ToolkitError(f"{where}{name} must be {expected}, got {value!r}")
         return
     d = default
     if d is not None and not (isinstance(value, type(d)) or (isinstance(d, float) and isinstance(value, int))) \
             or (isinstance(d, int) and isinstance(value, bool) and not isinstance(d, bool)):
-        raise ToolkitError(f"--set {name} must be {type(d).__name__} like its default {d!r}, got {value!r}")
+        raise ToolkitError(f"{where}{name} must be {type(d).__name__} like its default {d!r}, got {value!r}")
 
 
-def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[Callable[[dict], Any]] = None) -> dict:
-    """Check a model config's values (from ``--set`` and the flags) before any work: each setting
-    against its declaration (:func:`check_setting`), then what no one setting tells.
+def check_lr_pair(cfg: dict, where: str = "--set ") -> None:
+    """Refuse a config whose ``lr_final`` lies above its ``lr``: the learning rate decays from ``lr``
+    to ``lr_final``, so the pair is checked as resolved (a value given, the other the preset's default).
+
+    Example:
+        >>> check_lr_pair({"lr": 1e-3, "lr_final": 1e-4})
+        >>> check_lr_pair({"lr": 1e-4, "lr_final": 2.5e-4})
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: --set lr_final=0.00025 lies above lr=0.0001: the learning rate decays from lr to lr_final (--lr, --lr-final; one not given is the preset's default); give lr_final <= lr
+    """
+    lr, final = cfg.get("lr"), cfg.get("lr_final")
+    if _number(lr) and _number(final) and final > lr:
+        raise ToolkitError(f"{where}lr_final={final:g} lies above lr={lr:g}: the learning rate decays from lr to "
+                           "lr_final (--lr, --lr-final; one not given is the preset's default); give lr_final <= lr")
+
+
+def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[Callable[[dict], Any]] = None,
+                    where: str = "--set ") -> dict:
+    """Check a model config's values (from ``--set`` and the flags, or a checkpoint's) before any
+    work: each setting against its declaration (:func:`check_setting`), then what no one setting
+    tells (the coarse grid that never grows, :func:`check_lr_pair`).
 
     Args:
         cfg: a full config (``{"model": name, **settings}``).
@@ -345,6 +369,7 @@ def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[
         build: optionally, a builder whose ``ValueError``/``TypeError``/``KeyError`` is reported too
             (the constructors' own checks: :func:`toolkit.pipelines.commands.validate_config` builds
             the MLP presets, which are cheap to build).
+        where: what the messages begin with (:func:`check_setting`).
 
     Raises:
         ToolkitError: naming the setting, its value and what was expected.
@@ -362,14 +387,15 @@ def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[
     for k, v in cfg.items():
         if k == "model":
             continue
-        check_setting(k, v, defaults.get(k))
+        check_setting(k, v, defaults.get(k), where)
         if k == "upsample_steps" and not v and starts_coarse(cfg):
-            raise ToolkitError("--set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
+            raise ToolkitError(f"{where}upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
+    check_lr_pair(cfg, where)
     if build is not None:
         try:
             build(cfg)
         except (ValueError, TypeError, KeyError) as e:
-            raise ToolkitError(f"--set: {e}") from None
+            raise ToolkitError(f"{where.rstrip()}: {e}") from None
     return cfg
 
 

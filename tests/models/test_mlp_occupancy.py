@@ -196,7 +196,7 @@ def test_checkpoints_from_before_the_filter_load_as_the_reference_path(tmp_path)
     cfg = model_config("vanilla", **TINY)
     old = {k: v for k, v in cfg.items() if not k.startswith("occupancy") and k not in ("grad_chunk", "early_stop_eps", "aabb")}
     reference = build_model(dict(old, occupancy=False))
-    scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": torch.eye(3), "train_c2ws": torch.eye(4)[None]}
+    scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": torch.tensor([[5.0, 0, 2], [0, 5, 2], [0, 0, 1]]), "train_c2ws": torch.eye(4)[None]}
     path = save_checkpoint(tmp_path / "c.pt", {"config": old, "model": reference.state_dict(), "scene": scene})
     model, _ = model_from_checkpoint(path)
     assert model.sample_filter is None

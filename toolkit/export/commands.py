@@ -133,12 +133,13 @@ def _cameras_source(path: str, split: str, with_images: bool):
         sp = ds.split(split)
         images = sp.images if with_images else None
         return sp.cameras.c2w, sp.cameras.K[0], sp.cameras.height, sp.cameras.width, images, ds.aabb, path
-    from ..checkpoints import load_checkpoint
+    from ..checkpoints import check_scene, load_checkpoint
 
     ckpt = load_checkpoint(path)
     scene = ckpt.get("scene")
     if not isinstance(scene, dict) or "train_c2ws" not in scene:
         raise ToolkitError(f"{path} records no training cameras")
+    check_scene(scene, path)
     if split != "train":
         raise ToolkitError(f"a checkpoint records its training cameras only; --split {split} needs the dataset")
     images = None

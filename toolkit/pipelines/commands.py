@@ -102,17 +102,56 @@ TRAIN_FLAGS = ("width", "depth", "num_samples", "num_fine_samples", "batch_rays"
 
 
 def _settings(items) -> dict:
-    """``KEY=VALUE`` model settings; values are JSON (``aabb=[-1,-1,-1,1,1,1]``, ``resolution=160``) or plain strings."""
+    """``KEY=VALUE`` model settings; values are JSON (``aabb=[-1,-1,-1,1,1,1]``, ``resolution=160``) or plain strings.
+
+    Every ``--set`` list applies; a setting given twice must have one value, and the model is
+    chosen with ``--model`` only.
+
+    Example:
+        >>> _settings(["width=16", "aabb=[-1,-1,-1,1,1,1]", "width=16"])
+        {'width': 16, 'aabb': [-1, -1, -1, 1, 1, 1]}
+        >>> _settings(["width=16", "width=32"])
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: --set width is given twice, as 16 and as 32; give it once
+    """
     out = {}
     for item in items:
         if "=" not in item or not item.split("=", 1)[0]:
             raise ToolkitError(f"--set takes KEY=VALUE items, got {item!r}")
         k, v = item.split("=", 1)
+        if k == "model":
+            raise ToolkitError(f"--set model={v} is not a setting: choose the model with --model {v}")
         try:
-            out[k] = json.loads(v)
+            value = json.loads(v)
         except json.JSONDecodeError:
-            out[k] = v
+            value = v
+        if k in out and json.dumps(out[k]) != json.dumps(value):
+            raise ToolkitError(f"--set {k} is given twice, as {json.dumps(out[k])} and as {json.dumps(value)}; give it once")
+        out[k] = value
     return out
+
+
+def _overrides(args) -> dict:
+    """The settings of ``train``'s flags (``--width``, ``--lr``, ...) and ``--set``; one given both ways must agree.
+
+    Example:
+        >>> from toolkit.cli import build_parser
+        >>> args = build_parser().parse_args(["train", "d.npz", "--out", "o", "--width", "16", "--set", "depth=2", "--set", "lr=1e-3"])
+        >>> _overrides(args)
+        {'width': 16, 'depth': 2, 'lr': 0.001}
+        >>> _overrides(build_parser().parse_args(["train", "d.npz", "--out", "o", "--width", "16", "--set", "width=32"]))
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: --width 16 and --set width=32 disagree; give the setting once
+    """
+    overrides = {k: getattr(args, k) for k in TRAIN_FLAGS if getattr(args, k) is not None}
+    for k, v in _settings(args.set or []).items():
+        if k in overrides and overrides[k] != v:
+            raise ToolkitError(f"--{k.replace('_', '-')} {overrides[k]:g} and --set {k}={json.dumps(v)} disagree; "
+                               "give the setting once")
+        overrides[k] = v
+    return overrides
 
 
 def validate_config(cfg: dict) -> dict:
@@ -150,8 +189,7 @@ def _train(args) -> int:
         raise ToolkitError("--resume and --overwrite exclude each other: continue the run or replace it")
     if args.steps is None and args.minutes is None:
         args.steps = 5000
-    overrides = {k: getattr(args, k) for k in TRAIN_FLAGS if getattr(args, k) is not None}
-    overrides.update(_settings(args.set or []))
+    overrides = _overrides(args)
     if args.no_view_dependence:  # the MLP presets' flag, or the fast model's view grid
         overrides.update({"view_sh_degree": 0} if args.model == "fast" else {"view_dependent": False})
     try:
@@ -159,6 +197,7 @@ def _train(args) -> int:
     except ValueError as e:
         raise ToolkitError(str(e)) from None
     validate_config(full)
+    pose_settings = _pose_settings(args)
     cfg = {"model": args.model, **overrides}  # what the preset leaves open, the dataset may fill (its box)
     if args.resume:
         check_resume_settings(Path(args.out) / "checkpoint.pt", overrides)
@@ -174,7 +213,7 @@ def _train(args) -> int:
                          val_views=args.val_views, checkpoint_every=args.checkpoint_every,
                          checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
                          seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every,
-                         refine_poses=args.refine_poses, refine_focal=args.refine_focal, pose_settings=_pose_settings(args))
+                         refine_poses=args.refine_poses, refine_focal=args.refine_focal, pose_settings=pose_settings)
         if not distributed.is_main():
             return 130 if res.interrupted else 0
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
@@ -202,7 +241,12 @@ def _pose_settings(args) -> dict:
         if given:
             raise ToolkitError(f"--{given[0].replace('_', '-')} needs --refine-poses (or --refine-focal)")
         return {}
-    return {k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None}
+    given = {k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None}
+    lr, final = given.get("lr", settings.POSE_DEFAULTS["lr"]), given.get("lr_final", settings.POSE_DEFAULTS["lr_final"])
+    if final > lr:
+        raise ToolkitError(f"--pose-lr-final {final:g} lies above --pose-lr {lr:g}: the camera lr decays from one to "
+                           "the other; give --pose-lr-final <= --pose-lr")
+    return given
 
 
 # ---------------------------------------------------------------- render
@@ -269,8 +313,8 @@ def _eval(args) -> int:
     with distributed.session("cpu"):  # under torchrun the ranks share the views
         result = evaluate_checkpoint(args.checkpoint, data, args.split, chunk=args.chunk, notes=sys.stderr,
                                      align_poses=args.align_poses, align_steps=args.align_steps or 0)
-    if result is not None:  # rank 0 (or the only process)
-        print(json.dumps(result))
+    if result is not None:  # rank 0 (or the only process); strict JSON: no NaN or Infinity
+        print(json.dumps(result, allow_nan=False))
     return 0
 
 
@@ -347,7 +391,8 @@ def register(subparsers) -> None:
     for k in TRAIN_FLAGS:
         p.add_argument("--" + k.replace("_", "-"), type=positive_float if k.startswith("lr") else positive_int, dest=k,
                        help=f"--set {k}: {settings.SETTINGS[k].doc}")
-    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="any setting listed below, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1]")
+    p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
+                   help="any setting listed below, e.g. --set resolution=160 aabb=[-1,-1,-1,1,1,1] (given again: added to)")
     p.add_argument("--log-every", type=positive_int, default=10, help="steps between metrics.csv rows")
     p.add_argument("--no-view-dependence", action="store_true",
                    help="diffuse colour: no direction input (MLP presets), no view grid (fast)")

@@ -11,9 +11,30 @@ from ..errors import ToolkitError
 from ..metrics import psnr, ssim
 from .render import model_from_checkpoint
 
-__all__ = ["evaluate_checkpoint"]
+__all__ = ["evaluate_checkpoint", "capped_psnr", "PSNR_CAP_DB"]
 
 SSIM_WINDOW = 11
+# the highest PSNR a report states: an exact match (MSE 0) has an infinite PSNR, which JSON cannot
+# hold; 100 dB (MSE 1e-10) lies beyond what 8-bit images resolve, so no measured score is cut
+PSNR_CAP_DB = 100.0
+
+
+def capped_psnr(pred, target) -> float:
+    """PSNR in dB of ``pred`` against ``target``, at most :data:`PSNR_CAP_DB` (an exact match reads the cap).
+
+    Raises:
+        ToolkitError: ``pred`` holds NaN or inf (a model that renders them has no score).
+
+    Example:
+        >>> img = torch.full((4, 4, 3), 0.5)
+        >>> capped_psnr(img, img), round(capped_psnr(img, img + 0.1), 3)
+        (100.0, 20.0)
+    """
+    import torch
+
+    if not bool(torch.isfinite(pred).all()):
+        raise ToolkitError("the model renders NaN or inf")
+    return min(psnr(pred, target), PSNR_CAP_DB)
 
 
 def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu", chunk: int = 8192, notes=None,
@@ -30,8 +51,9 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     ``notes``: a text stream for remarks (e.g. a resolution other than the trained one); default
     ``sys.stderr``, so standard output carries the JSON report only.
 
-    Returns a JSON-able dict: ``split``, ``num_images``, ``psnr`` (mean of per-image PSNR, as
-    training's validation reports it), ``ssim`` (valid windows, comparable with published NeRF
+    Returns a JSON-able dict (finite numbers only): ``split``, ``num_images``, ``psnr`` (mean of
+    per-image PSNR, as training's validation reports it; each at most ``psnr_cap_db``, which an
+    exact match reads: :func:`capped_psnr`), ``ssim`` (valid windows, comparable with published NeRF
     tables; ``ssim_window`` says so; ``None`` for images smaller than the window),
     ``psnr_per_image``, ``seconds_per_frame``.
 
@@ -76,7 +98,11 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
     scores, t0 = [], time.perf_counter()
     for i in dist.shard(len(sp)):
         out = model.render_image(cameras, i, near, far, ("rgb",), chunk, background)
-        scores.append((psnr(out["rgb"], sp.images[i]),
+        try:
+            score = capped_psnr(out["rgb"], sp.images[i])
+        except ToolkitError as e:
+            raise ToolkitError(f"{checkpoint}: view {i} of the {split!r} split: {e}") from None
+        scores.append((score,
                        ssim(out["rgb"], sp.images[i], SSIM_WINDOW) if min(sp.cameras.height, sp.cameras.width) >= SSIM_WINDOW else None))
     scores = dist.gather_to_main(len(sp), scores)  # every view, in order, on rank 0
     elapsed = time.perf_counter() - t0
@@ -91,6 +117,7 @@ def evaluate_checkpoint(checkpoint, data, split: str = "val", device: str = "cpu
         "ssim": sum(ssims) / len(ssims) if ssims else None,
         "ssim_window": "gaussian 11x11, sigma 1.5, valid windows only (as torchmetrics/nerfstudio and scikit-image)",
         "psnr_per_image": psnrs,
+        "psnr_cap_db": PSNR_CAP_DB,
         "seconds_per_frame": elapsed / len(sp),
         "checkpoint_step": int(ckpt["step"]),
         "pose_alignment": alignment,

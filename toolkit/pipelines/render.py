@@ -10,14 +10,13 @@ import torch
 
 from .. import distributed as dist
 from ..cameras import Cameras, orbit_poses
-from ..checkpoints import load_checkpoint
+from ..arguments import one_line
+from ..checkpoints import SCENE_KEYS, check_config, check_scene, check_weights, load_checkpoint, load_weights
 from ..errors import ToolkitError
-from ..models import build_model, stored_config
+from ..models import build_model
 from ..plots import colorize, to_uint8
 
 __all__ = ["model_from_checkpoint", "model_from_payload", "scene_orbit", "render_path", "write_video", "SCENE_KEYS"]
-
-SCENE_KEYS = ("near", "far", "height", "width", "K", "train_c2ws")  # what a checkpoint's "scene" must hold
 
 
 def model_from_checkpoint(path, device="cpu"):
@@ -30,7 +29,8 @@ def model_from_checkpoint(path, device="cpu"):
         >>> import tempfile, os
         >>> from toolkit.checkpoints import save_checkpoint
         >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4}
-        >>> scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": torch.eye(3), "train_c2ws": torch.eye(4)[None]}
+        >>> K = torch.tensor([[5.0, 0, 2], [0, 5, 2], [0, 0, 1]])
+        >>> scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": K, "train_c2ws": torch.eye(4)[None]}
         >>> p = save_checkpoint(os.path.join(tempfile.mkdtemp(), "c.pt"),
         ...                     {"config": cfg, "model": build_model(cfg).state_dict(), "scene": scene})
         >>> model, ckpt = model_from_checkpoint(p)
@@ -46,22 +46,43 @@ def model_from_payload(ckpt: dict, source: str = "the checkpoint", device="cpu")
     names it in errors. :func:`model_from_checkpoint` reads the file; a resumed run passes the
     checkpoint its rank 0 read.
 
+    Before a model is built, the checkpoint is checked as strictly as the command line: its config
+    against the setting table (:func:`toolkit.checkpoints.check_config`), every weight (and a
+    pose-refined run's camera weights) for NaN and inf, and its scene (:func:`toolkit.checkpoints.check_scene`).
+
     Raises:
-        ToolkitError: not a training checkpoint, or its weights do not fit its model config.
+        ToolkitError: not a training checkpoint, a config or scene value out of range, a weight
+            that is not finite, or weights that do not fit the model (each tensor named).
+
+    Example:
+        >>> cfg = {"model": "vanilla", "width": 8, "depth": 2, "skips": [], "num_samples": 4}
+        >>> state = build_model(cfg).state_dict()
+        >>> scene = {"near": 2.0, "far": 6.0, "height": 4, "width": 4, "K": torch.tensor([[5.0, 0, 2], [0, 5, 2], [0, 0, 1]]),
+        ...          "train_c2ws": torch.eye(4)[None]}
+        >>> model_from_payload({"config": cfg, "model": state, "scene": scene}).training
+        False
+        >>> state["field.density_head.weight"][0, 0] = float("inf")
+        >>> model_from_payload({"config": cfg, "model": state, "scene": scene}, "c.pt")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: c.pt: model weight 'field.density_head.weight' holds inf
     """
+    if not isinstance(ckpt, dict):
+        raise ToolkitError(f"{source} is not a NeRF training checkpoint")
     for key in ("config", "model", "scene"):
         if key not in ckpt:
             raise ToolkitError(f"{source} is not a NeRF training checkpoint (no {key!r})")
-    scene = ckpt["scene"]
-    missing = [k for k in SCENE_KEYS if not isinstance(scene, dict) or k not in scene]
-    if missing:
-        raise ToolkitError(f"{source} is not a NeRF training checkpoint: its scene lacks {', '.join(map(repr, missing))}")
+    cfg = check_config(ckpt["config"], ckpt["model"], source)
+    check_weights(ckpt["model"], source)
+    camera = ckpt.get("camera")
+    if isinstance(camera, dict) and isinstance(camera.get("state"), dict):
+        check_weights(camera["state"], source, "camera weight")
+    check_scene(ckpt["scene"], source)
     try:
-        model = build_model(stored_config(ckpt["config"], ckpt["model"]))
-        model.load_state_dict(ckpt["model"])
-    except (ValueError, RuntimeError, KeyError) as e:
-        raise ToolkitError(f"{source} does not match its model config: {str(e).splitlines()[0]}") from None
-    return model.to(device).eval()
+        model = build_model(cfg)
+    except (ValueError, TypeError, KeyError) as e:
+        raise ToolkitError(f"{source}: its config does not build a {cfg['model']} model: {one_line(e)}") from None
+    return load_weights(model, ckpt["model"], source).to(device).eval()
 
 
 def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:
