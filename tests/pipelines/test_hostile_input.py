@@ -211,9 +211,9 @@ CASES = [
     ("train-lr-negative", ["train", "{F}/good.npz", "--out", "{T}/o", "--lr", "-1", *TINY], ["argument --lr: must be a positive number"]),
     ("train-lr-nan", ["train", "{F}/good.npz", "--out", "{T}/o", "--lr", "nan", *TINY], ["argument --lr"]),
     ("train-steps-word", ["train", "{F}/good.npz", "--out", "{T}/o", "--steps", "ten", *TINY], ["argument --steps", "'ten'"]),
-    ("train-set-width-negative", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "width=-1"], ["--set width must be an integer >= 1, got -1"]),
-    ("train-set-batch-rays-0", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "batch_rays=0"], ["--set batch_rays"]),
-    ("train-set-num-samples-0", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "num_samples=0"], ["--set num_samples"]),
+    ("train-set-width-negative", ["train", "{F}/good.npz", "--out", "{T}/o", "--set", "width=-1", *TINY[2:]], ["--set width must be an integer >= 1, got -1"]),
+    ("train-set-batch-rays-0", ["train", "{F}/good.npz", "--out", "{T}/o", "--set", "batch_rays=0", *TINY[1:4], "--quiet"], ["--set batch_rays"]),
+    ("train-set-num-samples-0", ["train", "{F}/good.npz", "--out", "{T}/o", "--set", "num_samples=0", *TINY[1:3], *TINY[4:]], ["--set num_samples"]),
     ("train-set-lr-string", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "lr=fast"], ["--set lr"]),
     ("train-set-unknown", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "wdith=16"], ["unknown settings", "wdith"]),
     ("train-background-out-of-range", ["train", "{F}/good.npz", "--out", "{T}/o", "--background", "5,-3,2", *TINY], ["argument --background", "in [0, 1]"]),
@@ -271,7 +271,7 @@ CASES = [
     ("checkpoint-scene-no-K", ["render", "{F}/ckpt/no_scene_K.pt", "--out", "{T}/r"], ["scene lacks 'K'"]),
     ("eval-empty-val", ["eval", "{F}/run/checkpoint.pt", "--data", "{F}/noval.npz"], ["no 'val' split"]),
     # 11. resume questions what it is given
-    ("resume-new-width", ["train", "{F}/good.npz", "--out", "{F}/run", "--resume", "--steps", "4", *TINY, "--set", "width=64"], ["width=64 differs", "width=16", "--overwrite"]),
+    ("resume-new-width", ["train", "{F}/good.npz", "--out", "{F}/run", "--resume", "--steps", "4", "--set", "width=64", *TINY[2:]], ["width=64 differs", "width=16", "--overwrite"]),
     ("resume-other-dataset", ["train", "{F}/other.npz", "--out", "{F}/run", "--resume", "--steps", "4", *TINY], ["cannot resume", "other.npz", "--overwrite"]),
 ]
 
