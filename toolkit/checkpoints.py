@@ -14,6 +14,7 @@ by tensor (:func:`load_weights`). Each refusal is one :class:`~toolkit.errors.To
 
 from __future__ import annotations
 
+import math
 import pickle
 import zipfile
 from pathlib import Path
@@ -156,7 +157,7 @@ def _scene_number(scene: dict, key: str, source: str) -> float:
     value = scene[key]
     if isinstance(value, torch.Tensor) and value.numel() == 1:
         value = value.item()
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value or abs(value) == float("inf"):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ToolkitError(f"{source}: scene {key} must be one finite number, got {value!r}")
     return float(value)
 
