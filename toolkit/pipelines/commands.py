@@ -305,7 +305,8 @@ def _eval(args) -> int:
     if data is None:
         from ..checkpoints import load_checkpoint
 
-        data = load_checkpoint(args.checkpoint).get("scene", {}).get("data")
+        scene = load_checkpoint(args.checkpoint).get("scene")
+        data = scene.get("data") if isinstance(scene, dict) else None
         if not data:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
     if args.align_steps and not args.align_poses:
