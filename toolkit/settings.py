@@ -35,7 +35,7 @@ from .errors import ToolkitError
 __all__ = ["Setting", "SETTINGS", "POSE_SETTINGS", "PRESETS", "GROUPS", "preset_defaults", "NERF_DEFAULTS",
            "VOXEL_DEFAULTS", "BACKGROUND_DEFAULTS", "POSE_DEFAULTS", "BACKGROUND_MODEL_CHOICES", "SETTING_RANGES",
            "POSITIVE_SETTINGS",
-           "validate_config", "check_setting", "check_lr_pair", "starts_coarse", "model_settings", "trainer_settings", "settings_help",
+           "validate_config", "check_setting", "check_lr_pair", "resolve_lr_pair", "starts_coarse", "model_settings", "trainer_settings", "settings_help",
            "markdown_table"]
 
 #: the groups, in the order help and docs list them
@@ -354,6 +354,23 @@ def check_lr_pair(cfg: dict, where: str = "--set ") -> None:
     if _number(lr) and _number(final) and final > lr:
         raise ToolkitError(f"{where}lr_final={final:g} lies above lr={lr:g}: the learning rate decays from lr to "
                            "lr_final (--lr, --lr-final; one not given is the preset's default); give lr_final <= lr")
+
+
+def resolve_lr_pair(given: dict, defaults: dict, lr: str = "lr", final: str = "lr_final") -> dict:
+    """``given`` with its final rate filled in where only the starting rate was given and the default
+    final rate lies above it: the default yields to the value the user gave (a constant rate), so
+    ``--lr 1e-4`` alone trains; two values both given are left for :func:`check_lr_pair` to judge.
+
+    Example:
+        >>> resolve_lr_pair({"lr": 1e-4}, {"lr": 5e-4, "lr_final": 2.5e-4})
+        {'lr': 0.0001, 'lr_final': 0.0001}
+        >>> resolve_lr_pair({"lr": 1e-3}, {"lr": 5e-4, "lr_final": 2.5e-4})
+        {'lr': 0.001}
+    """
+    start, default_final = given.get(lr), defaults.get(final)
+    if final not in given and _number(start) and _number(default_final) and default_final > start:
+        return dict(given, **{final: start})
+    return given
 
 
 def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[Callable[[dict], Any]] = None,

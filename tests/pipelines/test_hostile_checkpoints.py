@@ -12,6 +12,7 @@ given twice, ``model`` inside ``--set``, ``lr_final`` above ``lr``) and eval's s
 from __future__ import annotations
 
 import hashlib
+import csv
 import json
 import shutil
 from pathlib import Path
@@ -154,7 +155,6 @@ CASES = [
     ("set-model", [*TRAIN, "--model", "vanilla", *TINY, "--set", "model=fast"], ["--set model=fast is not a setting", "--model fast"]),
     ("lr-final-above-lr", [*TRAIN, "--lr", "1e-4", "--lr-final", "1e-2", *TINY], ["lr_final=0.01 lies above lr=0.0001"]),
     ("set-lr-final-above-default-lr", [*TRAIN, "--set", "lr_final=1e-3", *TINY[1:]], ["lr_final=0.001 lies above lr=0.0005", "default"]),
-    ("lr-below-default-lr-final", [*TRAIN, "--lr", "1e-4", *TINY], ["lr_final=0.00025 lies above lr=0.0001", "default"]),
     ("pose-lr-final-above-pose-lr", [*TRAIN, "--refine-poses", "--pose-lr-final", "1e-2", *TINY], ["--pose-lr-final 0.01 lies above --pose-lr 0.001"]),
 ]
 
@@ -207,6 +207,17 @@ def test_lr_final_equal_to_lr_is_a_constant_rate_and_accepted(G, tmp_path, capsy
     rc, _, err = run_cli(["train", G / "good.npz", "--out", tmp_path / "o", "--steps", "1", "--lr", "1e-3", "--lr-final", "1e-3",
                           *TINY], capsys)
     assert rc == 0, err
+
+
+def test_lr_alone_below_the_default_final_rate_trains_at_that_rate(G, tmp_path, capsys):
+    """The preset's default lr_final (above 1e-4) yields to the lr the user gave: a constant rate."""
+    rc, _, err = run_cli(["train", G / "good.npz", "--out", tmp_path / "o", "--steps", "2", "--log-every", "1", "--lr", "1e-4",
+                          *TINY], capsys)
+    assert rc == 0, err
+    cfg = torch.load(tmp_path / "o" / "checkpoint.pt", weights_only=True)["config"]
+    assert cfg["lr"] == cfg["lr_final"] == 1e-4
+    with open(tmp_path / "o" / "metrics.csv") as fh:
+        assert {float(r["lr"]) for r in csv.DictReader(fh)} == {1e-4}
 
 
 # ------------------------------------------------------------------------------------- eval's stdout

@@ -193,7 +193,7 @@ def _train(args) -> int:
         raise ToolkitError("--resume and --overwrite exclude each other: continue the run or replace it")
     if args.steps is None and args.minutes is None:
         args.steps = 5000
-    overrides = _overrides(args)
+    overrides = settings.resolve_lr_pair(_overrides(args), settings.preset_defaults(args.model))
     if args.no_view_dependence:  # the MLP presets' flag, or the fast model's view grid
         overrides.update({"view_sh_degree": 0} if args.model == "fast" else {"view_dependent": False})
     try:
@@ -245,7 +245,8 @@ def _pose_settings(args) -> dict:
         if given:
             raise ToolkitError(f"--{given[0].replace('_', '-')} needs --refine-poses (or --refine-focal)")
         return {}
-    given = {k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None}
+    given = settings.resolve_lr_pair({k: getattr(args, f) for f, k in POSE_FLAGS.items() if getattr(args, f) is not None},
+                                     settings.POSE_DEFAULTS)
     lr, final = given.get("lr", settings.POSE_DEFAULTS["lr"]), given.get("lr_final", settings.POSE_DEFAULTS["lr_final"])
     if final > lr:
         raise ToolkitError(f"--pose-lr-final {final:g} lies above --pose-lr {lr:g}: the camera lr decays from one to "
