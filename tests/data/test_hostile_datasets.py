@@ -115,7 +115,7 @@ CASES = [
     ("train-fast-resolution-512-small-memory",
      ["train", "{F}/good.npz", "--out", "{T}/o", "--model", "fast", "--quiet", "--set", "resolution=512"], 100 * MB,
      ["training the fast model", "GB of memory", "(100 MB available)"]),
-    ("train-vanilla-huge-width", ["train", "{F}/good.npz", "--out", "{T}/o", *TINY, "--set", "width=10000000"], None,
+    ("train-vanilla-huge-width", ["train", "{F}/good.npz", "--out", "{T}/o", "--set", "width=10000000", *TINY[2:]], None,
      ["training the vanilla model", "GB of memory", "available"]),
     ("train-resume-small-memory", ["train", "{F}/good.npz", "--out", "{F}/run", "--resume", "--steps", "4", *TINY], 1 * MB,
      ["training the vanilla model", "MB of memory", "(1 MB available)"]),
