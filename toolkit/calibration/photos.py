@@ -9,6 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..data.images import read_image as read_any_image
 from .detection import detect_tags, identify_dictionary, sharpness
 
 __all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "detect_in_photos", "common_size"]
@@ -21,7 +22,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
     Phone JPEGs are often stored sideways with an EXIF ``Orientation`` tag; this returns the
     image the way it is meant to be viewed (what every later step, and K, refers to).
-    16-bit images are scaled to 8 bits, grey images are repeated to three channels, alpha is dropped.
+    16-bit images are scaled to 8 bits, grey images are repeated to three channels, alpha is dropped;
+    the file is decoded by :func:`toolkit.data.images.read_image` (CMYK, YCCK and palette images
+    come out as their RGB colours).
 
     Example:
         >>> import tempfile, imageio.v3 as iio
@@ -30,19 +33,14 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         >>> read_image(p).shape
         (4, 6, 3)
     """
-    from PIL import Image, ImageOps
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"path {path!r} is not a file")
     try:
-        with Image.open(path) as im:
-            im = ImageOps.exif_transpose(im)
-            arr = np.asarray(im)
-            mode = im.mode
-    except Exception as exc:  # PIL raises many types on corrupt files
+        arr = read_any_image(path, rotate=True)
+    except Exception as exc:  # PIL and OpenCV raise many types on corrupt files
         raise ValueError(f"path {path!r} could not be read as an image: {exc}") from None
-    if arr.dtype == np.uint16 or mode.startswith("I;16"):
+    if arr.dtype == np.uint16:
         arr = (arr.astype(np.float64) / 257.0).round().astype(np.uint8)
     elif arr.dtype == bool:
         arr = arr.astype(np.uint8) * 255
