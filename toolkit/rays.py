@@ -15,7 +15,6 @@ from dataclasses import dataclass, fields, replace
 from typing import Iterator, Optional
 
 import torch
-from kornia.geometry.camera.perspective import unproject_points
 from kornia.geometry.linalg import transform_points
 
 from ._checks import check_finite, check_last_dims, check_positive_int, check_tensor, value_checks_enabled
@@ -78,7 +77,12 @@ def transform(c2w: torch.Tensor, x_c: torch.Tensor) -> torch.Tensor:
 
 
 def pixel_to_camera(K: torch.Tensor, uv: torch.Tensor, s) -> torch.Tensor:
-    """Back-project pixels to camera space at depth ``s``: ``x_c = s K^-1 [u, v, 1]^T`` (kornia).
+    """Back-project pixels to camera space at depth ``s``: ``x_c = s K^-1 [u, v, 1]^T``.
+
+    ``K`` is the toolkit's intrinsics form ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` and its inverse
+    is applied whole: ``y = (v - cy) / fy``, ``x = (u - cx - skew y) / fx`` (kornia's
+    ``unproject_points`` reads fx, fy, cx, cy only, so a skewed K would give rays that miss the
+    points it projects). This is the one place the ray code inverts K.
 
     Args:
         K: ``(..., 3, 3)`` intrinsics, broadcast against ``uv``'s leading shape.
@@ -93,15 +97,18 @@ def pixel_to_camera(K: torch.Tensor, uv: torch.Tensor, s) -> torch.Tensor:
         >>> pixel_to_camera(K, torch.tensor([[50.0, 50.0], [150.0, 50.0]]), 2.0)
         tensor([[0., 0., 2.],
                 [2., 0., 2.]])
+        >>> K[0, 1] = 100.0                                        # skew: x_c = (u - cx - skew y) / fx
+        >>> pixel_to_camera(K, torch.tensor([[150.0, 150.0]]), 1.0)
+        tensor([[0., 1., 1.]])
     """
     check_last_dims("K", K, (3, 3))
     check_last_dims("uv", uv, (2,))
     lead = broadcast_shapes(K.shape[:-2], uv.shape[:-1])
-    s = torch.as_tensor(s, dtype=uv.dtype, device=uv.device)
-    Kf = K.to(uv.dtype).expand(*lead, 3, 3).reshape(-1, 3, 3)
-    uvf = uv.expand(*lead, 2).reshape(-1, 1, 2)
-    depth = s.expand(lead).reshape(-1, 1, 1)
-    return unproject_points(uvf, depth, Kf[:, None]).reshape(*lead, 3)
+    s = torch.as_tensor(s, dtype=uv.dtype, device=uv.device).expand(lead)
+    Kf = K.to(uv.dtype)
+    y = (uv[..., 1] - Kf[..., 1, 2]) / Kf[..., 1, 1]
+    x = (uv[..., 0] - Kf[..., 0, 2] - Kf[..., 0, 1] * y) / Kf[..., 0, 0]
+    return torch.stack([x.expand(lead), y.expand(lead), torch.ones(lead, dtype=uv.dtype, device=uv.device)], -1) * s[..., None]
 
 
 def pixel_to_ray(K: torch.Tensor, c2w: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -30,7 +30,8 @@ def report_path_for(out: str) -> str:
 
 def check_camera(camera: dict, path) -> dict:
     """Refuse a camera whose intrinsics cannot be right: ``K`` with NaN/inf, non-positive focal
-    lengths or a principal point outside ``image_size``; ``dist`` with NaN/inf; a non-positive size.
+    lengths, a skew (OpenCV's model has none) or a principal point outside ``image_size``; ``dist``
+    with NaN/inf; a non-positive size.
 
     Example:
         >>> import numpy as np
@@ -39,6 +40,10 @@ def check_camera(camera: dict, path) -> dict:
         Traceback (most recent call last):
         ...
         toolkit.errors.ToolkitError: camera 'camera.json': K: focal lengths fx, fy must be positive, got 0, 0
+        >>> check_camera(dict(cam, K=np.array([[500.0, 2, 320], [0, 500, 240], [0, 0, 1]])), "camera.json")
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: camera 'camera.json': K has skew K[0][1] = 2; OpenCV's camera model, which capture uses, has none (calibrate gives 0)
     """
     import numpy as np
 
@@ -48,7 +53,10 @@ def check_camera(camera: dict, path) -> dict:
     w, h = camera["image_size"]
     if not (w > 0 and h > 0):
         raise ToolkitError(f"{name}: image_size must be two positive integers [W, H], got {[w, h]}")
-    check_intrinsics(camera["K"], w, h, f"{name}: K")
+    K = check_intrinsics(camera["K"], w, h, f"{name}: K")
+    if K[0, 1] != 0:  # cv2's PnP and undistortion read fx, fy, cx, cy only: a skew would be dropped silently
+        raise ToolkitError(f"{name}: K has skew K[0][1] = {K[0, 1]:g}; OpenCV's camera model, which capture "
+                           "uses, has none (calibrate gives 0)")
     if not np.isfinite(np.asarray(camera["dist"], dtype=np.float64)).all():
         raise ToolkitError(f"{name}: dist holds NaN or inf values")
     return camera

@@ -18,8 +18,8 @@ def render_mesh(mesh, c2w, K, height: int, width: int, near: Optional[float] = N
                 far: Optional[float] = None) -> tuple[np.ndarray, np.ndarray]:
     """``mesh`` seen by a pinhole camera, rendered by pyvista offscreen: ``(image, depth)``.
 
-    The camera ``c2w`` ``(4, 4)`` (OpenCV axes) with intrinsics ``K`` ``(3, 3)`` (square pixels:
-    ``fy`` sets the field of view; the principal point shifts the window) is rebuilt as a VTK
+    The camera ``c2w`` ``(4, 4)`` (OpenCV axes) with intrinsics ``K`` ``(3, 3)`` (square pixels, no
+    skew: ``fy`` sets the field of view; the principal point shifts the window) is rebuilt as a VTK
     camera. ``image`` is ``(H, W, 3)`` uint8 (the ``"rgb"`` vertex colours if any, else grey, lit,
     on white). ``depth`` is ``(H, W)`` float64, the distance along each pixel-centre ray (the
     z-buffer's depth along the optical axis divided by the cosine of the ray's angle to it, so it
@@ -39,6 +39,8 @@ def render_mesh(mesh, c2w, K, height: int, width: int, near: Optional[float] = N
     pv = import_pyvista()
     c2w = np.asarray(c2w, dtype=np.float64).reshape(4, 4)
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if K[0, 1] != 0:
+        raise ValueError(f"render_mesh: K has skew K[0, 1] = {K[0, 1]:g}, which a VTK camera cannot show")
     b = np.asarray(mesh.bounds, dtype=np.float64)
     centre, radius = 0.5 * (b[0::2] + b[1::2]), 0.5 * float(np.linalg.norm(b[1::2] - b[0::2]))
     dist = float(np.linalg.norm(centre - c2w[:3, 3]))
