@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from typing import Sequence
 
@@ -11,7 +12,8 @@ import numpy as np
 
 from .detection import detect_tags, identify_dictionary, sharpness
 
-__all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "detect_in_photos", "common_size"]
+__all__ = ["IMAGE_EXTENSIONS", "read_image", "list_images", "unique_photos", "duplicate_warning", "detect_in_photos",
+           "common_size"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -80,6 +82,58 @@ def list_images(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[
         else:
             raise ValueError(f"photos: {p!r} is neither a file nor a folder")
     return out
+
+
+def _file_digest(path: str) -> str | None:
+    """The SHA-256 of a file's bytes; None when it cannot be read (the detection words that)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def unique_photos(paths: Sequence[str]) -> tuple:
+    """``(kept, duplicates)``: ``paths`` with every photo kept once, in order, whether it was named
+    twice or two files hold the same bytes (compared by their SHA-256); ``duplicates`` lists each
+    one left out as ``{"file", "same_as"}`` (the paths as given).
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> for name, data in (("a.jpg", b"1"), ("b.jpg", b"1"), ("c.jpg", b"2")):
+        ...     _ = open(os.path.join(d, name), "wb").write(data)
+        >>> kept, dup = unique_photos([os.path.join(d, n) for n in ("a.jpg", "b.jpg", "c.jpg", "a.jpg")])
+        >>> [os.path.basename(p) for p in kept], [(os.path.basename(x["file"]), os.path.basename(x["same_as"])) for x in dup]
+        (['a.jpg', 'c.jpg'], [('b.jpg', 'a.jpg'), ('a.jpg', 'a.jpg')])
+    """
+    kept, duplicates, seen = [], [], {}
+    for p in paths:
+        digest = _file_digest(p)
+        if digest is not None and digest in seen:
+            duplicates.append({"file": p, "same_as": seen[digest]})
+            continue
+        if digest is not None:
+            seen[digest] = p
+        kept.append(p)
+    return kept, duplicates
+
+
+def duplicate_warning(duplicate: dict) -> str:
+    """The warning line for one entry of :func:`unique_photos`'s duplicates.
+
+    Example:
+        >>> duplicate_warning({"file": "p/b.jpg", "same_as": "p/a.jpg"})
+        "photo 'p/b.jpg' is the same photo as 'p/a.jpg' (identical bytes): used once"
+        >>> duplicate_warning({"file": "p/a.jpg", "same_as": "p/a.jpg"})
+        "photo 'p/a.jpg' is given twice: used once"
+    """
+    if os.path.abspath(duplicate["file"]) == os.path.abspath(duplicate["same_as"]):
+        return f"photo {duplicate['file']!r} is given twice: used once"
+    return f"photo {duplicate['file']!r} is the same photo as {duplicate['same_as']!r} (identical bytes): used once"
 
 
 def detect_in_photos(paths, dictionary="DICT_4X4_50", max_side=2000, min_sharpness=0.1, tag_ids=None,
