@@ -2,8 +2,8 @@
 packaging into the CS180 npz layout (see ``docs/capture.md``).
 
 Modules, by job: :mod:`.photos` (reading photos, detecting over folders), :mod:`.detection` (tags in
-one image), :mod:`.board` (tag and board geometry), :mod:`.calibrate` (intrinsics), :mod:`.camera_io`
-(camera.json), :mod:`.poses` (a camera's pose from a tag), :mod:`.undistort`, :mod:`.capture`
+one image), :mod:`.board` (tag and board geometry), :mod:`.calibrate` (intrinsics), :mod:`.uncertainty`
+(how well the photos pin them), :mod:`.camera_io` (camera.json), :mod:`.poses` (a camera's pose from a tag), :mod:`.undistort`, :mod:`.capture`
 (packaging a dataset: the composition of its phases, :mod:`.capture_settings`, :mod:`.capture_poses`,
 :mod:`.capture_images`, :mod:`.capture_scene`, :mod:`.capture_report`), :mod:`.synthetic`
 (ground-truth test captures), :mod:`.commands` (the CLI).

@@ -1,8 +1,8 @@
-"""Camera calibration from photos of ArUco tags (``cv2.calibrateCamera``).
+"""Camera calibration from photos of ArUco tags (``cv2.calibrateCameraExtended``).
 
 Pixel convention: the toolkit's (centres at +0.5) everywhere in this module's inputs and outputs;
 :func:`calibrate_camera` converts to OpenCV's integer-centre convention right before
-``cv2.calibrateCamera`` (corners - 0.5) and back right after it (cx, cy + 0.5). A camera.json
+``cv2.calibrateCameraExtended`` (corners - 0.5) and back right after it (cx, cy + 0.5). A camera.json
 therefore holds K in the toolkit convention, at the photos' full resolution (EXIF orientation
 applied).
 """
@@ -21,11 +21,12 @@ from ..cameras import K_from_opencv, K_to_opencv, pixels_to_opencv
 from .board import grid_board, infer_board, refine_board, tag_object_points
 from .camera_io import CAMERA_FORMAT
 from .detection import TagDetection, get_dictionary
-from .photos import common_size, detect_in_photos, list_images
+from .photos import common_size, detect_in_photos, duplicate_warning, list_images, unique_photos
+from .uncertainty import MAX_FOCAL_STD, centre_offset, focal_uncertainty, intrinsics_std, tilt_check, view_tilts
 from .undistort import distortion_validity
 
 __all__ = ["MODELS", "CalibrationResult", "calibrate_camera", "held_out_error", "compare_models", "choose_model",
-           "calibrate_photos"]
+           "calibrate_photos", "calibrate_records"]
 
 
 @dataclass
@@ -41,6 +42,9 @@ class CalibrationResult:
         rvecs, tvecs: per-view extrinsics from OpenCV (w2c axis-angle and translation).
         dropped_tags: tags rejected as outliers; model: the distortion model (:data:`MODELS`);
         view_owner: the photo index of each view.
+        std_intrinsics: OpenCV's standard deviations of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6,
+        s1..s4, taux, tauy)`` (zero for a fixed parameter); :func:`~toolkit.calibration.uncertainty.intrinsics_std`
+        names them.
 
     Example:
         >>> r = CalibrationResult(np.eye(3), np.zeros(5), (4, 3), 0.1, [0.1])
@@ -58,6 +62,7 @@ class CalibrationResult:
     dropped_tags: list = field(default_factory=list)
     model: str = "k1k2"
     view_owner: list = field(default_factory=list, repr=False)
+    std_intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(18), repr=False)
 
 
 #: OpenCV flags of each distortion model a calibration can fit (k3 of the 5-term model fixed at 0
@@ -101,7 +106,8 @@ def calibrate_camera(
     model: str | None = None,
     init: tuple | None = None,
 ) -> CalibrationResult:
-    """Run ``cv2.calibrateCamera`` on tag corners.
+    """Run ``cv2.calibrateCameraExtended`` on tag corners (the fit, its parameters' standard deviations
+    and each view's RMS).
 
     Without ``board``, each detected tag is its own planar target of side ``tag_size`` (its four
     corners; any number of tags per photo). With ``board`` (``{tag_id: (4, 3) corners}``, e.g. from
@@ -163,11 +169,12 @@ def calibrate_camera(
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
 
     def run(obj, img):
-        if init is not None:
-            return cv2.calibrateCamera(obj, img, (width, height), K0.copy(), d0.copy(), flags=flags, criteria=crit)
-        return cv2.calibrateCamera(obj, img, (width, height), None, None, flags=flags, criteria=crit)
+        K_start, d_start = (K0.copy(), d0.copy()) if init is not None else (None, None)
+        rms, Kc, dist, rvecs, tvecs, std, _, per_view = cv2.calibrateCameraExtended(
+            obj, img, (width, height), K_start, d_start, flags=flags, criteria=crit)
+        return rms, Kc, dist, rvecs, tvecs, std, per_view
 
-    rms, Kc, dist, rvecs, tvecs = run(obj, img)
+    rms, Kc, dist, rvecs, tvecs, std, per_view = run(obj, img)
     if reject_outliers:
         errs = []
         for o, p, r, t in zip(obj, img, rvecs, tvecs):
@@ -189,20 +196,18 @@ def calibrate_camera(
                     tags2.append([t for t, ok in zip(tg, keep_tag) if ok])
             if len(obj2) >= min_views:
                 obj, img, owner, tags = obj2, img2, owner2, tags2
-                rms, Kc, dist, rvecs, tvecs = run(obj, img)
-    # per-photo RMS
+                rms, Kc, dist, rvecs, tvecs, std, per_view = run(obj, img)
+    # per-photo RMS from OpenCV's per-view RMS (a photo may hold several views: one per tag)
     sq = np.zeros(len(detections)); cnt = np.zeros(len(detections))
-    for o, p, r, t, ow in zip(obj, img, rvecs, tvecs, owner):
-        proj, _ = cv2.projectPoints(o, r, t, Kc, dist)
-        e2 = ((proj.reshape(-1, 2) - p.reshape(-1, 2)) ** 2).sum(1)
-        sq[ow] += e2.sum(); cnt[ow] += len(e2)
+    for o, e, ow in zip(obj, np.asarray(per_view, dtype=np.float64).reshape(-1), owner):
+        sq[ow] += e * e * len(o); cnt[ow] += len(o)
     with np.errstate(invalid="ignore", divide="ignore"):
         view_errors = np.sqrt(sq / cnt)
     K = K_from_opencv(Kc)
     n_coef = 8 if model == "rational" else 5
     return CalibrationResult(K, np.asarray(dist, dtype=np.float64).reshape(-1)[:n_coef], (width, height), float(rms),
                              [float(v) for v in view_errors], list(rvecs), list(tvecs), dropped, model,
-                             list(owner))
+                             list(owner), np.asarray(std, dtype=np.float64).reshape(-1))
 
 
 def held_out_error(detections, image_size, tag_size=None, board=None, model="k1k2", folds: int = 5,
@@ -434,6 +439,7 @@ def calibrate_photos(
     model: str = "auto",
     refine_layout: bool = True,
     folds: int = 5,
+    max_focal_std: float = MAX_FOCAL_STD,
 ) -> dict:
     """Calibrate from photo files or folders: detect, calibrate, and describe the result.
 
@@ -453,14 +459,22 @@ def calibrate_photos(
     refitted and compared by ``folds``-fold held-out error over the photos (:func:`compare_models`,
     :func:`choose_model`). ``model`` names one of :data:`MODELS` to fit only that one.
 
+    The fit's standard deviations (``cv2.calibrateCameraExtended``) are kept; a focal length whose
+    relative std exceeds ``max_focal_std``, a principal point far from the frame's centre, or views
+    all nearly face-on, get a
+    warning naming the figure (:mod:`toolkit.calibration.uncertainty`). A photo named twice, or
+    two files with the same bytes, is used once, with a warning.
+
     Returns:
         the camera.json content (see :func:`save_camera`): ``K`` (3x3, toolkit convention, full
         resolution), ``dist``, ``image_size`` ``[W, H]``, ``rms_px``, ``distortion_model``,
         ``valid_radius`` (normalized undistorted radius up to which the model is one-to-one),
         ``valid_radius_px`` (the same limit in photo pixels from the principal point),
-        ``covers_frame``, ``model_selection`` (when the first fit folded: every candidate's RMS,
-        held-out error, intrinsics and validity, the chosen one and why), ``warnings``, ``photos``
-        (per photo: file, tags, rms_px), ``skipped`` (file, reason), ``dictionary``, timings.
+        ``covers_frame``, ``K_std`` (``fx, fy, cx, cy``, pixels), ``dist_std`` (one per coefficient),
+        ``focal_rel_std``, ``principal_point_offset`` (fraction of the side), ``max_tilt_deg``, ``model_selection``
+        (when the first fit folded: every candidate's RMS, held-out error, intrinsics and validity, the chosen one and why), ``warnings``, ``photos``
+        (per photo: file, tags, rms_px), ``skipped`` (file, reason), ``duplicates`` (file, same_as),
+        ``dictionary``, timings.
 
     Raises:
         ValueError: no photo, or no usable photo (with the reasons).
@@ -473,16 +487,28 @@ def calibrate_photos(
     """
     if model != "auto" and model not in MODELS:
         raise ValueError(f"model must be 'auto' or one of {', '.join(MODELS)}, got {model!r}")
-    first_model = model if model != "auto" else ("k1k2" if fix_k3 else "k1k2k3")
-    paths = check_not_empty("photos", list_images(photos), "no image files given")
+    paths, duplicates = unique_photos(check_not_empty("photos", list_images(photos), "no image files given"))
     if board is None:
         check_positive_number("tag_size", tag_size)
     get_dictionary(dictionary)
     t0 = time.perf_counter()
     records, skipped = detect_in_photos(paths, dictionary, max_side, min_sharpness, progress=progress)
     t1 = time.perf_counter()
-    size, records = _usable_records(records, skipped, board, len(paths))
-    dets = [r["detections"] for r in records]
+    cam = calibrate_records(records, skipped, len(paths) + len(duplicates), tag_size=tag_size, board=board,
+                            fix_k3=fix_k3, infer_layout=infer_layout, model=model, refine_layout=refine_layout,
+                            folds=folds, max_focal_std=max_focal_std)
+    n = len(paths)
+    cam.update(dictionary=dictionary if isinstance(dictionary, str) else str(dictionary), duplicates=duplicates,
+               warnings=[duplicate_warning(d) for d in duplicates] + cam["warnings"],
+               timing_s_per_photo={"detect": round((t1 - t0) / n, 4),
+                                   "calibrate": round((time.perf_counter() - t1) / n, 4)})
+    return cam
+
+
+def _fit(dets, size, tag_size, board, fix_k3, infer_layout, model, refine_layout, folds) -> tuple:
+    """The calibration :func:`calibrate_records` describes: ``(result, validity, warnings, selection,
+    target, inferred layout or None, refined)``."""
+    first_model = model if model != "auto" else ("k1k2" if fix_k3 else "k1k2k3")
     try:
         res = calibrate_camera(dets, size, tag_size=tag_size, board=board, fix_k3=fix_k3, model=first_model)
     except ValueError as exc:
@@ -501,19 +527,45 @@ def calibrate_photos(
     used_board = board if board is not None else inferred
     res, validity, warnings, selection = _one_to_one_model(res, dets, size, tag_size if used_board is None else None,
                                                            used_board, model, folds, init)
-    t2 = time.perf_counter()
+    return res, validity, warnings, selection, target, inferred, refined
+
+
+def calibrate_records(records, skipped, n_photos: int, tag_size: float | None = None, board: dict | None = None,
+                      fix_k3: bool = True, infer_layout: bool = True, model: str = "auto",
+                      refine_layout: bool = True, folds: int = 5, max_focal_std: float = MAX_FOCAL_STD) -> dict:
+    """:func:`calibrate_photos` after the detection: calibrate from the ``records`` of
+    :func:`~toolkit.calibration.photos.detect_in_photos` (``skipped`` is extended with the photos
+    left out; ``n_photos`` counts the photos given) and return the camera.json content. Calibrating
+    several subsets of one detection this way skips re-reading the photos.
+
+    Example:
+        >>> calibrate_records([], [], 0, tag_size=0.05)
+        Traceback (most recent call last):
+        ...
+        ValueError: photos: 0 usable photo(s) out of 0, calibration needs at least 2
+    """
+    if model != "auto" and model not in MODELS:
+        raise ValueError(f"model must be 'auto' or one of {', '.join(MODELS)}, got {model!r}")
+    skipped = list(skipped)
+    size, records = _usable_records(records, skipped, board, n_photos)
+    dets = [r["detections"] for r in records]
+    res, validity, warnings, selection, target, inferred, refined = _fit(
+        dets, size, tag_size, board, fix_k3, infer_layout, model, refine_layout, folds)
+    spread = intrinsics_std(res.std_intrinsics, len(res.dist))
+    focal = focal_uncertainty(res.K, spread["K_std"], max_focal_std)
+    centre = centre_offset(res.K, size)
+    tilt = tilt_check(view_tilts(res.rvecs))
     per_photo = [{"file": r["file"], "tags": [d.tag_id for d in r["detections"]],
                   "rms_px": None if not np.isfinite(e) else round(e, 4), "sharpness": round(r["sharpness"], 3)}
                  for r, e in zip(records, res.view_errors)]
     dropped = [{"file": records[d["photo"]]["file"], "tag_id": d["tag_id"], "error_px": round(d["error_px"], 2)}
                for d in res.dropped_tags]
-    n = len(paths)
     return {
         "format": CAMERA_FORMAT,
         "pixel_convention": "pixel centres at +0.5 (pixel (i, j) covers [i, i+1] x [j, j+1]); "
                             "OpenCV's cx, cy are these minus 0.5",
-        "K": res.K.tolist(),
-        "dist": res.dist.tolist(),
+        "K": res.K.tolist(), "dist": res.dist.tolist(), **spread, "focal_rel_std": focal["rel_std"],
+        "principal_point_offset": centre["offset"], "max_tilt_deg": tilt["max_tilt_deg"],
         "image_size": [int(size[0]), int(size[1])],
         "rms_px": round(res.rms, 4),
         "distortion_model": res.model,
@@ -522,17 +574,9 @@ def calibrate_photos(
         "frame_radius_px": round(validity["frame_radius_px"], 1),
         "covers_frame": validity["covers_frame"],
         **({"model_selection": selection} if selection else {}),
-        "warnings": warnings,
-        "dictionary": dictionary if isinstance(dictionary, str) else str(dictionary),
-        "tag_size": tag_size,
-        "board": board is not None,
-        "target": target,
-        "photos": per_photo,
-        "dropped_tags": dropped,
-        "skipped": skipped,
+        "warnings": [w for w in (focal["warning"], centre["warning"], tilt["warning"]) if w] + warnings,
+        "tag_size": tag_size, "board": board is not None, "target": target,
+        "photos": per_photo, "dropped_tags": dropped, "skipped": skipped,
         **({"inferred_board": {str(k): np.round(v, 6).tolist() for k, v in inferred.items()},
             "layout_refined": refined} if inferred else {}),
-        "timing_s_per_photo": {"detect": round((t1 - t0) / n, 4), "calibrate": round((t2 - t1) / n, 4)},
     }
-
-
