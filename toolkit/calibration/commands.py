@@ -103,6 +103,10 @@ def calibrate_command(args) -> int:
     print(f"calibrated ({cam['target']}) from {len(cam['photos'])} photo(s) ({len(cam['skipped'])} skipped) in "
           f"{time.perf_counter() - t0:.1f} s: fx={K[0][0]:.2f} fy={K[1][1]:.2f} cx={K[0][2]:.2f} cy={K[1][2]:.2f} "
           f"RMS={cam['rms_px']:.3f} px -> {args.out}")
+    std = cam["K_std"]
+    print(f"  standard deviations: fx ±{std['fx']:.2f} fy ±{std['fy']:.2f} cx ±{std['cx']:.2f} cy ±{std['cy']:.2f} px "
+          f"(focal {100 * cam['focal_rel_std']:.2f} %), distortion ±{[float(f'{v:.2g}') for v in cam['dist_std']]}"
+          if cam["focal_rel_std"] is not None else "  standard deviations: not available from this fit")
     for s in cam["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in cam.get("warnings", []):
