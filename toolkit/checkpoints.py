@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from ._atomic import atomic_path
+from ._atomic import atomic_open
 from .errors import ToolkitError
 
 __all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint"]
@@ -23,8 +23,13 @@ CHECKPOINT_FORMAT = "toolkit.nerf"
 CHECKPOINT_VERSION = 1
 
 
-def save_checkpoint(path, payload: dict) -> Path:
+def save_checkpoint(path, payload: dict, parents: bool = True) -> Path:
     """Atomically write ``payload`` (plus format and version) to ``path``.
+
+    ``parents``: create the folder if needed (a run passes ``False``: its folder removed under it is
+    an error, not made again). A full disk raises :class:`toolkit._atomic.WriteError` naming ``path``
+    (``torch.save`` writes through a Python file, so the ``OSError`` of the disk is not lost in its own
+    error); the previous checkpoint is then as it was.
 
     Example:
         >>> import tempfile, os
@@ -33,8 +38,8 @@ def save_checkpoint(path, payload: dict) -> Path:
         3
     """
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(dict(payload, format=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION), tmp)
+    with atomic_open(path, "wb", parents=parents) as fh:
+        torch.save(dict(payload, format=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION), fh)
     return path
 
 

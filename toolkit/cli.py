@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from ._atomic import write_failure
 from .arguments import ToolkitArgumentParser, one_line
 from .errors import ToolkitError
 
@@ -35,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run the ``toolkit`` command; returns its exit status (2 on a user error, printed on one line:
-    a bad argument as well as a bad file).
+    a bad argument as well as a bad file, and an output the disk would not take: full, over quota,
+    read-only, its folder removed; :func:`toolkit._atomic.write_failure`).
 
     Example:
         >>> main(["fit-image", "missing.png", "--out", "x"])   # prints "error: no such image: missing.png"
@@ -55,6 +57,12 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except ToolkitError as e:
         print("error: " + one_line(e), file=sys.stderr)  # always one line
+        return 2
+    except Exception as e:  # a disk fault in writing an output is one line too; anything else is a bug
+        failure = write_failure(e)
+        if failure is None:
+            raise
+        print("error: " + one_line(f"{failure[0]}: {failure[1]} and run again"), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -1,4 +1,8 @@
-"""Matplotlib figures the pipelines write: metric curves against steps and seconds, image grids."""
+"""Matplotlib figures the pipelines write: metric curves against steps and seconds, image grids.
+
+Each figure is written atomically into a folder that must exist (:func:`toolkit._atomic.atomic_open`):
+a kill or a full disk never leaves half a PNG under its name.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from ._atomic import atomic_open
 
 __all__ = ["plot_curves", "image_grid", "to_uint8", "colorize"]
 
@@ -21,13 +27,16 @@ def _pyplot():
 
 
 def _save(plt, fig, path, title: str = "") -> Path:
-    """Title, lay out, write and close a figure."""
+    """Title, lay out, write (atomically, the format of the extension) and close a figure."""
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_open(path, "wb", parents=False) as fh:
+            fig.savefig(fh, dpi=110, format=path.suffix[1:].lower() or "png")
+    finally:
+        plt.close(fig)
     return path
 
 

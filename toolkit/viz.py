@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 
+from ._atomic import write_image
 from ._checks import check_aabb
 
 __all__ = ["frustum_corners", "build_scene", "save_scene_png", "has_display", "import_pyvista", "dataset_scene"]
@@ -253,9 +254,11 @@ def save_scene_png(path: str | os.PathLike, plotter=None, view_from=None, **scen
         c = np.asarray(plotter.center, dtype=np.float64)
         plotter.camera_position = [tuple(np.asarray(view_from, dtype=np.float64)), tuple(c), (0.0, 0.0, 1.0)]
         plotter.reset_camera_clipping_range()
-    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    plotter.screenshot(os.fspath(path))
-    plotter.close()
+    try:  # VTK's PNG writer would not report a full disk: the pixels are written atomically by imageio
+        image = np.asarray(plotter.screenshot(return_img=True))
+    finally:
+        plotter.close()
+    write_image(path, image)
     return os.fspath(path)
 
 

@@ -256,7 +256,11 @@ def show_command(args) -> int:
         add_frustums(pl, refined[0], refined[1], ds.image_size[0], ds.image_size[1], 0.15 * spread if spread > 0 else 1.0)
         pl.add_text("gray: given cameras, red: refined", font_size=10, color="black")
     if interactive:
-        pl.show(screenshot=args.out) if args.out else pl.show()
+        image = pl.show(screenshot=bool(args.out))  # the last view's pixels, written atomically below
+        if args.out:
+            from .._atomic import write_image
+
+            write_image(args.out, np.asarray(image))
     else:
         save_scene_png(args.out, pl)
     if args.out:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .._atomic import write_image
 from ..cameras import K_to_opencv, pixels_from_opencv
 from .detection import get_dictionary
 from .undistort import distortion_validity, within_valid
@@ -443,12 +444,10 @@ def write_images(folder: str | os.PathLike, images, prefix: str = "img", ext: st
         >>> [os.path.basename(p) for p in write_images(tempfile.mkdtemp(), [np.zeros((2, 2, 3), np.uint8)])]
         ['img_000.png']
     """
-    import imageio.v3 as iio
-
     os.makedirs(folder, exist_ok=True)
     paths = []
     for i, im in enumerate(images):
         p = os.path.join(os.fspath(folder), f"{prefix}_{i:03d}{ext}")
-        iio.imwrite(p, np.asarray(im))
+        write_image(p, np.asarray(im), parents=False)  # atomically
         paths.append(p)
     return paths

@@ -1,5 +1,6 @@
 """Writing meshes, point clouds and camera scenes: ``.ply``, ``.obj``, ``.stl``, ``.vtk``, ``.glb``,
-chosen by the file's extension and written atomically (a failed write leaves no file behind).
+chosen by the file's extension and written atomically (a failed write leaves no file behind; VTK's
+writers write to a staging folder first, as they do not report a full disk: :func:`save_mesh`).
 
 glTF axes
 ---------
@@ -18,14 +19,17 @@ and one BIN chunk holding every buffer), which is what viewers expect of the ext
 from __future__ import annotations
 
 import base64
+import errno
 import json
 import os
+import shutil
 import struct
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .._atomic import atomic_path
+from .._atomic import WriteError, atomic_open, disk_full
 from ..errors import ToolkitError
 from ..viz import import_pyvista
 from .scene import scene_polydata
@@ -44,16 +48,23 @@ def _check_format(path, formats) -> str:
 
 
 def _atomic_write(path, writer) -> Path:
-    """Call ``writer(tmp)`` with a temporary path that keeps ``path``'s extension, then rename it to ``path``."""
+    """Call ``writer(staged)`` with a path of ``path``'s extension in a private temporary folder, then copy
+    the file to ``path`` atomically (:func:`toolkit._atomic.atomic_open`).
+
+    VTK's writers do not report a full disk (PLY and OBJ stop short without an error, STL and VTK
+    delete the file and say only that they failed), so they write to the staging folder and Python's
+    copy is what meets the target's disk: a fault there is one :class:`toolkit._atomic.WriteError`
+    naming ``path``, and no cut file is ever left under its name. A staging folder left full counts
+    as a failed write too.
+    """
     path = Path(path)
-    with atomic_path(path) as tmp:
-        named = tmp + path.suffix.lower()
-        try:
-            writer(named)
-            os.replace(named, tmp)
-        finally:
-            if os.path.exists(named):
-                os.remove(named)
+    with tempfile.TemporaryDirectory(prefix="toolkit-export-") as stage:
+        staged = os.path.join(stage, "staged" + path.suffix.lower())
+        writer(staged)
+        if disk_full(stage):
+            raise WriteError(errno.ENOSPC, os.strerror(errno.ENOSPC), staged)
+        with open(staged, "rb") as src, atomic_open(path, "wb") as fh:
+            shutil.copyfileobj(src, fh)
     return path
 
 

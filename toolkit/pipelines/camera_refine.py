@@ -23,7 +23,7 @@ from typing import Optional
 
 import torch
 
-from .._atomic import atomic_path
+from .._atomic import append_row, atomic_open
 from ..camera_opt import PIVOTS, POSE_DEFAULTS, CameraCorrection, align_cameras, pose_errors, refined_frame_alignment
 from ..cameras import Cameras
 from ..errors import ToolkitError
@@ -275,14 +275,9 @@ def log_corrections(path: Path, correction: CameraCorrection, step: int, seconds
         err = pose_errors(est, torch.as_tensor(extras["reference_c2ws"]))
         row["rotation_error_deg"] = float(err["rotation_deg"].mean())
         row["translation_error"] = float(err["translation"].mean())
-    new = not path.exists()
-    with open(path, "a", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=CAMERA_COLUMNS)
-        if new:
-            w.writeheader()
-        w.writerow({k: "" if v is None else v for k, v in row.items()})
+    append_row(path, row, CAMERA_COLUMNS)  # a whole row in one write, the header first in a new file
     tangent = correction.tangent.detach().cpu()
-    with atomic_path(path.with_name("corrections.csv")) as tmp, open(tmp, "w", newline="") as fh:
+    with atomic_open(path.with_name("corrections.csv"), "w", parents=False, newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["frame", "rotation_deg", "translation"] + [f"v{i}" for i in range(6)])
         for i in range(correction.num_frames):
@@ -314,9 +309,11 @@ def plot_corrections(path, rotation_deg, translation, title: str = "") -> None:
     b.set_xlabel("training frame")
     a.set_title(f"per-frame pose corrections {title}".strip())
     fig.tight_layout()
-    with atomic_path(Path(path)) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
+    try:
+        with atomic_open(Path(path), "wb", parents=False) as fh:
+            fig.savefig(fh, dpi=100, format="png")
+    finally:
+        plt.close(fig)
 
 
 def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float, far: float, steps: int,

@@ -68,6 +68,7 @@ def _sweep(args, image, grid) -> int:
     import csv
     import itertools
 
+    from .._atomic import atomic_open
     from ..plots import image_grid
     from .fit_image import fit_image
 
@@ -84,7 +85,7 @@ def _sweep(args, image, grid) -> int:
         rows.append({**{k: s[k] for k in keys}, "psnr": round(res.psnr, 2), "seconds": round(res.seconds, 1)})
         images.append(res.final)
         labels.append(f"{name}: {res.psnr:.2f} dB")
-    with open(out / "sweep.csv", "w", newline="") as fh:
+    with atomic_open(out / "sweep.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)

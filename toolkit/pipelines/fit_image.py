@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from .._atomic import atomic_open, write_image
 from ..data.images import read_image, to_rgb
 from ..errors import ToolkitError
 from ..fields import NeuralField2D
@@ -224,17 +225,15 @@ def fit_image(
                 snaps[step] = pred.cpu()
     final = predict_image(model, coords, H, W).cpu()
     result = FitResult(model, history, final, history[-1]["psnr"], seconds)
-    if out is not None:
-        import imageio.v3 as iio
-
-        with open(out / "metrics.csv", "w", newline="") as fh:
+    if out is not None:  # every file atomically, into the folder made above (one removed meanwhile is an error)
+        with atomic_open(out / "metrics.csv", "w", parents=False, newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=["step", "seconds", "psnr", "loss"])
             w.writeheader()
             w.writerows(history)
         plot_curves(out / "psnr.png", history, ["psnr"], title=f"2D field ({encoding}), {H}x{W}", loss_series=["loss"])
         for s, im in snaps.items():
-            iio.imwrite(out / f"step_{s:05d}.png", to_uint8(im))
-        iio.imwrite(out / "final.png", to_uint8(final))
+            write_image(out / f"step_{s:05d}.png", to_uint8(im), parents=False)
+        write_image(out / "final.png", to_uint8(final), parents=False)
         image_grid(out / "progress.png", [snaps[s] for s in sorted(snaps)] + [target],
                    [f"step {s}" for s in sorted(snaps)] + ["target"])
     return result

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .. import distributed as dist
+from .._atomic import WriteError, write_image
 from ..cameras import Cameras, orbit_poses
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
@@ -104,7 +105,8 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
 
     Depth (normalised by opacity) is shown with a colour map over the 1st-99th percentile of the
     video's depths, the same range for every frame; rays whose opacity is below ``acc_thresh``
-    (default 1e-3) are masked (black). Returns ``{output: [paths]}``.
+    (default 1e-3) are masked (black). Returns ``{output: [paths]}``. Every file is written atomically
+    (a full disk stops the render with a :class:`toolkit._atomic.WriteError`, no half-written file left).
 
     Under torchrun (:mod:`toolkit.distributed`) the ranks render every ``world``-th frame each, and
     rank 0 gathers them and writes the same files one process writes; the other ranks return ``{}``.
@@ -117,7 +119,6 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
         >>> sorted(written), [p.name for p in written["rgb"][:3]]
         (['depth', 'rgb'], ['0000.png', '0001.png', 'rgb.gif'])
     """
-    import imageio.v3 as iio
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -143,14 +144,13 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
         lo, hi = _depth_range(frames["depth"], near, far)
         frames["depth"] = [colorize(d, lo, hi, m) for d, m in frames["depth"]]
     written: dict[str, list] = {}
+    for k in frames:  # made once: a folder removed while the frames are written is an error, not made again
+        (out_dir / k).mkdir(parents=True, exist_ok=True)
     for k, fr in frames.items():
         d = out_dir / k
-        d.mkdir(parents=True, exist_ok=True)
         paths = []
         for i, img in enumerate(fr):
-            p = d / f"{i:04d}.png"
-            iio.imwrite(p, img)
-            paths.append(p)
+            paths.append(write_image(d / f"{i:04d}.png", img, parents=False))
         paths.append(write_video(out_dir / f"{k}.gif", fr, fps))
         mp4 = write_video(out_dir / f"{k}.mp4", fr, fps)
         if mp4 is not None:
@@ -160,7 +160,7 @@ def render_path(model, cameras: Cameras, near: float, far: float, out_dir, outpu
 
 
 def write_video(path, frames: Sequence[np.ndarray], fps: int = 15):
-    """Write frames as a GIF (always) or an MP4 (when imageio has an ffmpeg backend; else ``None``).
+    """Write frames as a GIF (always) or an MP4 (when imageio has an ffmpeg backend; else ``None``), atomically.
 
     Example:
         >>> import tempfile, os
@@ -168,16 +168,12 @@ def write_video(path, frames: Sequence[np.ndarray], fps: int = 15):
         >>> write_video(os.path.join(tempfile.mkdtemp(), "v.gif"), frames).name
         'v.gif'
     """
-    import imageio.v3 as iio
-
     path = Path(path)
     if path.suffix == ".gif":
-        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
-        return path
+        return write_image(path, np.stack(frames), parents=False, duration=1000.0 / fps, loop=0)
     try:
-        iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264")
-        return path
-    except Exception:  # no ffmpeg plugin installed: the GIF is the video
-        if path.exists():
-            path.unlink()
+        return write_image(path, np.stack(frames), parents=False, fps=fps, codec="libx264")
+    except WriteError:  # the disk's fault, not a missing plugin
+        raise
+    except Exception:  # no ffmpeg plugin installed: the GIF is the video (nothing is left under its name)
         return None

@@ -37,6 +37,7 @@ from typing import Optional
 import torch
 
 from .. import distributed
+from .._atomic import write_failure
 from ..arguments import one_line
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
@@ -175,6 +176,9 @@ class _Run:
                 step = load_checkpoint(self.out / "checkpoint.pt").get("step")
         at = f" at step {self.state.step}" if self.state is not None else ""
         kept = "the checkpoint it wrote" if step is None else f"the checkpoint of step {step}"
+        failure = write_failure(error)
+        if failure is not None:  # the disk's fault: which file, and what to do
+            return f"{failure[0]} ({kept} is kept): {failure[1]} and continue with --resume"
         return (f"the run in {self.out} failed{at} ({type(error).__name__}: {one_line(error)}): {kept} is kept; "
                 "continue with --resume")
 
@@ -234,6 +238,16 @@ def _begin(out: Path, resume: bool, overwrite: bool, check) -> None:
         set_aside(out, existing, copy=resume)
 
 
+def _removed_message(out: Path) -> str:
+    return f"the run folder {out} was removed while the run wrote to it; nothing of the run is left (start it again)"
+
+
+def _check_still_there(out: Path) -> None:
+    """Refuse to call a run done whose folder was removed after its last write."""
+    if not os.path.isdir(out):
+        raise ToolkitError(_removed_message(out))
+
+
 @contextlib.contextmanager
 def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=None):
     """Hold ``out_dir`` for one run: lock it, apply the resume/overwrite rules, and undo or keep a failed run.
@@ -241,7 +255,8 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
     ``check`` (optional) is called after the lock is taken and before anything is moved: it may
     raise to refuse the run. On an exception from the body before this run's first checkpoint the
     folder is put back as it was; after it the checkpoint is kept, and an ``Exception`` is raised
-    again as a one-line :class:`ToolkitError` saying so.
+    again as a one-line :class:`ToolkitError` saying so (a disk fault: the file and what to do). A folder
+    removed while the run wrote to it is one line too, and is not made again.
 
     Example:
         >>> import tempfile, os
@@ -269,6 +284,13 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
         toolkit.errors.ToolkitError: the run in ... failed (RuntimeError: crash): the checkpoint it wrote is kept; continue with --resume
         >>> sorted(os.listdir(out))
         ['checkpoint.pt']
+        >>> with run_folder(out, overwrite=True):
+        ...     shutil.rmtree(out)
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: the run folder ... was removed while the run wrote to it; nothing of the run is left (start it again)
+        >>> os.path.exists(out)
+        False
     """
     out = Path(out_dir)
     if resume and overwrite:
@@ -287,8 +309,12 @@ def run_folder(out_dir, resume: bool = False, overwrite: bool = False, check=Non
     token = _ACTIVE.set(run)
     try:
         yield out
+        _check_still_there(out)
     except BaseException as e:
         _ACTIVE.reset(token)
+        if isinstance(e, Exception) and not os.path.isdir(out):  # nothing to keep or undo: say so, make nothing
+            lock.release()
+            raise ToolkitError(_removed_message(out)) from e
         kept = run.checkpointed()
         (discard if kept else put_back)(out)
         lock.release()

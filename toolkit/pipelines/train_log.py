@@ -3,7 +3,8 @@
 * ``metrics.csv``: ``step,seconds,loss,train_psnr,val_psnr,lr,rays`` (:data:`METRICS_COLUMNS`;
   ``seconds``: wall-clock seconds spent training since the run began, validation and I/O excluded;
   ``val_psnr`` empty except on validation steps; ``lr`` the step's base learning rate; ``rays`` the
-  step's batch), rewritten whole at the start (a resumed run's history) and appended to after;
+  step's batch), rewritten whole at the start (a resumed run's history, atomically) and appended to
+  after, a whole row in one write (:func:`toolkit._atomic.append_row`);
 * ``val/step_XXXXXX.png``: prediction, ground truth, depth on ``[near, far]`` and opacity of the
   first val view at each validation (:func:`validate`);
 * ``psnr.png``: PSNR against steps and seconds, and the training loss and colour MSE (log scale).
@@ -14,20 +15,19 @@ writes; the mean loss over the ranks' batches is what it logs.
 
 from __future__ import annotations
 
-import csv
 import sys
 from pathlib import Path
 from typing import Optional
 
 import torch
 
-from .._atomic import atomic_path
+from .._atomic import append_row, atomic_open
 from ..data import SceneDataset
 from ..errors import ToolkitError
 from ..metrics import mse_to_psnr, psnr
 from ..plots import colorize, image_grid, plot_curves
 
-__all__ = ["TrainLog", "validate", "empty_box_warning", "validation_views", "METRICS_COLUMNS", "EMPTY_BOX_MIN_STEP",
+__all__ = ["TrainLog", "metrics_text", "validate", "empty_box_warning", "validation_views", "METRICS_COLUMNS", "EMPTY_BOX_MIN_STEP",
            "EMPTY_BOX_OPACITY"]
 
 METRICS_COLUMNS = ("step", "seconds", "loss", "train_psnr", "val_psnr", "lr", "rays")
@@ -110,10 +110,6 @@ def validation_views(dataset: SceneDataset, count: Optional[int]) -> list:
     return views if count is None else views[: max(1, count)]
 
 
-def _csv_row(row: dict) -> dict:
-    return {k: ("" if row.get(k) is None else row[k]) for k in METRICS_COLUMNS}
-
-
 class TrainLog:
     """The run's reports (rank 0 writes; the other ranks only join the mean of the losses).
 
@@ -141,18 +137,15 @@ class TrainLog:
         """Write ``metrics.csv`` anew with the rows a resumed run already has."""
         if not self.is_main:
             return
-        with atomic_path(self.metrics_path) as tmp, open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=METRICS_COLUMNS)
-            w.writeheader()
-            w.writerows(_csv_row(r) for r in history)
+        with atomic_open(self.metrics_path, "w", parents=False, newline="") as fh:
+            fh.write(metrics_text(history))
 
     def record(self, state, row: dict, validating: bool, val_cameras=None) -> None:
         """Log ``row`` (validating first where asked), append it to the history and ``metrics.csv``."""
         if validating:
             row["val_psnr"] = round(self.validation(state, val_cameras), 3)
         state.history.append(row)
-        with open(self.metrics_path, "a", newline="") as fh:
-            csv.DictWriter(fh, fieldnames=METRICS_COLUMNS).writerow(_csv_row(row))
+        append_row(self.metrics_path, row, METRICS_COLUMNS)
         info = {"psnr": row["train_psnr"], "val": None if self.last_val is None else round(self.last_val, 2)}
         if self.minutes is not None:  # the time budget's ETA (tqdm's own ETA covers the step budget)
             info["time_left"] = f"{max(0.0, self.minutes * 60 - state.seconds) / 60:.1f}min"
@@ -188,6 +181,23 @@ class TrainLog:
             curves = [dict(r, rgb_mse=10.0 ** (-float(r["train_psnr"]) / 10.0)) for r in history]
             plot_curves(self.out_dir / "psnr.png", curves, ["train_psnr", "val_psnr"], title=f"{self.title} NeRF",
                         loss_series=["loss", "rgb_mse"])
+
+
+def metrics_text(rows: list) -> str:
+    """``metrics.csv`` holding ``rows``: the header and a line a row (``None`` empty), as :func:`append_row` writes them.
+
+    Example:
+        >>> metrics_text([{"step": 1, "seconds": 0.5, "loss": 0.1, "train_psnr": 10.0, "lr": 0.001, "rays": 64}])
+        'step,seconds,loss,train_psnr,val_psnr,lr,rays\\r\\n1,0.5,0.1,10.0,,0.001,64\\r\\n'
+    """
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(METRICS_COLUMNS)
+    w.writerows(["" if r.get(k) is None else r[k] for k in METRICS_COLUMNS] for r in rows)
+    return buf.getvalue()
 
 
 def metrics_row(step: int, seconds: float, loss: float, mse: float, lr: float, rays: int) -> dict:

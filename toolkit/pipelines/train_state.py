@@ -176,7 +176,8 @@ def checkpoint_payload(state: TrainState, generator_states: Optional[list], call
 
 
 def save_state(state: TrainState, callbacks: Callbacks, ranks: Ranks, gather: bool = True) -> None:
-    """Write ``checkpoint.pt`` (atomically, rank 0).
+    """Write ``checkpoint.pt`` (atomically, rank 0; into the run folder as it is: one removed under the run is
+    an error, never made again).
 
     Every rank's ray generator is gathered, so the same number of ranks continues bit-identically; not
     after an interrupt (``gather=False``), where the ranks may stand at different points and a
@@ -184,5 +185,5 @@ def save_state(state: TrainState, callbacks: Callbacks, ranks: Ranks, gather: bo
     """
     states = ranks.gather(state.generator.get_state()) if gather or ranks.world == 1 else None
     if ranks.is_main:
-        save_checkpoint(state.ckpt_path, checkpoint_payload(state, states, callbacks, ranks.world))
+        save_checkpoint(state.ckpt_path, checkpoint_payload(state, states, callbacks, ranks.world), parents=False)
         checkpoint_written(state)  # the run folder keeps it from now on, whatever happens next
