@@ -31,7 +31,7 @@ TEMP_SUFFIX = ".tmp"
 # the disk faults a write reports, each with what the user can do about it
 _DISK_FAULTS = {errno.ENOSPC: ("no space left on device writing {path}", "free space"),
                 errno.EDQUOT: ("disk quota exceeded writing {path}", "free space within your quota"),
-                errno.EROFS: ("cannot write {path}: the file system is read-only", "give a writable place")}
+                errno.EROFS: ("cannot write {path}: the file system is read-only", "make it writable")}
 
 
 class WriteError(OSError):

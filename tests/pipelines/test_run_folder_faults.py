@@ -128,8 +128,8 @@ def test_2_resumed_run_whose_disk_fills_keeps_its_checkpoints(D, tmp_path, monke
     rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", "--resume", *TINY],
                       capsys)
     assert rc == 2 and len(err) == 1, err
-    assert "failed at step 60 (OSError: [Errno 28] No space left on device)" in err[0], err
-    assert "the checkpoint of step 40 is kept; continue with --resume" in err[0], err
+    assert err[0] == "error: no space left on device writing an output (the checkpoint of step 40 is kept): free space " \
+                     "and continue with --resume", err
     assert step_of(out / "checkpoint.pt") == 40
     assert sorted(os.listdir(out)) == ["checkpoint.pt", "metrics.csv", "psnr.png", "val"]  # no .previous-run, no temp
 
@@ -142,8 +142,8 @@ def test_2_resumed_run_whose_disk_fills_at_its_first_checkpoint_leaves_the_folde
     before, outside = snapshot(out), snapshot(D)
     fail_at(monkeypatch, ts, "save_checkpoint", 1, OSError(errno.ENOSPC, "No space left on device"))
     for flag in ("--resume", "--overwrite"):
-        with pytest.raises(OSError, match="No space left"):
-            run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", flag, *TINY], capsys)
+        rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", flag, *TINY], capsys)
+        assert rc == 2 and err == ["error: no space left on device writing an output: free space and run again"], err
         assert snapshot(out) == before, flag
         monkeypatch.undo()
         fail_at(monkeypatch, ts, "save_checkpoint", 1, OSError(errno.ENOSPC, "No space left on device"))

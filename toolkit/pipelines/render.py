@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from .. import distributed as dist
-from .._atomic import WriteError, write_image
+from .._atomic import WriteError, atomic_path, write_image
 from ..cameras import Cameras, orbit_poses
 from ..checkpoints import load_checkpoint
 from ..errors import ToolkitError
@@ -171,8 +171,12 @@ def write_video(path, frames: Sequence[np.ndarray], fps: int = 15):
     path = Path(path)
     if path.suffix == ".gif":
         return write_image(path, np.stack(frames), parents=False, duration=1000.0 / fps, loop=0)
+    import imageio.v3 as iio
+
     try:
-        return write_image(path, np.stack(frames), parents=False, fps=fps, codec="libx264")
+        with atomic_path(path, parents=False) as tmp:  # the ffmpeg plugins write files, not bytes
+            iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=fps, codec="libx264")
+        return path
     except WriteError:  # the disk's fault, not a missing plugin
         raise
     except Exception:  # no ffmpeg plugin installed: the GIF is the video (nothing is left under its name)
