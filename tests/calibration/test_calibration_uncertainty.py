@@ -6,11 +6,9 @@ camera.json fields this adds, as rows of the hostile-input table's kind."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,36 +20,15 @@ from toolkit.calibration.detection import TagDetection
 from toolkit.calibration.photos import detect_in_photos, list_images
 from toolkit.calibration.synthetic import project_points, random_poses
 from toolkit.calibration.uncertainty import MAX_FOCAL_STD, MIN_TILT_DEG, intrinsics_std
-from toolkit.cli import main
 
 from calibration_fixtures import calibration_set
 from conftest import data_dir
+from hostile_fixtures import assert_refused, run_cli
 
 K_TRUE = np.array([[560.0, 0, 327.3], [0, 556.0, 236.8], [0, 0, 1]])
 SIZE = (640, 480)
 BOARD = grid_board(5, 4, 0.04, 0.012)
 FOCAL_WORDS = "the photos cannot pin the focal length"
-
-
-def snapshot(folder: Path) -> dict:
-    """Every file under ``folder``: its bytes' hash, size, mtime and mode (as test_hostile_input's)."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() or p.is_symlink():
-            st_ = p.lstat()
-            out[str(p.relative_to(folder))] = (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "link",
-                                               st_.st_size, st_.st_mtime_ns, st_.st_mode)
-        else:
-            out[str(p.relative_to(folder)) + "/"] = "dir"
-    return out
-
-
-def run_cli(argv, capsys):
-    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
 
 
 def _records(poses, noise_px, seed, dist=np.zeros(5)):
@@ -200,18 +177,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv, words", [pytest.param(a, w, id=i) for i, a, w in CASES])
 def test_bad_input_gets_one_line_and_changes_nothing(G, tmp_path, monkeypatch, capsys, argv, words):
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    monkeypatch.chdir(fresh)
-    before = snapshot(G)
-    rc, out, err = run_cli([a.replace("{G}", str(G)).replace("{T}", str(fresh)) for a in argv], capsys)
-    assert rc == 2, (rc, out, err)
-    assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
-    for w in words:
-        assert w in err[0], (w, err[0])
-    assert out == ""
-    assert snapshot(G) == before, "the fixture folder changed"
-    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    assert_refused(G, argv, words, tmp_path, monkeypatch, capsys, "{G}")
 
 
 def test_old_camera_json_without_std_still_loads_and_captures_its_checks(G, tmp_path):

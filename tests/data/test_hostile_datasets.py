@@ -9,7 +9,6 @@ estimates against what the models really allocate, and sane work accepted on the
 
 from __future__ import annotations
 
-import hashlib
 import io
 import subprocess
 import sys
@@ -28,6 +27,8 @@ from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.data.npz_headers import npz_members
 from toolkit.errors import ToolkitError
 from toolkit.models import build_model, model_config
+
+from hostile_fixtures import assert_refused, run_cli
 
 TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 BOMB_SHAPE = (600, 256, 256, 3)
@@ -76,21 +77,6 @@ def F(tmp_path_factory):
     return f
 
 
-def snapshot(folder: Path) -> dict:
-    """Every file under ``folder``: its bytes' hash, size, mtime and mode."""
-    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_size,
-                                         p.stat().st_mtime_ns, p.stat().st_mode) if p.is_file() else "dir"
-            for p in sorted(folder.rglob("*"))}
-
-
-def run_cli(argv, capsys):
-    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
-
-
 def pretend_available(monkeypatch, nbytes):
     """Every memory check sees ``nbytes`` free."""
     monkeypatch.setattr(memory, "available_bytes", lambda device=None, **kwargs: nbytes)
@@ -126,22 +112,9 @@ CASES = [
 
 @pytest.mark.parametrize("argv, available, words", [pytest.param(a, m, w, id=i) for i, a, m, w in CASES])
 def test_hostile_dataset_or_work_gets_one_line_and_changes_nothing(F, tmp_path, monkeypatch, capsys, argv, available, words):
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    monkeypatch.chdir(fresh)
     if available is not None:
         pretend_available(monkeypatch, available)
-    before = snapshot(F)
-    argv = [a.replace("{F}", str(F)).replace("{T}", str(fresh)) for a in argv]
-    rc, out, err = run_cli(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    assert "Traceback" not in err[0]
-    for w in words:
-        assert w in err[0], (w, err[0])
-    assert out == ""
-    assert snapshot(F) == before, "the fixture folder changed"
-    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    assert_refused(F, argv, words, tmp_path, monkeypatch, capsys, "{F}")
 
 
 RSS_PROBE = """

@@ -10,7 +10,6 @@ projects, and every image mode read back as the RGB it was written from.
 from __future__ import annotations
 
 import glob
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -24,13 +23,13 @@ from PIL import Image, ImageOps
 
 from toolkit.calibration.photos import read_image as read_photo
 from toolkit.cameras import Cameras
-from toolkit.cli import main
 from toolkit.data import load_blender, load_dataset
 from toolkit.data.images import read_image, to_rgb
 from toolkit.errors import ToolkitError
 from toolkit.rays import camera_rays, rays_from_pixels
 
 from conftest import data_dir
+from hostile_fixtures import assert_refused
 
 TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 POSE = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]
@@ -85,25 +84,6 @@ def F(tmp_path_factory):
     return f
 
 
-def snapshot(folder: Path) -> dict:
-    """Every entry under ``folder``: a file's hash, size, mtime and mode; a pipe or folder by its mode
-    (never opened)."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        st_ = p.lstat()
-        digest = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_symlink() else None
-        out[str(p.relative_to(folder))] = (digest, st_.st_size, st_.st_mtime_ns, st_.st_mode)
-    return out
-
-
-def run_cli(argv, capsys):
-    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
-
-
 def train(name):
     return ["train", "{F}/" + name, "--out", "{T}/o", "--steps", "1", *TINY]
 
@@ -138,20 +118,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv, words", [pytest.param(a, w, id=i) for i, a, w in CASES])
 def test_bad_frame_gets_one_line_and_changes_nothing(F, tmp_path, monkeypatch, capsys, argv, words):
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    monkeypatch.chdir(fresh)
-    before = snapshot(F)
-    argv = [a.replace("{F}", str(F)).replace("{T}", str(fresh)) for a in argv]
-    rc, out, err = run_cli(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    assert "Traceback" not in err[0]
-    for w in words:
-        assert w in err[0], (w, err[0])
-    assert out == ""
-    assert snapshot(F) == before, "the fixture folder changed"
-    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    assert_refused(F, argv, words, tmp_path, monkeypatch, capsys, "{F}")
 
 
 # ------------------------------------------------------------------------ nerfstudio, ground truth

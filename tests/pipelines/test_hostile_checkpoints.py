@@ -11,7 +11,6 @@ given twice, ``model`` inside ``--set``, ``lr_final`` above ``lr``) and eval's s
 
 from __future__ import annotations
 
-import hashlib
 import csv
 import json
 import shutil
@@ -29,6 +28,8 @@ from toolkit.errors import ToolkitError
 from toolkit.models.base import Model
 from toolkit.pipelines import evaluate
 from toolkit.pipelines.render import model_from_checkpoint
+
+from hostile_fixtures import assert_refused, run_cli
 
 TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 NAN_AT = "field.density_head.weight"
@@ -100,27 +101,6 @@ def G(tmp_path_factory):
     return g
 
 
-def snapshot(folder: Path) -> dict:
-    """Every file under ``folder``: its bytes' hash, size, mtime and mode."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() or p.is_symlink():
-            st_ = p.lstat()
-            out[str(p.relative_to(folder))] = (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "link",
-                                               st_.st_size, st_.st_mtime_ns, st_.st_mode)
-        else:
-            out[str(p.relative_to(folder)) + "/"] = "dir"
-    return out
-
-
-def run_cli(argv, capsys):
-    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
-
-
 # ------------------------------------------------------------------------------------- the table
 # each crafted checkpoint: (name, the words of its one error line)
 CRAFTED = [
@@ -161,20 +141,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv, words", [pytest.param(a, w, id=i) for i, a, w in CASES])
 def test_bad_checkpoint_or_command_line_gets_one_line_and_changes_nothing(G, tmp_path, monkeypatch, capsys, argv, words):
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    monkeypatch.chdir(fresh)
-    before = snapshot(G)
-    argv = [a.replace("{G}", str(G)).replace("{T}", str(fresh)) for a in argv]
-    rc, out, err = run_cli(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    assert "Traceback" not in err[0]
-    for w in words:
-        assert w in err[0], (w, err[0])
-    assert out == ""
-    assert snapshot(G) == before, "the fixture folder changed"
-    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    assert_refused(G, argv, words, tmp_path, monkeypatch, capsys, "{G}")
 
 
 def test_the_checkpoint_the_crafted_ones_come_from_renders_and_evaluates(G, tmp_path, capsys):

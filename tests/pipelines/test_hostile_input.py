@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import io
 import json
 import math
@@ -39,6 +38,7 @@ from toolkit.cli import build_parser, main
 from toolkit.data import load_blender, load_npz, save_npz
 from toolkit.data.demo_scene import make_demo_dataset
 
+from hostile_fixtures import assert_refused, run_cli, snapshot
 from pipeline_fixtures import ROOT
 
 TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
@@ -139,27 +139,6 @@ def F(tmp_path_factory):
     (f / "demo_prev" / "train").mkdir(parents=True)
     (f / "demo_prev" / "train" / "metrics.csv").write_text("step\n")
     return f
-
-
-def snapshot(folder: Path) -> dict:
-    """Every file under ``folder``: its bytes' hash, size, mtime and mode."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() or p.is_symlink():
-            st_ = p.lstat()
-            out[str(p.relative_to(folder))] = (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "link",
-                                               st_.st_size, st_.st_mtime_ns, st_.st_mode)
-        else:
-            out[str(p.relative_to(folder)) + "/"] = "dir"
-    return out
-
-
-def run_cli(argv, capsys):
-    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
 
 
 # ------------------------------------------------------------------------------------- the table
@@ -278,20 +257,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv, words", [pytest.param(a, w, id=i) for i, a, w in CASES])
 def test_bad_input_gets_one_line_and_changes_nothing(F, tmp_path, monkeypatch, capsys, argv, words):
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    monkeypatch.chdir(fresh)
-    before = snapshot(F)
-    argv = [a.replace("{F}", str(F)).replace("{T}", str(fresh)) for a in argv]
-    rc, out, err = run_cli(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    assert "Traceback" not in err[0]
-    for w in words:
-        assert w in err[0], (w, err[0])
-    assert out == ""
-    assert snapshot(F) == before, "the fixture folder changed"
-    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    assert_refused(F, argv, words, tmp_path, monkeypatch, capsys, "{F}")
 
 
 def test_escaping_paths_get_the_same_message_whatever_the_target(F, capsys):

@@ -1,0 +1,50 @@
+"""The hostile-input tables' shared checks: a fixture folder's snapshot, the CLI run in-process, and the
+rule every table row asserts (exit 2, one ``error:`` line holding the row's words, no traceback, empty
+stdout, the fixture folder byte-for-byte as it was, nothing created in a fresh working folder)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from toolkit.cli import main
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file under ``folder``: its bytes' hash, size, mtime and mode."""
+    out = {}
+    for p in sorted(Path(folder).rglob("*")):
+        if p.is_file() or p.is_symlink():
+            st_ = p.lstat()
+            out[str(p.relative_to(folder))] = (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "link",
+                                               st_.st_size, st_.st_mtime_ns, st_.st_mode)
+        else:
+            out[str(p.relative_to(folder)) + "/"] = "dir"
+    return out
+
+
+def run_cli(argv, capsys):
+    """``toolkit.cli.main(argv)`` in-process: ``(exit status, stdout, stderr lines)``."""
+    capsys.readouterr()
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, [line for line in cap.err.splitlines() if line.strip()]
+
+
+def assert_refused(fixtures: Path, argv, words, tmp_path: Path, monkeypatch, capsys, mark: str = "{F}") -> str:
+    """Run the row ``argv`` (``mark`` standing for ``fixtures``, ``{T}`` for a fresh working folder)
+    and assert the table's rule; returns the error line."""
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    monkeypatch.chdir(fresh)
+    before = snapshot(fixtures)
+    rc, out, err = run_cli([str(a).replace(mark, str(fixtures)).replace("{T}", str(fresh)) for a in argv], capsys)
+    assert rc == 2, (rc, out, err)
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert "Traceback" not in err[0]
+    for w in words:
+        assert w in err[0], (w, err[0])
+    assert out == ""
+    assert snapshot(fixtures) == before, "the fixture folder changed"
+    assert list(fresh.iterdir()) == [], "a failed command left files behind"
+    return err[0]
