@@ -5,21 +5,26 @@ stdout, the fixture folder byte-for-byte as it was, nothing created in a fresh w
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 from toolkit.cli import main
 
 
 def snapshot(folder: Path) -> dict:
-    """Every file under ``folder``: its bytes' hash, size, mtime and mode."""
+    """Every entry under ``folder``, links not followed: a file's hash and stat, a link's target, a folder."""
     out = {}
-    for p in sorted(Path(folder).rglob("*")):
-        if p.is_file() or p.is_symlink():
-            st_ = p.lstat()
-            out[str(p.relative_to(folder))] = (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "link",
-                                               st_.st_size, st_.st_mtime_ns, st_.st_mode)
-        else:
-            out[str(p.relative_to(folder)) + "/"] = "dir"
+    for dirpath, dirnames, filenames in os.walk(folder):
+        for name in sorted(dirnames + filenames):
+            p = Path(dirpath) / name
+            st = p.lstat()
+            rel = str(p.relative_to(folder))
+            if p.is_symlink():
+                out[rel] = ("link", os.readlink(p))
+            elif p.is_file():
+                out[rel] = (hashlib.sha256(p.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns, st.st_mode)
+            else:
+                out[rel + "/"] = ("dir", st.st_mode)
     return out
 
 

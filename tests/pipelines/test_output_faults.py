@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
-import hashlib
 import os
 import shutil
 import subprocess
@@ -29,23 +28,11 @@ from toolkit._atomic import WriteError, append_row, atomic_path, write_failure
 from toolkit.cli import main
 from toolkit.pipelines.train_log import METRICS_COLUMNS
 
+from hostile_fixtures import snapshot
 from pipeline_fixtures import ROOT, TINY_MODEL, tiny_dataset
 
 TINY = [*TINY_MODEL, "--quiet"]
 PAGE = os.sysconf("SC_PAGE_SIZE")  # a tmpfs of one page holds almost nothing
-
-
-# ------------------------------------------------------------------------------------- helpers
-def snapshot(folder: Path) -> dict:
-    """Every entry under ``folder`` (links not followed): a file's hash, size and mtime; a folder."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(folder):
-        for name in sorted(dirnames + filenames):
-            p = Path(dirpath) / name
-            st = p.lstat()
-            rel = str(p.relative_to(folder))
-            out[rel] = (hashlib.sha256(p.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns) if p.is_file() else "dir"
-    return out
 
 
 def files_under(folder: Path) -> list:

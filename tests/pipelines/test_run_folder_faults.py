@@ -7,7 +7,6 @@ they should be. The kill cases run ``toolkit train`` for real and kill it with S
 from __future__ import annotations
 
 import errno
-import hashlib
 import os
 import shutil
 import signal
@@ -21,33 +20,10 @@ import torch
 
 from toolkit.cli import main
 
+from hostile_fixtures import run_cli, snapshot
 from pipeline_fixtures import ROOT, TINY_MODEL, tiny_dataset
 
 TINY = [*TINY_MODEL, "--quiet"]
-
-
-def snapshot(folder: Path) -> dict:
-    """Every entry under ``folder``, links not followed: a file's hash and stat, a link's target, a folder."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(folder):
-        for name in sorted(dirnames + filenames):
-            p = Path(dirpath) / name
-            st = p.lstat()
-            rel = str(p.relative_to(folder))
-            if p.is_symlink():
-                out[rel] = ("link", os.readlink(p))
-            elif p.is_file():
-                out[rel] = (hashlib.sha256(p.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns, st.st_mode)
-            else:
-                out[rel + "/"] = ("dir", st.st_mode)
-    return out
-
-
-def run_cli(argv, capsys):
-    capsys.readouterr()
-    rc = main([str(a) for a in argv])
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    return rc, err
 
 
 def step_of(path: Path) -> int:
@@ -100,14 +76,14 @@ def crash_at_step(monkeypatch, step):
 def test_1_fresh_run_crashing_after_its_checkpoint_keeps_it(D, tmp_path, monkeypatch, capsys):
     crash_at_step(monkeypatch, 65)
     out = tmp_path / "new" / "run"
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "200", "--val-every", "20", *TINY], capsys)
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "200", "--val-every", "20", *TINY], capsys)
     assert rc == 2 and len(err) == 1 and "Traceback" not in err[0], err
     assert f"the run in {out} failed at step 65 (RuntimeError: CUDA error" in err[0], err
     assert err[0].endswith("the checkpoint of step 60 is kept; continue with --resume"), err
     assert step_of(out / "checkpoint.pt") == 60
     assert sorted(os.listdir(out)) == ["checkpoint.pt", "metrics.csv", "val"]
     monkeypatch.undo()
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "70", "--val-every", "20", "--resume", *TINY], capsys)
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "70", "--val-every", "20", "--resume", *TINY], capsys)
     assert rc == 0 and step_of(out / "checkpoint.pt") == 70, err
 
 
@@ -125,7 +101,7 @@ def test_2_resumed_run_whose_disk_fills_keeps_its_checkpoints(D, tmp_path, monke
     out = copy_run(D, tmp_path)
     full = OSError(errno.ENOSPC, "No space left on device")
     fail_at(monkeypatch, ts, "save_checkpoint", 2, full)  # step 40 is written, step 60 finds the disk full
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", "--resume", *TINY],
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", "--resume", *TINY],
                       capsys)
     assert rc == 2 and len(err) == 1, err
     assert err[0] == "error: no space left on device writing an output (the checkpoint of step 40 is kept): free space " \
@@ -142,7 +118,7 @@ def test_2_resumed_run_whose_disk_fills_at_its_first_checkpoint_leaves_the_folde
     before, outside = snapshot(out), snapshot(D)
     fail_at(monkeypatch, ts, "save_checkpoint", 1, OSError(errno.ENOSPC, "No space left on device"))
     for flag in ("--resume", "--overwrite"):
-        rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", flag, *TINY], capsys)
+        rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "80", "--val-every", "20", flag, *TINY], capsys)
         assert rc == 2 and err == ["error: no space left on device writing an output: free space and run again"], err
         assert snapshot(out) == before, flag
         monkeypatch.undo()
@@ -159,10 +135,10 @@ def test_3_leftover_previous_run_comes_back_before_the_resume_check(D, tmp_path,
         os.replace(out / e, out / ".previous-run" / e)
     (out / "metrics.csv").write_text("step,seconds\n1,0.1\n")
     (out / "val").mkdir()
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
     assert rc == 2 and len(err) == 1 and "already holds a run" in err[0], err
     assert snapshot(out) == before  # the old run came back whole, the killed one's files went
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "22", "--val-every", "10", "--resume", *TINY],
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "22", "--val-every", "10", "--resume", *TINY],
                       capsys)
     assert rc == 0 and step_of(out / "checkpoint.pt") == 22, err
 
@@ -174,7 +150,7 @@ def test_3_leftover_previous_run_beside_a_newer_checkpoint_is_discarded(D, tmp_p
         shutil.copy2(out / e, out / ".previous-run" / e)
     (out / ".previous-run" / "metrics.csv").write_text("step\nold\n")
     new = snapshot(out)
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
     assert rc == 2 and "already holds a run" in err[0], err
     assert snapshot(out) == {k: v for k, v in new.items() if not k.startswith(".previous-run")}
 
@@ -185,7 +161,7 @@ def test_3_half_set_aside_run_is_merged_back(D, tmp_path, capsys):
     (out / ".previous-run.partial").mkdir()  # SIGKILL while --overwrite moved the old run aside
     os.replace(out / "checkpoint.pt", out / ".previous-run.partial" / "checkpoint.pt")
     shutil.copy2(out / "metrics.csv", out / ".previous-run.partial" / "metrics.csv")  # and --resume copied it
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "1", *TINY], capsys)
     assert rc == 2 and "already holds a run" in err[0], err
     assert snapshot(out) == before
 
@@ -195,7 +171,7 @@ def test_4_stale_temp_files_are_swept(D, tmp_path, capsys):
     (out / "checkpoint.ptk2j4_9zq.tmp").write_bytes(os.urandom(4096))
     (out / "metrics.csvabcdefgh.tmp").write_text("step\n")
     (out / "notes.tmp").write_text("mine")  # not a name atomic_path makes: left alone
-    rc, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "21", "--val-every", "10", "--resume", *TINY],
+    rc, _, err = run_cli(["train", D / "tiny.npz", "--out", out, "--steps", "21", "--val-every", "10", "--resume", *TINY],
                       capsys)
     assert rc == 0, err
     assert sorted(os.listdir(out)) == ["checkpoint.pt", "metrics.csv", "notes.tmp", "psnr.png", "val"]
@@ -281,7 +257,7 @@ def test_5_6_hostile_entries_are_refused_before_anything_is_touched(D, tmp_path,
     make(out, victim)
     before, outside, fixtures = snapshot(out), snapshot(victim), snapshot(D)
     argv = ["train", D / "tiny.npz", "--out", out, "--steps", "40", "--val-every", "10", *TINY] + ([flag] if flag else [])
-    rc, err = run_cli(argv, capsys)
+    rc, _, err = run_cli(argv, capsys)
     assert rc == 2 and len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
     assert f"{out}/{words}" in err[0] and "give another --out" in err[0], err
     assert snapshot(out) == before, "the run folder changed"
