@@ -142,7 +142,7 @@ def opencv_camera(model: str, params) -> tuple:
 
     Example:
         >>> K, d = opencv_camera("SIMPLE_RADIAL", [100.0, 32.0, 24.0, 0.1])
-        >>> K[0, 0], K[1, 1], d.tolist()
+        >>> float(K[0, 0]), float(K[1, 1]), d.tolist()
         (100.0, 100.0, [0.1, 0.0, 0.0, 0.0, 0.0])
     """
     p = [float(v) for v in params]
