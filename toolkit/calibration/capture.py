@@ -44,12 +44,13 @@ from .capture_images import package_images
 from .capture_poses import detect_photos, pose_frames, repair_flips
 from .capture_report import GL_FLIP, CaptureParts, capture_report, capture_warnings, dataset_arrays
 from .capture_scene import coverage, lay_out_scene, near_far, scene_box, split_indices
-from .capture_settings import ImageSettings, SplitSettings, TagSettings, photo_camera
+from .capture_settings import ImageSettings, PoseSettings, SplitSettings, TagSettings, photo_camera
+from .capture_sfm import sfm_layout_split, sfm_poses, sfm_report_entry
 from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
 
-__all__ = ["capture_dataset", "capture_with_settings", "TagSettings", "ImageSettings", "SplitSettings",
+__all__ = ["capture_dataset", "capture_with_settings", "TagSettings", "ImageSettings", "SplitSettings", "PoseSettings",
            "save_dataset", "save_report",
            # re-exported from the phases' modules (.capture_scene, .poses, .capture_report)
            "coverage", "near_far", "scene_box", "split_indices", "pose_outliers", "GL_FLIP"]
@@ -119,8 +120,11 @@ def capture_dataset(
 
 
 def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings = ImageSettings(),
-                          split: SplitSettings = SplitSettings(), progress: bool = False) -> tuple:
-    """:func:`capture_dataset` with its settings in their groups: ``(data, report)``.
+                          split: SplitSettings = SplitSettings(), progress: bool = False,
+                          poses: PoseSettings = PoseSettings()) -> tuple:
+    """:func:`capture_dataset` with its settings in their groups: ``(data, report)``. With
+    ``poses.source == "sfm"`` the poses and the camera come from structure-from-motion
+    (:func:`capture_from_sfm`).
 
     Example:
         >>> cam = {"K": np.eye(3), "dist": np.zeros(5), "image_size": (64, 48)}
@@ -132,6 +136,8 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
     started = time.perf_counter()
     camera = photo_camera(camera)
     paths = check_not_empty("photos", list_images(photos), "no image files given")
+    if poses.source == "sfm":
+        return capture_from_sfm(paths, camera, tag, image, split, poses, progress, started)
     detected = detect_photos(paths, camera, tag, progress=progress)
     posed = repair_flips(pose_frames(detected, tag), tag, detected.camera)
     images = package_images(posed.frames, detected.camera, image)
@@ -140,6 +146,44 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
     parts = CaptureParts(detected=detected, posed=posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
     return dataset_arrays(parts), capture_report(parts, tag, split, warnings, started)
+
+
+def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, split: SplitSettings,
+                     poses: PoseSettings, progress: bool, started: float) -> tuple:
+    """The capture with poses and camera from structure-from-motion aligned to the tag's frame
+    (:func:`~toolkit.calibration.capture_sfm.sfm_poses`); the images undistorted with the SfM camera,
+    the val photos the tag capture's, the sparse points (tag frame) in ``points_xyz`` / ``points_rgb``,
+    and the report's ``sfm`` entry (registration, reprojection error, tag-vs-SfM disagreement).
+    ``started``: the ``time.perf_counter()`` the capture began at.
+
+    Example:
+        >>> cam = {"K": np.eye(3), "dist": np.zeros(5), "image_size": (64, 48)}
+        >>> capture_with_settings([], cam, TagSettings(tag_size=0.05), poses=PoseSettings(source="sfm"))
+        Traceback (most recent call last):
+        ...
+        ValueError: photos: no image files given
+    """
+    sp = sfm_poses(paths, camera, tag, poses, progress=progress)
+    images = package_images(sp.posed.frames, sp.recon.camera, image)
+    layout = lay_out_scene(np.stack([f.pose.c2w for f in sp.posed.frames]), images.K, *images.size, split)
+    layout = sfm_layout_split(layout, sp, split.val_fraction)
+    agreement = exposure_check(images.images, layout.c2ws, images.K, layout.box["aabb"])
+    parts = CaptureParts(detected=sp.detected, posed=sp.posed, images=images, layout=layout, agreement=agreement)
+    warnings = capture_warnings(parts, split.min_frames)
+    flagged = sp.check["flagged"]
+    if flagged:
+        b = sp.check["bound"]
+        warnings.append(f"{len(flagged)} frame(s) whose tag and SfM poses disagree by more than {b['rotation_deg']:g} deg "
+                        f"or {1000 * b['position_m']:g} mm: {', '.join(flagged[:5])} (the SfM pose is used)")
+    data = dataset_arrays(parts)
+    data["points_xyz"] = sp.similarity(sp.recon.points_xyz).astype(np.float32)
+    data["points_rgb"] = sp.recon.points_rgb.astype(np.uint8)
+    report = capture_report(parts, tag, split, warnings, started)
+    report["poses"] = "sfm"
+    report["sfm"] = sfm_report_entry(sp)
+    for fr in report["frames"]:
+        fr["tag_vs_sfm"] = sp.check["per_frame"].get(fr["file"])
+    return data, report
 
 
 def save_dataset(path: str | os.PathLike, data: dict) -> None:

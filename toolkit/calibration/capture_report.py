@@ -140,6 +140,11 @@ def dataset_arrays(parts: CaptureParts) -> dict:
     }
 
 
+def _rounded(value, digits: int):
+    """``value`` rounded, None where there is none (a frame posed without a tag: NaN or None)."""
+    return None if value is None or not np.isfinite(value) else round(float(value), digits)
+
+
 def _frame_reports(posed: PosedFrames, lay: SceneLayout) -> list:
     """One entry per frame: its split, pose quality, tag, coverage angles and camera-to-world."""
     split_of = {i: "train" for i in lay.train}
@@ -148,12 +153,12 @@ def _frame_reports(posed: PosedFrames, lay: SceneLayout) -> list:
     return [{
         "file": f.file,
         "split": split_of[i],
-        "reprojection_error_px": round(f.pose.error_px, 4),
-        "pose_ambiguity": round(f.pose.ambiguity, 4),
+        "reprojection_error_px": _rounded(f.pose.error_px, 4),
+        "pose_ambiguity": _rounded(f.pose.ambiguity, 4),
         "flip_corrected": bool(f.flip_corrected),
-        "tag_side_px": round(f.tag_side_px, 1),
+        "tag_side_px": _rounded(f.tag_side_px, 1),
         "tags_used": f.n_tags,
-        "sharpness": round(f.record["sharpness"], 3),
+        "sharpness": _rounded(f.record["sharpness"], 3),
         "azimuth_deg": cov["azimuth_deg"][i],
         "elevation_deg": cov["elevation_deg"][i],
         "distance": round(float(lay.distances[i]), 5),
@@ -204,7 +209,7 @@ def capture_report(parts: CaptureParts, tag: TagSettings, split: SplitSettings, 
     """The JSON-ready capture report (format ``toolkit-capture-report-v1``); ``started`` is the
     ``time.perf_counter()`` the capture began at (for the timings per photo)."""
     det, posed, lay, im = parts.detected, parts.posed, parts.layout, parts.images
-    errors = [f.pose.error_px for f in posed.frames]
+    errors = [f.pose.error_px for f in posed.frames if np.isfinite(f.pose.error_px)] or [float("nan")]
     return {
         "format": "toolkit-capture-report-v1",
         "conventions": _conventions(tag),
@@ -225,7 +230,7 @@ def capture_report(parts: CaptureParts, tag: TagSettings, split: SplitSettings, 
         "n_test": int(split.n_test),
         "frames": _frame_reports(posed, lay),
         "skipped": posed.skipped,
-        "reprojection_error_px": {"mean": round(float(np.mean(errors)), 4), "max": round(float(np.max(errors)), 4)},
+        "reprojection_error_px": {"mean": _rounded(np.mean(errors), 4), "max": _rounded(np.max(errors), 4)},
         "coverage": {k: v for k, v in lay.coverage.items() if k not in ("azimuth_deg", "elevation_deg")},
         "center": list(split.center),
         "near": float(lay.near),

@@ -4,7 +4,8 @@ groups checked when they are made, and the camera a capture starts from.
 - :class:`TagSettings`: which tag (or board) defines the world, how photos are detected and which
   poses are trusted;
 - :class:`ImageSettings`: how the photos become the dataset's images (undistortion, size);
-- :class:`SplitSettings`: the train/val split, the test orbit and the scene's extent.
+- :class:`SplitSettings`: the train/val split, the test orbit and the scene's extent;
+- :class:`PoseSettings`: where the poses come from (the tag, or structure-from-motion).
 
 Example:
     >>> TagSettings(tag_size=0.1).tag_id, ImageSettings(width=100).resolved_alpha, SplitSettings().n_test
@@ -23,7 +24,7 @@ from .._checks import (check_dict, check_in_interval, check_int_at_least, check_
 from .camera_io import load_camera
 from .detection import get_dictionary
 
-__all__ = ["TagSettings", "ImageSettings", "SplitSettings", "PhotoCamera", "photo_camera"]
+__all__ = ["TagSettings", "ImageSettings", "SplitSettings", "PoseSettings", "PhotoCamera", "photo_camera"]
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,43 @@ class SplitSettings:
         check_in_interval("val_fraction", self.val_fraction, 0.0, 1.0)
         check_nonnegative_int("n_test", self.n_test)
         object.__setattr__(self, "center", tuple(float(v) for v in np.asarray(self.center, dtype=np.float64).reshape(3)))
+
+
+@dataclass(frozen=True)
+class PoseSettings:
+    """Where a capture's poses and intrinsics come from.
+
+    Args:
+        source: ``"tag"`` (each photo posed from the tag, intrinsics from camera.json) or ``"sfm"``
+            (structure-from-motion over every photo, :mod:`toolkit.calibration.sfm`, aligned to the
+            tag's frame where the tag is seen: :mod:`toolkit.calibration.sfm_align`).
+        max_size: the photos' longer side for SfM's features; matcher: ``"auto"``, ``"exhaustive"``
+            or ``"sequential"``; camera_model: the shared camera's COLMAP model (``"OPENCV"``,
+            ``"SIMPLE_RADIAL"``, ``"RADIAL"``).
+        align: ``"corners"`` (the tag's corners triangulated in the reconstruction onto the tag's
+            known corners) or ``"centres"`` (SfM camera centres onto the tag-posed ones).
+
+    Example:
+        >>> PoseSettings(source="colmap")
+        Traceback (most recent call last):
+        ...
+        ValueError: poses must be 'tag' or 'sfm', got 'colmap'
+    """
+
+    source: str = "tag"
+    max_size: int = 1024
+    matcher: str = "auto"
+    camera_model: str = "OPENCV"
+    align: str = "corners"
+
+    def __post_init__(self):
+        for name, value, allowed in (("poses", self.source, ("tag", "sfm")),
+                                     ("matcher", self.matcher, ("auto", "exhaustive", "sequential")),
+                                     ("camera_model", self.camera_model, ("OPENCV", "SIMPLE_RADIAL", "RADIAL")),
+                                     ("align", self.align, ("corners", "centres"))):
+            if value not in allowed:
+                raise ValueError(f"{name} must be {' or '.join(repr(a) for a in allowed)}, got {value!r}")
+        check_int_at_least("max_size", self.max_size, 64)
 
 
 @dataclass(frozen=True)

@@ -148,7 +148,8 @@ def capture_command(args) -> int:
         toolkit.errors.ToolkitError: camera '/nonexistent.json' could not be read: No such file or directory
     """
     from .camera_io import load_camera
-    from .capture import capture_dataset, save_dataset, save_report
+    from .capture import ImageSettings, PoseSettings, SplitSettings, TagSettings, capture_with_settings, \
+        save_dataset, save_report
     from .photos import IMAGE_EXTENSIONS
 
     inputs = [*args.photos, args.camera, *([args.board] if args.board else [])]
@@ -166,13 +167,16 @@ def capture_command(args) -> int:
     center = args.center
     t0 = time.perf_counter()
     try:
-        data, report = capture_dataset(
-            args.photos, camera, tag_size=args.tag_size, tag_id=args.tag_id, board=board, width=args.width,
-            dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
-            crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
-            max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
-            progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
-            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
+        tag = TagSettings(tag_size=args.tag_size, tag_id=args.tag_id, dictionary=args.dictionary, board=board,
+                          max_side=args.max_side, min_sharpness=args.min_sharpness, max_error_px=args.max_error,
+                          max_error_frac=args.max_error_frac)
+        image = ImageSettings(width=args.width, crop_valid=not args.no_crop, alpha=args.alpha,
+                              undistort_images=not args.no_undistort)
+        split = SplitSettings(val_fraction=args.val_fraction, n_test=args.n_test, center=center,
+                              object_radius=args.object_radius, view_fraction=args.view_fraction)
+        poses = PoseSettings(source=args.poses, max_size=args.sfm_max_size, camera_model=args.sfm_camera_model)
+        data, report = capture_with_settings(args.photos, camera, tag, image, split, progress=not args.quiet,
+                                             poses=poses)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
@@ -185,11 +189,26 @@ def capture_command(args) -> int:
           f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
     b = report["scene_box"]["aabb"]
     print(f"  scene box [{', '.join(f'{v:.3f}' for v in b)}] ({report['scene_box']['method']})")
+    if "sfm" in report:
+        print(_sfm_summary(report["sfm"]))
     for s in report["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in report["warnings"]:
         print(f"  warning: {w}")
     return 0
+
+
+def _sfm_summary(sfm: dict) -> str:
+    """The printed line of a capture's structure-from-motion: registration, error, disagreement."""
+    line = (f"  sfm: {sfm['registered']} of {sfm['of']} photos registered ({sfm['camera_model']}, {sfm['matcher']}), "
+            f"mean reprojection error {sfm['mean_reprojection_error_px']:.2f} px at {sfm['work_size'][0]}x"
+            f"{sfm['work_size'][1]}, {sfm['n_points']} points, aligned by the tag's {sfm['alignment']['method']}")
+    check = sfm["tag_vs_sfm"]
+    if check["n"]:
+        line += (f"; tag vs SfM over {check['n']} frames: rotation median {check['rotation_deg']['median']:.2f} deg "
+                 f"(p90 {check['rotation_deg']['p90']:.2f}), position median {1000 * check['position_m']['median']:.1f} mm "
+                 f"(p90 {1000 * check['position_m']['p90']:.1f}), {len(check['flagged'])} flagged")
+    return line
 
 
 def _refined_cameras(checkpoint, ds, split):
@@ -335,6 +354,13 @@ def register(subparsers) -> None:
                    help="share of the cameras that must see a point of the scene box, in (0, 1]")
     p.add_argument("--max-side", type=int_at_least(16), default=2000)
     p.add_argument("--min-sharpness", type=nonnegative_float, default=0.1)
+    p.add_argument("--poses", choices=("tag", "sfm"), default="tag",
+                   help="tag: each photo posed from the tag (default); sfm: structure-from-motion over every photo "
+                        "(pycolmap, pip install -e \".[sfm]\"), its camera refined, aligned to the tag's frame")
+    p.add_argument("--sfm-max-size", type=int_at_least(64), default=1024,
+                   help="with --poses sfm: the photos' longer side for the features")
+    p.add_argument("--sfm-camera-model", choices=("OPENCV", "SIMPLE_RADIAL", "RADIAL"), default="OPENCV",
+                   help="with --poses sfm: the shared camera's lens model")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=capture_command)
 

@@ -34,7 +34,8 @@ __all__ = ["load_npz", "save_npz", "check_intrinsics", "unknown_keys", "KNOWN_KE
 
 SPLITS = ("train", "val", "test")
 KNOWN_KEYS = tuple(f"{kind}_{split}" for split in SPLITS for kind in ("images", "c2ws")) + (
-    "focal", "K", "near", "far", "aabb", "background_model", "view_dependence", "grid_lr_scale")
+    "focal", "K", "near", "far", "aabb", "background_model", "view_dependence", "grid_lr_scale",
+    "points_xyz", "points_rgb")
 LAYOUT = "a CS180 dataset has images_train, c2ws_train, focal, and the val/test splits"
 
 

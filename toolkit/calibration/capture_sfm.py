@@ -1,0 +1,155 @@
+"""The poses phase of a capture from structure-from-motion (``toolkit capture --poses sfm``): every
+photo reconstructed by pycolmap (:func:`~toolkit.calibration.sfm.reconstruct`), the reconstruction
+aligned to the tag's frame where the tag is seen (:func:`~toolkit.calibration.sfm_align.align_to_tag`),
+and the tag's poses checked against it (:func:`sfm_check`). The later phases (images undistorted
+with the SfM camera, splits, box, report) are :func:`~toolkit.calibration.capture.capture_dataset`'s.
+
+Frames without a usable tag keep their (aligned) SfM pose. The validation photos are chosen among
+the tag-posed frames as a tag capture chooses them, so a tag and an SfM capture of the same photos
+validate on the same photos.
+
+Example:
+    >>> same_val_split(["a", "b", "c", "d"], ["a", "c", "d"], 0.34)
+    ([0, 1, 3], [2])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .capture_poses import DetectedPhotos, Frame, PosedFrames, detect_photos, pose_frames
+from .capture_scene import split_indices
+from .capture_settings import PhotoCamera, PoseSettings, TagSettings
+from .poses import TagPose
+from .sfm import SfmReconstruction, reconstruct
+from .sfm_align import DISAGREEMENT_BOUND, align_to_tag, apply_similarity, disagreement_summary, pose_disagreement
+
+__all__ = ["SfmPoses", "sfm_poses", "sfm_check", "same_val_split"]
+
+
+@dataclass(frozen=True)
+class SfmPoses:
+    """The SfM phase's result: ``detected`` (the tag detections), ``tag_posed`` (the tag's
+    :class:`~toolkit.calibration.capture_poses.PosedFrames`, None when no photo has a usable tag),
+    ``posed`` (every registered photo, its pose the aligned SfM one), ``recon`` (the reconstruction),
+    ``similarity`` (reconstruction -> tag frame) with the ``method`` used, and ``check`` (:func:`sfm_check`)."""
+
+    detected: DetectedPhotos
+    tag_posed: PosedFrames | None
+    posed: PosedFrames
+    recon: SfmReconstruction
+    similarity: object
+    method: str
+    check: dict
+
+
+def same_val_split(names, tag_names, val_fraction: float) -> tuple:
+    """``(train, val)`` indices into ``names`` with val the photos a tag capture of ``tag_names``
+    validates on (:func:`~toolkit.calibration.capture_scene.split_indices` over them); without tag
+    names, the split of ``names`` itself."""
+    names = list(names)
+    if not tag_names:
+        return split_indices(len(names), val_fraction)
+    _, tag_val = split_indices(len(tag_names), val_fraction)
+    val_names = {tag_names[i] for i in tag_val}
+    val = [i for i, n in enumerate(names) if n in val_names]
+    return [i for i in range(len(names)) if i not in set(val)], val
+
+
+def sfm_check(tag_frames, names, c2ws, bound: dict = DISAGREEMENT_BOUND) -> dict:
+    """Per frame posed both ways, the tag-vs-SfM disagreement: ``{"per_frame": {name: {...}},
+    **summary}`` (:func:`~toolkit.calibration.sfm_align.disagreement_summary`).
+
+    Example:
+        >>> sfm_check([], ["a"], np.eye(4)[None])["n"]
+        0
+    """
+    index = {n: i for i, n in enumerate(names)}
+    both = [f for f in tag_frames if f.file in index]
+    if not both:
+        return {"per_frame": {}, **disagreement_summary([], [], bound)}
+    rot, pos = pose_disagreement(np.stack([f.pose.c2w for f in both]), np.stack([c2ws[index[f.file]] for f in both]))
+    summary = disagreement_summary(rot, pos, bound)
+    flagged = set(summary["flagged"])
+    per = {f.file: {"rotation_deg": round(float(rot[i]), 3), "position_m": round(float(pos[i]), 5),
+                    "flagged": i in flagged} for i, f in enumerate(both)}
+    summary["flagged"] = [both[i].file for i in summary["flagged"]]
+    return {"per_frame": per, **summary}
+
+
+def _tag_poses(detected: DetectedPhotos, tag: TagSettings) -> PosedFrames | None:
+    """The tag's posed frames, or None when no photo has a usable tag."""
+    if not detected.records:
+        return None
+    try:
+        return pose_frames(detected, tag)
+    except ValueError:
+        return None
+
+
+def _sfm_frames(recon: SfmReconstruction, c2ws, detected: DetectedPhotos, tag_posed) -> list:
+    """A :class:`~toolkit.calibration.capture_poses.Frame` per registered photo, its pose the
+    aligned SfM one (the tag pose's reprojection error kept where the tag posed it)."""
+    by_file = {r["file"]: r for r in detected.records}
+    tag_by_file = {f.file: f for f in (tag_posed.frames if tag_posed is not None else [])}
+    path_of = {p.split("/")[-1]: p for p in detected.paths}
+    frames = []
+    for name, c2w in zip(recon.registered, c2ws):
+        tf = tag_by_file.get(name)
+        record = by_file.get(name, {"file": name, "path": path_of[name], "sharpness": None, "detections": []})
+        pose = TagPose(w2c=np.linalg.inv(c2w), c2w=c2w, error_px=tf.pose.error_px if tf else float("nan"),
+                       alt_error_px=float("inf"))
+        frames.append(Frame(record=record, pose=pose, tag_side_px=tf.tag_side_px if tf else float("nan"),
+                            n_tags=tf.n_tags if tf else 0))
+    return frames
+
+
+def sfm_poses(paths, camera: PhotoCamera, tag: TagSettings, poses: PoseSettings, progress: bool = False) -> SfmPoses:
+    """Detect the tag, reconstruct every photo, align the reconstruction to the tag's frame and
+    compare the poses (see the module docstring).
+
+    Raises:
+        ToolkitError: pycolmap missing, the reconstruction failed or split (photos named).
+        ValueError: no photo posed by the tag and SfM both, to align them.
+    """
+    detected = detect_photos(paths, camera, tag, progress=progress)
+    tag_posed = _tag_poses(detected, tag)
+    recon = reconstruct(paths, detected.camera if detected.size else camera, max_size=poses.max_size,
+                        matcher=poses.matcher, camera_model=poses.camera_model, progress=progress)
+    if tag_posed is None:
+        raise ValueError(f"photos: the tag was not posed in any photo; structure-from-motion registered "
+                         f"{len(recon.registered)} photos but has no tag to fix the scale and the world frame")
+    tag_c2ws = {f.file: f.pose.c2w for f in tag_posed.frames}
+    corners = {f.file: f.record["detections"][0].corners for f in tag_posed.frames} if tag.board is None else {}
+    sim, method = align_to_tag(recon, tag_c2ws, corners, tag.tag_size or 1.0,
+                               method=poses.align if tag.board is None else "centres")
+    c2ws = apply_similarity(sim, recon.c2ws)
+    frames = _sfm_frames(recon, c2ws, detected, tag_posed)
+    skipped = [{"file": n, "reason": "not registered by structure-from-motion"} for n in recon.unregistered]
+    posed = PosedFrames(frames=frames, skipped=skipped, floor_px=tag_posed.floor_px, seconds=sum(recon.seconds.values()))
+    check = sfm_check(tag_posed.frames, recon.registered, c2ws)
+    return SfmPoses(detected=detected, tag_posed=tag_posed, posed=posed, recon=recon, similarity=sim,
+                    method=method, check=check)
+
+
+def sfm_layout_split(layout, sp: SfmPoses, val_fraction: float):
+    """``layout`` with the train/val split of :func:`same_val_split` (the tag capture's val photos)."""
+    names = [f.file for f in sp.posed.frames]
+    tag_names = [f.file for f in sp.tag_posed.frames] if sp.tag_posed is not None else []
+    train, val = same_val_split(names, tag_names, val_fraction)
+    return replace(layout, train=train, val=val)
+
+
+def sfm_report_entry(sp: SfmPoses) -> dict:
+    """The report's ``sfm`` entry: the reconstruction, the alignment and the tag-vs-SfM check."""
+    r = sp.recon
+    return {"registered": len(r.registered), "of": len(r.registered) + len(r.unregistered),
+            "unregistered": list(r.unregistered), "camera_model": r.camera_model, "matcher": r.matcher,
+            "work_size": list(r.work_size), "mean_reprojection_error_px": round(r.reprojection_error_px, 4),
+            "K_photo": np.round(r.K, 4).tolist(), "dist": np.round(r.dist, 6).tolist(),
+            "n_points": int(len(r.points_xyz)), "seconds": dict(r.seconds),
+            "alignment": {"method": sp.method, "scale": float(sp.similarity.scale), "rms": float(sp.similarity.rms),
+                          "inliers": int(np.sum(sp.similarity.inliers))},
+            "tag_vs_sfm": sp.check}
