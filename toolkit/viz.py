@@ -263,8 +263,9 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
                   with_images: bool = True, tag_corners=None, seed: int = 0, **kwargs):
     """A :func:`build_scene` of a loaded dataset (``toolkit.data.load_dataset``): its cameras, their
     images, ``n_rays`` random rays through the split's pixels with ``n_points`` samples each
-    between near and far (coloured by the pixel they come from), the dataset's scene box
-    (``dataset.aabb``) when it has one, and optionally a tag.
+    between near and far (coloured by the pixel they come from), the dataset's sparse points
+    (``dataset.sparse_points``, structure-from-motion's) and scene box (``dataset.aabb``) when it
+    has them, and optionally a tag.
 
     Example:
         >>> import torch
@@ -297,7 +298,13 @@ def dataset_scene(dataset, split: str = "train", n_rays: int = 64, n_points: int
     if images is not None:
         col = sp.images[idx][ci, uv[:, 1].long(), uv[:, 0].long()].detach().cpu().double()
         pcol = col[:, None].expand(-1, n_points, 3).reshape(-1, 3).numpy()
+    pts = pts.reshape(-1, 3).numpy()
+    sparse = getattr(dataset, "sparse_points", None)
+    if sparse is not None:  # structure-from-motion points, in their colours
+        pcol = np.full(pts.shape, 0.5) if pcol is None else pcol
+        pts = np.concatenate([pts, np.asarray(sparse[0], dtype=np.float64)])
+        pcol = np.concatenate([pcol, np.asarray(sparse[1], dtype=np.float64) / 255.0])
     return build_scene(c2w.numpy(), K.numpy(), H, W, images=images, ray_origins=o.numpy(), ray_dirs=d.numpy(),
-                       ray_length=float(dataset.far), points=pts.reshape(-1, 3).numpy(), point_colors=pcol,
+                       ray_length=float(dataset.far), points=pts, point_colors=pcol,
                        tag_corners=tag_corners, ground_plane=tag_corners is not None,
                        aabb=getattr(dataset, "aabb", None), **kwargs)

@@ -100,7 +100,8 @@ def require_pycolmap():
 
 def exif_focal_px(path, size) -> float | None:
     """The focal length in pixels of a photo of ``size`` ``(W, H)`` from its EXIF 35 mm-equivalent
-    focal (a 36 mm wide frame across the longer side), or None when the photo has none.
+    focal (the 43.27 mm diagonal of a 36 x 24 mm frame across the photo's diagonal), or None when the
+    photo has none.
 
     Example:
         >>> import tempfile, imageio.v3 as iio
@@ -118,7 +119,7 @@ def exif_focal_px(path, size) -> float | None:
     f35 = exif.get(0xA405)  # FocalLengthIn35mmFilm
     if not f35:
         return None
-    return float(f35) / 36.0 * max(size)
+    return float(f35) / 43.27 * float(np.hypot(*size))
 
 
 def colmap_params(model: str, K, dist) -> list:
@@ -255,6 +256,8 @@ def _map(pycolmap, db: str, folder: str, out: str, name_of: dict) -> object:
     """Incremental mapping: the one reconstruction, or the error naming the pieces / the failure."""
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = 0
+    # COLMAP drops models under 10 photos; a capture of a few photos keeps a model of a third of them
+    options.min_model_size = min(10, max(3, len(name_of) // 3))
     models = pycolmap.incremental_mapping(db, folder, out, options=options)
     if not models:
         raise ToolkitError(f"photos: structure-from-motion found no reconstruction from the {len(name_of)} "

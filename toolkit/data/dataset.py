@@ -107,6 +107,7 @@ class SceneDataset:
     background_model: Optional[str] = None
     view_dependence: Optional[bool] = None
     grid_lr_scale: Optional[float] = None
+    sparse_points: Optional[tuple] = None
     source: str = ""
     extras: dict = field(default_factory=dict)
 

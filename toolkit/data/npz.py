@@ -30,7 +30,7 @@ from .dataset import SceneDataset, Split
 from .images import to_rgb, to_unit_float
 from .npz_headers import check_npz_sizes, npz_members
 
-__all__ = ["load_npz", "save_npz", "check_intrinsics", "unknown_keys", "KNOWN_KEYS"]
+__all__ = ["load_npz", "save_npz", "check_intrinsics", "unknown_keys", "sparse_points", "KNOWN_KEYS"]
 
 SPLITS = ("train", "val", "test")
 KNOWN_KEYS = tuple(f"{kind}_{split}" for split in SPLITS for kind in ("images", "c2ws")) + (
@@ -85,6 +85,31 @@ def unknown_keys(keys) -> dict:
     """
     absent = [k for k in KNOWN_KEYS if k not in keys]
     return {k: next(iter(difflib.get_close_matches(k, absent, n=1)), None) for k in sorted(keys) if k not in KNOWN_KEYS}
+
+
+def sparse_points(path, data, keys) -> tuple | None:
+    """``(xyz (P, 3) float32, rgb (P, 3) uint8)`` of a dataset's ``points_xyz`` / ``points_rgb``
+    (structure-from-motion points; grey without colours), or None without ``points_xyz``.
+
+    Example:
+        >>> xyz, rgb = sparse_points("d.npz", {"points_xyz": np.zeros((2, 3))}, {"points_xyz"})
+        >>> xyz.shape, rgb[0].tolist()
+        ((2, 3), [128, 128, 128])
+        >>> sparse_points("d.npz", {"points_xyz": np.zeros(4)}, {"points_xyz"})
+        Traceback (most recent call last):
+        ...
+        toolkit.errors.ToolkitError: d.npz: points_xyz must be (P, 3) finite numbers, got shape (4,)
+    """
+    if "points_xyz" not in keys:
+        return None
+    xyz = np.asarray(data["points_xyz"])
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.dtype.kind not in "iuf" or not np.isfinite(xyz).all():
+        raise ToolkitError(f"{path}: points_xyz must be (P, 3) finite numbers, got shape {xyz.shape}")
+    rgb = np.asarray(data["points_rgb"]) if "points_rgb" in keys else np.full(xyz.shape, 128, np.uint8)
+    if rgb.shape != xyz.shape or rgb.dtype != np.uint8:
+        raise ToolkitError(f"{path}: points_rgb must be (P, 3) uint8 like points_xyz {xyz.shape}, got "
+                           f"{rgb.shape} {rgb.dtype}")
+    return xyz.astype(np.float32), rgb
 
 
 def _open(path: Path) -> tuple:
@@ -251,7 +276,8 @@ def load_npz(path, near: float | None = None, far: float | None = None) -> Scene
             raise ToolkitError(f"{path}: {e}") from None
     ds = SceneDataset(train=split("train"), val=split("val"), test=split("test"), near=n, far=f, aabb=aabb,
                       background_model=background_model, view_dependence=view_dependence,
-                      grid_lr_scale=grid_lr_scale, source=str(path))
+                      grid_lr_scale=grid_lr_scale, sparse_points=sparse_points(path, data, keys),
+                      source=str(path))
     for note in notes:  # once the file loaded: a refused file gets its one error line only
         print(f"warning: {note}", file=sys.stderr)
     return ds
