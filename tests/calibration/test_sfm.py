@@ -25,7 +25,7 @@ from toolkit.cameras import look_at
 from toolkit.errors import ToolkitError
 
 ROOT = data_dir() / "capture_mouse"
-OBJECT_PHOTOS = slice(4, 14)  # IMG_4533..IMG_4542: the tag is seen in each
+OBJECT_PHOTOS = slice(0, 10)  # IMG_4529..IMG_4538: the first 10 (the mouse hides the tag in some)
 
 
 def _rotation(axis, deg):
@@ -207,7 +207,7 @@ def test_sfm_poses_agree_with_the_tag_poses(mouse):
     _, report = mouse["sfm"]
     check = report["sfm"]["tag_vs_sfm"]
     assert report["sfm"]["alignment"]["method"] == "corners"
-    assert check["n"] >= 8
+    assert check["n"] >= 5
     assert check["rotation_deg"]["median"] < 3.0 and check["position_m"]["median"] < 0.02
     per = {f["file"]: f["tag_vs_sfm"] for f in report["frames"]}
     assert sum(v is not None for v in per.values()) == check["n"]

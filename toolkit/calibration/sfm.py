@@ -196,7 +196,9 @@ def _seed_camera(camera: PhotoCamera | None, first_path, full, work, model: str)
         K[0] *= full[0] / camera.size[0]
         K[1] *= full[1] / camera.size[1]
         K[:2] *= s
-        return colmap_params(model, K, camera.dist), "camera.json"
+        # K only: a calibration's distortion may fold inside the frame, which can stop the mapping
+        # from initialising; the bundle adjustment fits the distortion from zero
+        return colmap_params(model, K, np.zeros(5)), "camera.json (K)"
     f = exif_focal_px(first_path, full)
     source = "EXIF" if f is not None else "default (1.2 x the longer side)"
     f = (f if f is not None else 1.2 * max(full)) * s
@@ -262,9 +264,12 @@ def _map(pycolmap, db: str, folder: str, out: str, name_of: dict) -> object:
     if not models:
         raise ToolkitError(f"photos: structure-from-motion found no reconstruction from the {len(name_of)} "
                            "photos (too few shared features: more overlap between photos, more texture)")
-    if len(models) > 1:
-        raise _pieces_error(models, name_of)
-    return next(iter(models.values()))
+    models = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    inside = {models[0].image(i).name for i in models[0].reg_image_ids()}
+    outside = {m.image(i).name for m in models[1:] for i in m.reg_image_ids()} - inside
+    if outside:  # other models hold photos the largest lacks: pieces (overlapping leftovers are not)
+        raise _pieces_error({i: m for i, m in enumerate(models)}, name_of)
+    return models[0]
 
 
 def reconstruct(paths, camera: PhotoCamera | None = None, max_size: int = 1024, matcher: str = "auto",
