@@ -19,6 +19,10 @@
 8. the dataset's arrays and the report (:func:`~.capture_report.dataset_arrays`,
    :func:`~.capture_report.capture_report`).
 
+With ``calibration_photos`` (``--refine-intrinsics``), phase 3 runs twice: the camera's intrinsics are
+refined over the calibration photos and the first poses' tags in between
+(:func:`~.refine_intrinsics.refine_capture_camera`), and the photos posed again with them.
+
 The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
@@ -35,6 +39,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -44,10 +49,12 @@ from .capture_images import package_images
 from .capture_poses import detect_photos, pose_frames, repair_flips
 from .capture_report import GL_FLIP, CaptureParts, capture_report, capture_warnings, dataset_arrays
 from .capture_scene import coverage, lay_out_scene, near_far, scene_box, split_indices
+from .camera_io import load_camera
 from .capture_settings import ImageSettings, SplitSettings, TagSettings, photo_camera
 from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
+from .refine_intrinsics import refine_capture_camera
 
 __all__ = ["capture_dataset", "capture_with_settings", "TagSettings", "ImageSettings", "SplitSettings",
            "save_dataset", "save_report",
@@ -67,7 +74,7 @@ def capture_dataset(
     crop_valid: bool = True,
     center=(0.0, 0.0, 0.0),
     object_radius: float | None = None,
-    max_error_px: float = 2.0,
+    max_error_px: float | None = None,
     max_side: int | None = 2000,
     min_sharpness: float = 0.1,
     min_frames: int = 20,
@@ -75,10 +82,11 @@ def capture_dataset(
     progress: bool = False,
     alpha: float | None = None,
     undistort_images: bool = True,
-    max_error_frac: float = 0.015,
+    max_error_frac: float | None = None,
     view_fraction: float = 0.8,
     oversample: float = 8.0,
     board: dict | None = None,
+    calibration_photos=None,
 ) -> tuple:
     """Build a CS180-layout dataset from object photos (see the module docstring for the keys).
 
@@ -88,6 +96,10 @@ def capture_dataset(
             or the path of a camera.json. Photos of another resolution with the same aspect ratio
             use K scaled to theirs.
         progress: show a progress bar over the photos' detection.
+        calibration_photos: the photos ``camera`` was calibrated from (files and/or folders): its
+            intrinsics are refined over them and the object photos' tags in one bundle adjustment
+            and the photos posed again with the result (``toolkit capture --refine-intrinsics``;
+            :func:`~toolkit.calibration.refine_intrinsics.refine_capture_camera`). None: camera as given.
         The others are the fields of the settings groups, documented there: :class:`TagSettings`
         (``tag_size``, ``tag_id``, ``dictionary``, ``board``, ``max_side``, ``min_sharpness``,
         ``max_error_px``, ``max_error_frac``, ``fix_flips``), :class:`ImageSettings` (``width``,
@@ -115,11 +127,27 @@ def capture_dataset(
                           oversample=oversample)
     split = SplitSettings(val_fraction=val_fraction, n_test=n_test, center=center, object_radius=object_radius,
                           view_fraction=view_fraction, min_frames=min_frames)
-    return capture_with_settings(photos, camera, tag, image, split, progress=progress)
+    return capture_with_settings(photos, camera, tag, image, split, progress=progress,
+                                 calibration_photos=calibration_photos)
+
+
+def _refined(camera: dict, calibration_photos, detected, tag: TagSettings, progress: bool) -> tuple:
+    """``(detected, posed, report entry)``: the photos posed again with the intrinsics refined over
+    the calibration photos and the first poses' tags; the entry gains the re-posed tags' RMS."""
+    posed = pose_frames(detected, tag)
+    cam, entry = refine_capture_camera(camera, calibration_photos, detected, posed.frames, tag, progress=progress)
+    detected = replace(detected, camera=cam)
+    reposed = pose_frames(detected, tag)
+    scale = float(camera["image_size"][0]) / float(detected.size[0])
+    entry.update(object_tag_rms_after_px=round(float(np.sqrt(np.mean([(scale * f.pose.error_px) ** 2
+                                                                       for f in reposed.frames]))), 4),
+                 n_frames_before=len(posed.frames), n_frames_after=len(reposed.frames))
+    return detected, reposed, entry
 
 
 def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings = ImageSettings(),
-                          split: SplitSettings = SplitSettings(), progress: bool = False) -> tuple:
+                          split: SplitSettings = SplitSettings(), progress: bool = False,
+                          calibration_photos=None) -> tuple:
     """:func:`capture_dataset` with its settings in their groups: ``(data, report)``.
 
     Example:
@@ -130,16 +158,25 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
         ValueError: photos: no image files given
     """
     started = time.perf_counter()
-    camera = photo_camera(camera)
+    raw_camera = load_camera(camera) if isinstance(camera, (str, os.PathLike)) else camera
+    camera = photo_camera(raw_camera)
     paths = check_not_empty("photos", list_images(photos), "no image files given")
     detected = detect_photos(paths, camera, tag, progress=progress)
-    posed = repair_flips(pose_frames(detected, tag), tag, detected.camera)
+    refined = None
+    if calibration_photos is not None:
+        detected, posed, refined = _refined(raw_camera, calibration_photos, detected, tag, progress)
+    else:
+        posed = pose_frames(detected, tag)
+    posed = repair_flips(posed, tag, detected.camera)
     images = package_images(posed.frames, detected.camera, image)
     layout = lay_out_scene(np.stack([f.pose.c2w for f in posed.frames]), images.K, *images.size, split)
     agreement = exposure_check(images.images, layout.c2ws, images.K, layout.box["aabb"])
     parts = CaptureParts(detected=detected, posed=posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
-    return dataset_arrays(parts), capture_report(parts, tag, split, warnings, started)
+    report = capture_report(parts, tag, split, warnings, started)
+    if refined is not None:
+        report["refined_intrinsics"] = refined
+    return dataset_arrays(parts), report
 
 
 def save_dataset(path: str | os.PathLike, data: dict) -> None:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -28,6 +28,19 @@ from .photos import common_size, detect_in_photos
 from .poses import TagPose, correct_flips, solve_board_pose, solve_tag_pose
 
 __all__ = ["DetectedPhotos", "Frame", "PosedFrames", "detect_photos", "pose_frames", "repair_flips"]
+
+#: The bar's floor is this many times the calibration's reprojection RMS per corner (scaled to the
+#: photos' size): a 4-corner pose leaves 2 of its 8 coordinates as residual, so its RMS under the
+#: calibration's corner noise alone stays far below it.
+NOISE_FACTOR = 3.0
+#: The bar's share of the tag's side is the median of the frames' reprojection RMS over their tag's
+#: side plus this many robust standard deviations (1.4826 x the median absolute deviation).
+SPREAD_K = 5.0
+#: Below this many solved frames the spread is not measured and the share is :data:`DEFAULT_FRACTION`.
+MIN_SPREAD_FRAMES = 5
+#: The floor (px at 1000+ px photos, scaled down for smaller ones) when the camera records no RMS.
+DEFAULT_FLOOR_PX = 2.0
+DEFAULT_FRACTION = 0.015
 
 
 @dataclass(frozen=True)
@@ -65,14 +78,17 @@ class Frame:
 @dataclass(frozen=True)
 class PosedFrames:
     """The posed ``frames`` in capture order, every photo ``skipped`` so far (in capture order),
-    ``floor_px`` (the reprojection bar's floor at the photos' size), ``seconds`` (posing), and the
-    files whose flipped pose was replaced (``flipped``, by :func:`repair_flips`)."""
+    ``floor_px`` (the reprojection bar's floor at the photos' size), ``seconds`` (posing), the
+    files whose flipped pose was replaced (``flipped``, by :func:`repair_flips`), the bar's share of
+    the tag's side (``fraction_of_side``) and ``rule`` (both terms and where they come from)."""
 
     frames: list
     skipped: list
     floor_px: float
     seconds: float
     flipped: tuple = ()
+    fraction_of_side: float = DEFAULT_FRACTION
+    rule: dict = field(default_factory=dict)
 
 
 def _camera_at_size(camera: PhotoCamera, size, records, skipped) -> tuple:
@@ -84,7 +100,8 @@ def _camera_at_size(camera: PhotoCamera, size, records, skipped) -> tuple:
     if abs(size[0] / size[1] - cam_w / cam_h) < 1e-3:
         K = camera.K.copy()
         K[:2] *= size[0] / cam_w
-        return PhotoCamera(K=K, dist=camera.dist, size=tuple(size)), records
+        rms = None if camera.rms_px is None else camera.rms_px * size[0] / cam_w
+        return PhotoCamera(K=K, dist=camera.dist, size=tuple(size), rms_px=rms), records
     for r in records:
         skipped.append({"file": r["file"], "reason": f"image size {size[0]}x{size[1]} does not match the "
                                                      f"camera's {cam_w}x{cam_h} (other aspect ratio / rotated)"})
@@ -119,6 +136,33 @@ def _solve_pose(record, tag: TagSettings, camera: PhotoCamera) -> TagPose:
     return solve_tag_pose(dets[0].corners, camera.K, camera.dist, float(tag.tag_size))
 
 
+
+
+def _bar_rule(solved, tag: TagSettings, camera: PhotoCamera, size) -> dict:
+    """The reprojection bar ``max(floor_px, fraction_of_tag_side x side)`` and where each term comes
+    from: the floor from ``--max-error``, else the camera's corner noise (:data:`NOISE_FACTOR` x its
+    calibration RMS), else :data:`DEFAULT_FLOOR_PX`; the share from ``--max-error-frac``, else the
+    spread of this capture's own relative errors (``median + SPREAD_K x 1.4826 x MAD`` of RMS / side)."""
+    scale = min(1.0, max(size) / 1000.0) if size is not None else 1.0
+    if tag.max_error_px is not None:
+        floor, floor_from = tag.max_error_px * scale, "--max-error"
+    elif camera.rms_px is not None:
+        floor, floor_from = NOISE_FACTOR * camera.rms_px, f"{NOISE_FACTOR:g} x the calibration's RMS per corner"
+    else:
+        floor, floor_from = DEFAULT_FLOOR_PX * scale, "default (the camera records no calibration RMS)"
+    rho = np.array([pose.error_px / side for _, pose, side, _ in solved if pose.c2w[2, 3] > 0])
+    if tag.max_error_frac is not None:
+        frac, frac_from = tag.max_error_frac, "--max-error-frac"
+    elif len(rho) >= MIN_SPREAD_FRAMES:
+        med = float(np.median(rho))
+        frac = med + SPREAD_K * 1.4826 * float(np.median(np.abs(rho - med)))
+        frac_from = f"median + {SPREAD_K:g} x 1.4826 x MAD of the {len(rho)} frames' RMS / tag side"
+    else:
+        frac, frac_from = DEFAULT_FRACTION, f"default (fewer than {MIN_SPREAD_FRAMES} frames to measure a spread)"
+    return {"floor_px": float(floor), "fraction_of_tag_side": float(frac), "floor_from": floor_from,
+            "fraction_from": frac_from}
+
+
 def _rejection(pose: TagPose, n_tags: int, side_px: float, floor_px: float, frac: float) -> str | None:
     """Why a pose cannot be right (its reprojection error is over the bar, or the camera is below
     the tag's plane), or None."""
@@ -126,7 +170,7 @@ def _rejection(pose: TagPose, n_tags: int, side_px: float, floor_px: float, frac
     if pose.error_px > bar:
         what = f"the {n_tags} tags' corners" if n_tags > 1 else "the tag"
         return (f"reprojection error of {what} {pose.error_px:.2f} px > {bar:.2f} px (max({floor_px:.2f} px, "
-                f"{frac:g} x the tag's {side_px:.0f} px side): misdetected, blurred or bent tag)")
+                f"{frac:.3g} x the tag's {side_px:.0f} px side): misdetected, blurred or bent tag)")
     if pose.c2w[2, 3] <= 0:
         return "camera below the tag's plane (flipped pose)"
     return None
@@ -141,8 +185,12 @@ def _none_usable(skipped, n_photos: int, tag: TagSettings) -> str:
 
 def pose_frames(detected: DetectedPhotos, tag: TagSettings) -> PosedFrames:
     """Pose every detected photo and keep the poses that can be right: reprojection RMS within
-    ``max(floor, tag.max_error_frac x the tag's side)`` (the floor: ``tag.max_error_px``, scaled
-    down for photos under 1000 px) and the camera above the tag's plane.
+    ``max(floor, fraction x the tag's side)`` and the camera above the tag's plane. The floor is
+    the camera's own corner noise (:data:`NOISE_FACTOR` x its calibration RMS at the photos' size;
+    ``tag.max_error_px``, scaled down for photos under 1000 px, when given), the fraction the spread
+    of this capture's own errors relative to the tag's side (``median + SPREAD_K x 1.4826 x MAD``;
+    ``tag.max_error_frac`` when given): a noisier camera, a bent tag or a lens model that fits the
+    photos worse widen the bar by as much as they raise every frame's error, a misdetection stands out.
 
     Raises:
         ValueError: no photo could be posed (with every photo's reason).
@@ -157,28 +205,28 @@ def pose_frames(detected: DetectedPhotos, tag: TagSettings) -> PosedFrames:
         ValueError: photos: no usable photo among 1 (tag 0 of DICT_4X4_50): a.jpg: blurry
     """
     t0 = time.perf_counter()
-    size = detected.size
-    floor_px = tag.max_error_px * (min(1.0, max(size) / 1000.0) if size is not None else 1.0)
-    frames, skipped = [], list(detected.skipped)
+    frames, skipped, solved = [], list(detected.skipped), []
     for r in detected.records:
         dets = r["detections"]
-        side_px = float(np.median([det.side_px() for det in dets]))
         try:
-            pose = _solve_pose(r, tag, detected.camera)
+            solved.append((r, _solve_pose(r, tag, detected.camera), float(np.median([d.side_px() for d in dets])),
+                           len(dets)))
         except ValueError as exc:
             skipped.append({"file": r["file"], "reason": f"pose failed: {exc}"})
-            continue
-        reason = _rejection(pose, len(dets), side_px, floor_px, tag.max_error_frac)
+    rule = _bar_rule(solved, tag, detected.camera, detected.size)
+    for r, pose, side_px, n_tags in solved:
+        reason = _rejection(pose, n_tags, side_px, rule["floor_px"], rule["fraction_of_tag_side"])
         if reason is not None:
             skipped.append({"file": r["file"], "reason": reason})
             continue
-        frames.append(Frame(record=r, pose=pose, tag_side_px=side_px, n_tags=len(dets)))
+        frames.append(Frame(record=r, pose=pose, tag_side_px=side_px, n_tags=n_tags))
     seconds = time.perf_counter() - t0
     order = {os.path.basename(p): i for i, p in enumerate(detected.paths)}
     skipped.sort(key=lambda s: order.get(s["file"], 0))
     check_not_empty("photos", frames, _none_usable(skipped, len(detected.paths), tag))
     frames.sort(key=lambda f: order[f.file])
-    return PosedFrames(frames=frames, skipped=skipped, floor_px=floor_px, seconds=seconds)
+    return PosedFrames(frames=frames, skipped=skipped, floor_px=rule["floor_px"], seconds=seconds,
+                       fraction_of_side=rule["fraction_of_tag_side"], rule=rule)
 
 
 def repair_flips(posed: PosedFrames, tag: TagSettings, camera: PhotoCamera) -> PosedFrames:
@@ -195,7 +243,7 @@ def repair_flips(posed: PosedFrames, tag: TagSettings, camera: PhotoCamera) -> P
     if not tag.fix_flips or tag.board is not None:
         return posed
     frames = posed.frames
-    bar = max(posed.floor_px, tag.max_error_frac * float(np.median([f.tag_side_px for f in frames])))
+    bar = max(posed.floor_px, posed.fraction_of_side * float(np.median([f.tag_side_px for f in frames])))
     new_poses, idx = correct_flips([f.pose for f in frames], [f.record["detections"][0].corners for f in frames],
                                    camera.K, camera.dist, float(tag.tag_size), bar)
     fixed = list(frames)

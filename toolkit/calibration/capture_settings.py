@@ -40,9 +40,12 @@ class TagSettings:
         max_side, min_sharpness: detection on a copy downscaled to this longer side; photos whose
             tags are blurrier are skipped (:func:`~toolkit.calibration.photos.detect_in_photos`).
         max_error_px, max_error_frac: skip frames whose tag reprojection RMS exceeds
-            ``max(max_error_px x s, max_error_frac x the tag's side in pixels)``, ``s = min(1, longer
-            photo side / 1000)`` (misdetections; a calibration's residual model error grows with the
-            tag's size in the image, so the bar does too).
+            ``max(floor, fraction x the tag's side in pixels)`` (misdetections; a calibration's
+            residual model error grows with the tag's size in the image, so the bar does too). None
+            (default): both terms from the capture's own corner noise
+            (:func:`~toolkit.calibration.capture_poses.pose_frames`: the floor from the calibration's
+            RMS, the fraction from the spread of the frames' errors); a number fixes the term: the
+            floor ``max_error_px x s``, ``s = min(1, longer photo side / 1000)``, the fraction ``max_error_frac``.
         fix_flips: replace a frame's pose by IPPE's mirrored solution when that one agrees with the
             neighbouring frames and the chosen one does not (see :func:`~toolkit.calibration.poses.correct_flips`;
             single-tag poses only).
@@ -60,8 +63,8 @@ class TagSettings:
     board: dict | None = None
     max_side: int | None = 2000
     min_sharpness: float = 0.1
-    max_error_px: float = 2.0
-    max_error_frac: float = 0.015
+    max_error_px: float | None = None
+    max_error_frac: float | None = None
     fix_flips: bool = True
 
     def __post_init__(self):
@@ -70,6 +73,9 @@ class TagSettings:
         else:
             check_positive_number("tag_size", self.tag_size)
         check_nonnegative_int("tag_id", self.tag_id)
+        for name in ("max_error_px", "max_error_frac"):
+            if getattr(self, name) is not None:
+                check_positive_number(name, getattr(self, name))
         get_dictionary(self.dictionary)
 
     @property
@@ -151,11 +157,14 @@ class SplitSettings:
 @dataclass(frozen=True)
 class PhotoCamera:
     """A calibrated camera as a capture uses it: ``K`` (3, 3) float64 (toolkit convention),
-    ``dist`` (OpenCV coefficients, flat float64), ``size`` ``(W, H)`` of the photos it describes."""
+    ``dist`` (OpenCV coefficients, flat float64), ``size`` ``(W, H)`` of the photos it describes, and
+    ``rms_px`` (its calibration's reprojection RMS per corner at that size: the corner noise the
+    tag-pose bar starts from; None when the camera does not record it)."""
 
     K: np.ndarray
     dist: np.ndarray
     size: tuple
+    rms_px: float | None = None
 
 
 def photo_camera(camera) -> PhotoCamera:
@@ -172,6 +181,8 @@ def photo_camera(camera) -> PhotoCamera:
     if isinstance(camera, (str, os.PathLike)):
         camera = load_camera(camera)
     check_dict("camera", camera, ("K", "dist", "image_size"), what="a camera.json path or a dict")
+    rms = camera.get("rms_px")
     return PhotoCamera(K=np.asarray(camera["K"], dtype=np.float64),
                        dist=np.asarray(camera["dist"], dtype=np.float64).reshape(-1),
-                       size=tuple(int(v) for v in camera["image_size"]))
+                       size=tuple(int(v) for v in camera["image_size"]),
+                       rms_px=float(rms) if isinstance(rms, (int, float)) and np.isfinite(rms) and rms > 0 else None)

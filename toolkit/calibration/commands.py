@@ -14,7 +14,8 @@ from ..arguments import (check_output_file, finite_floats, float_at_most, fracti
                          nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
 from ..errors import ToolkitError
 
-__all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "check_camera"]
+__all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "refined_camera_path",
+           "check_camera"]
 
 
 def report_path_for(out: str) -> str:
@@ -134,6 +135,48 @@ def calibrate_command(args) -> int:
     return 0
 
 
+def refined_camera_path(out: str) -> str:
+    """The refined camera ``toolkit capture --refine-intrinsics`` writes beside the dataset:
+    ``camera_refined.json`` in ``out``'s folder.
+
+    Example:
+        >>> refined_camera_path("out/dataset.npz")
+        'out/camera_refined.json'
+    """
+    return os.path.join(os.path.dirname(out), "camera_refined.json")
+
+
+def _refined_camera_path(args, inputs, rpath):
+    """Where ``--refine-intrinsics`` writes the refined camera (None without it); its flags checked."""
+    if not args.refine_intrinsics:
+        if args.calibration_photos:
+            raise ToolkitError("--calibration-photos is only used with --refine-intrinsics")
+        return None
+    if not args.calibration_photos:
+        raise ToolkitError("--refine-intrinsics needs --calibration-photos DIR (the photos camera.json was "
+                           "calibrated from)")
+    if not os.path.exists(args.calibration_photos):
+        raise ToolkitError(f"--calibration-photos {args.calibration_photos!r}: no such file or folder")
+    cpath = refined_camera_path(args.out)
+    check_output_file(cpath, (".json",), [*inputs, args.out, rpath], name="the refined camera")
+    return cpath
+
+
+def _print_refined(entry: dict, cpath: str) -> None:
+    """Write the refined camera and say what changed (K before and after, with their std)."""
+    from .camera_io import save_camera
+
+    save_camera(cpath, entry["camera"])
+    for name, K, std in (("before", entry["K_before"], entry["K_std_before"] or {}), ("refined", entry["K"], entry["K_std"])):
+        sd = {k: f" ±{std[k]:.1f}" if k in std else "" for k in ("fx", "fy", "cx", "cy")}
+        print(f"  intrinsics {name}: fx {K[0][0]:.1f}{sd['fx']} fy {K[1][1]:.1f}{sd['fy']} cx {K[0][2]:.1f}{sd['cx']} "
+              f"cy {K[1][2]:.1f}{sd['cy']} px")
+    print(f"  refined over {entry['calibration_views']} calibration and {entry['object_views']} object view(s): "
+          f"focal {100 * entry['focal_change']:+.2f} %, object tags' RMS {entry['object_tag_rms_before_px']:.2f} -> "
+          f"{entry['object_tag_rms_after_px']:.2f} px, calibration RMS {entry['rms_calibration_px']:.3f} px, "
+          f"{entry['n_frames_before']} -> {entry['n_frames_after']} frames -> {cpath}")
+
+
 def capture_command(args) -> int:
     """``toolkit capture PHOTOS --camera camera.json --tag-id 0 --tag-size M --width 200 --out dataset.npz``:
     poses, undistortion, packaging; writes the npz and ``<out>.report.json``.
@@ -151,10 +194,12 @@ def capture_command(args) -> int:
     from .capture import capture_dataset, save_dataset, save_report
     from .photos import IMAGE_EXTENSIONS
 
-    inputs = [*args.photos, args.camera, *([args.board] if args.board else [])]
+    inputs = [*args.photos, args.camera, *([args.board] if args.board else []),
+              *([args.calibration_photos] if args.calibration_photos else [])]
     check_output_file(args.out, (".npz",), inputs, reads=IMAGE_EXTENSIONS)
     rpath = args.report or report_path_for(args.out)
     check_output_file(rpath, (".json",), [*inputs, args.out], name="--report", reads=IMAGE_EXTENSIONS)
+    cpath = _refined_camera_path(args, inputs, rpath)
     try:
         camera = load_camera(args.camera)
     except ValueError as exc:
@@ -172,11 +217,14 @@ def capture_command(args) -> int:
             crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
             max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
             progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
-            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
+            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction,
+            calibration_photos=args.calibration_photos if args.refine_intrinsics else None)
     except ValueError as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
     save_report(rpath, report)
+    if cpath is not None:
+        _print_refined(report["refined_intrinsics"], cpath)
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
           f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
@@ -327,14 +375,21 @@ def register(subparsers) -> None:
     p.add_argument("--no-undistort", action="store_true", help="package the photos with their lens distortion")
     p.add_argument("--center", type=finite_floats(3), default=[0.0, 0.0, 0.0], help="x,y,z (tag frame, metres) the test orbit circles")
     p.add_argument("--object-radius", type=positive_float, help="scene radius for near/far (default 0.75 x camera distance)")
-    p.add_argument("--max-error", type=positive_float, default=2.0,
-                   help="tag reprojection RMS floor (px, for photos of 1000+ px; scaled down for smaller ones)")
-    p.add_argument("--max-error-frac", type=positive_float, default=0.015,
-                   help="skip frames whose tag reprojection RMS exceeds max(floor, this x the tag's side in px)")
+    p.add_argument("--max-error", type=positive_float, default=None,
+                   help="tag reprojection RMS floor (px, for photos of 1000+ px; scaled down for smaller ones); "
+                        "default: 3 x the calibration's RMS per corner")
+    p.add_argument("--max-error-frac", type=positive_float, default=None,
+                   help="skip frames whose tag reprojection RMS exceeds max(floor, this x the tag's side in px); "
+                        "default: the spread of this capture's errors (median + 5 x 1.4826 x MAD of RMS / side)")
     p.add_argument("--view-fraction", type=float_at_most(1.0), default=0.8,
                    help="share of the cameras that must see a point of the scene box, in (0, 1]")
     p.add_argument("--max-side", type=int_at_least(16), default=2000)
     p.add_argument("--min-sharpness", type=nonnegative_float, default=0.1)
+    p.add_argument("--refine-intrinsics", action="store_true",
+                   help="refine the focal, principal point and distortion over the calibration photos and the "
+                        "object photos' tags in one bundle adjustment (writes camera_refined.json beside --out)")
+    p.add_argument("--calibration-photos", help="with --refine-intrinsics: the folder of photos camera.json was "
+                                               "calibrated from")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=capture_command)
 
