@@ -30,9 +30,10 @@ from .poses import TagPose, correct_flips, solve_board_pose, solve_tag_pose
 __all__ = ["DetectedPhotos", "Frame", "PosedFrames", "detect_photos", "pose_frames", "repair_flips"]
 
 #: The bar's floor is this many times the calibration's reprojection RMS per corner (scaled to the
-#: photos' size): a 4-corner pose leaves 2 of its 8 coordinates as residual, so its RMS under the
-#: calibration's corner noise alone stays far below it.
-NOISE_FACTOR = 3.0
+#: photos' size). A 4-corner pose leaves 2 of its 8 coordinates as residual: under corner noise of
+#: sigma per coordinate (a calibration's RMS is about sigma x sqrt(2)) its RMS is sigma x sqrt(chi2_2) / 2,
+#: over this floor with a probability of about exp(-16).
+NOISE_FACTOR = 2.0
 #: The bar's share of the tag's side is the median of the frames' reprojection RMS over their tag's
 #: side plus this many robust standard deviations (1.4826 x the median absolute deviation).
 SPREAD_K = 5.0

@@ -377,7 +377,7 @@ def register(subparsers) -> None:
     p.add_argument("--object-radius", type=positive_float, help="scene radius for near/far (default 0.75 x camera distance)")
     p.add_argument("--max-error", type=positive_float, default=None,
                    help="tag reprojection RMS floor (px, for photos of 1000+ px; scaled down for smaller ones); "
-                        "default: 3 x the calibration's RMS per corner")
+                        "default: 2 x the calibration's RMS per corner")
     p.add_argument("--max-error-frac", type=positive_float, default=None,
                    help="skip frames whose tag reprojection RMS exceeds max(floor, this x the tag's side in px); "
                         "default: the spread of this capture's errors (median + 5 x 1.4826 x MAD of RMS / side)")

@@ -38,6 +38,9 @@ __all__ = ["CalibrationViews", "RefinedIntrinsics", "calibration_views", "object
 #: worse than ``max(OUTLIER_MIN_PX, OUTLIER_FACTOR x the median corner error)``, as ``toolkit calibrate`` does.
 OUTLIER_MIN_PX = 2.0
 OUTLIER_FACTOR = 5.0
+#: A joint fit whose focal length moved by more than this fraction of camera.json's did not converge
+#: (a seed whose distortion folds inside the frame sends the object tags' corners past the fold).
+MAX_FOCAL_CHANGE = 0.25
 
 
 @dataclass(frozen=True)
@@ -158,8 +161,12 @@ def _fit(obj, img, size, K, dist, flags):
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     o = [np.asarray(v, dtype=np.float32) for v in obj]
     p = [pixels_to_opencv(v).astype(np.float32) for v in img]
-    _, Kc, d, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(o, p, size, K_to_opencv(K).copy(),
-                                                                     dist.copy(), flags=flags, criteria=crit)
+    try:
+        _, Kc, d, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(o, p, size, K_to_opencv(K).copy(),
+                                                                         dist.copy(), flags=flags, criteria=crit)
+    except cv2.error as exc:
+        raise ValueError(f"refine-intrinsics: the joint fit failed and did not converge "
+                         f"({str(exc).strip().splitlines()[-1]})") from None
     errs = [np.linalg.norm(cv2.projectPoints(oo, r, t, Kc, d)[0].reshape(-1, 2) - pp.reshape(-1, 2), axis=1)
             for oo, pp, r, t in zip(o, p, rvecs, tvecs)]
     return Kc, np.asarray(d, dtype=np.float64).reshape(-1), np.asarray(std, dtype=np.float64).reshape(-1), errs
@@ -179,13 +186,28 @@ def _drop_outliers(views: list, errs: list) -> tuple:
     return kept, dropped
 
 
+def _check_converged(K0, K, dist, size) -> None:
+    """Refuse a joint fit that ran away: the focal moved by more than :data:`MAX_FOCAL_CHANGE`, or
+    the distortion folds inside the frame."""
+    change = float(K[0, 0] / K0[0, 0] - 1)
+    why = None
+    if not abs(change) <= MAX_FOCAL_CHANGE:
+        why = f"moved the focal length by {100 * change:+.0f} % ({K0[0, 0]:.1f} -> {K[0, 0]:.1f} px)"
+    elif not distortion_validity(K, dist, *size)["covers_frame"]:
+        why = "gave a distortion that folds back inside the frame"
+    if why:
+        raise ValueError(f"refine-intrinsics: the joint fit {why}: it did not converge (check that camera.json's "
+                         "distortion covers the frame, covers_frame); capture without --refine-intrinsics")
+
+
 def refine_intrinsics(camera: dict, calibration: CalibrationViews, objects: CalibrationViews) -> RefinedIntrinsics:
     """Refine ``camera``'s K and distortion (its ``distortion_model``'s free coefficients, seeded by
     its values) over the ``calibration`` and ``objects`` views in one bundle adjustment; tags with a
     corner over ``max(2 px, 5 x median)`` are dropped and the fit run again.
 
     Raises:
-        ValueError: fewer than 3 views in all.
+        ValueError: fewer than 3 views in all, or a fit that did not converge (the focal moved by more
+            than :data:`MAX_FOCAL_CHANGE`, or the distortion folds inside the frame).
 
     Example:
         >>> from toolkit.calibration.synthetic import project_points, random_poses
@@ -210,7 +232,9 @@ def refine_intrinsics(camera: dict, calibration: CalibrationViews, objects: Cali
     given = np.asarray(camera["dist"], dtype=np.float64).reshape(-1)[:dist0.size]
     dist0[:given.size] = given
     size = tuple(int(v) for v in camera["image_size"])
-    Kc, dist, std, errs = _fit([v[0] for v in views], [v[1] for v in views], size, np.asarray(camera["K"]), dist0, flags)
+    K0 = np.asarray(camera["K"], dtype=np.float64)
+    Kc, dist, std, errs = _fit([v[0] for v in views], [v[1] for v in views], size, K0, dist0, flags)
+    _check_converged(K0, K_from_opencv(Kc), dist[:dist0.size], size)
     views, dropped = _drop_outliers(views, errs)
     if dropped:
         Kc, dist, std, errs = _fit([v[0] for v in views], [v[1] for v in views], size, K_from_opencv(Kc), dist, flags)
@@ -219,6 +243,7 @@ def refine_intrinsics(camera: dict, calibration: CalibrationViews, objects: Cali
         e = [x for v, x in zip(views, errs) if v[3] == group]
         return float(np.sqrt(np.mean(np.concatenate(e) ** 2))) if e else float("nan")
 
+    _check_converged(K0, K_from_opencv(Kc), dist[:dist0.size], size)
     spread = intrinsics_std(std, dist0.size)
     return RefinedIntrinsics(K=K_from_opencv(Kc), dist=dist[:dist0.size], K_std=spread["K_std"],
                              dist_std=spread["dist_std"], image_size=size, model=model,
