@@ -125,7 +125,7 @@ def test_the_derived_bar_keeps_every_clean_frame_and_rejects_the_planted_ones(si
     assert sorted(s["file"] for s in posed.skipped) == ["f03.png", "f11.png", "f19.png"]
     assert all("reprojection error of the tag" in s["reason"] for s in posed.skipped)
     assert len(posed.frames) == 27
-    assert posed.floor_px == pytest.approx(2.0 * sigma * np.sqrt(2))  # the floor follows the camera's noise
+    assert posed.floor_px == pytest.approx(max(0.25, 2.0 * sigma * np.sqrt(2)))  # the floor follows the camera's noise
     assert posed.rule["fraction_from"].startswith("median + 5")
 
 

@@ -34,6 +34,9 @@ __all__ = ["DetectedPhotos", "Frame", "PosedFrames", "detect_photos", "pose_fram
 #: sigma per coordinate (a calibration's RMS is about sigma x sqrt(2)) its RMS is sigma x sqrt(chi2_2) / 2,
 #: over this floor with a probability of about exp(-16).
 NOISE_FACTOR = 2.0
+#: The noise floor never goes below this (px): a detected corner is good to about a tenth of a pixel
+#: at best, so a pose RMS under it says nothing against the pose, however clean the calibration was.
+MIN_FLOOR_PX = 0.25
 #: The bar's share of the tag's side is the median of the frames' reprojection RMS over their tag's
 #: side plus this many robust standard deviations (1.4826 x the median absolute deviation).
 SPREAD_K = 5.0
@@ -148,7 +151,8 @@ def _bar_rule(solved, tag: TagSettings, camera: PhotoCamera, size) -> dict:
     if tag.max_error_px is not None:
         floor, floor_from = tag.max_error_px * scale, "--max-error"
     elif camera.rms_px is not None:
-        floor, floor_from = NOISE_FACTOR * camera.rms_px, f"{NOISE_FACTOR:g} x the calibration's RMS per corner"
+        floor = max(MIN_FLOOR_PX, NOISE_FACTOR * camera.rms_px)
+        floor_from = f"{NOISE_FACTOR:g} x the calibration's RMS per corner (at least {MIN_FLOOR_PX:g} px)"
     else:
         floor, floor_from = DEFAULT_FLOOR_PX * scale, "default (the camera records no calibration RMS)"
     rho = np.array([pose.error_px / side for _, pose, side, _ in solved if pose.c2w[2, 3] > 0])
