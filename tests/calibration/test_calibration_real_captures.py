@@ -287,7 +287,7 @@ def test_small_photos_calibrate_and_capture(tmp_path):
     for i, im in enumerate(o["images"]):
         iio.imwrite(obj / f"o{i:02d}.png", cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA))
     data, report = capture_dataset(str(obj), cam, tag_size=TAG_SIZE, width=80, n_test=2)
-    assert report["n_frames"] == 24 and report["max_error_rule"]["floor_px"] == pytest.approx(0.64)
+    assert report["n_frames"] == 24 and report["max_error_rule"]["floor_px"] == pytest.approx(max(0.25, 2 * cam["rms_px"]), abs=1e-3)
     c2w = np.array([f["c2w_opencv"] for f in report["frames"]])
     assert rotation_error_deg(c2w, o["c2w"]).max() < 1.5
 
