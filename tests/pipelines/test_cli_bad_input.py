@@ -70,7 +70,7 @@ def test_checkpoint_from_another_model(tmp_path, data):
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
     ckpt["config"]["width"] = 32
     torch.save(ckpt, tmp_path / "mismatch.pt")
-    assert_one_line_error(run_toolkit("eval", tmp_path / "mismatch.pt", "--data", data, check_rc=None), "does not match")
+    assert_one_line_error(run_toolkit("eval", tmp_path / "mismatch.pt", "--data", data, check_rc=None), "its weights do not fit its model")
     # a file that is not a toolkit checkpoint at all
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
     assert_one_line_error(run_toolkit("render", tmp_path / "other.pt", "--out", tmp_path / "r", check_rc=None), "not a toolkit checkpoint")

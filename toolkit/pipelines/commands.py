@@ -194,13 +194,15 @@ def _train(args) -> int:
         raise ToolkitError("--resume and --overwrite exclude each other: continue the run or replace it")
     if args.steps is None and args.minutes is None:
         args.steps = 5000
-    overrides = settings.resolve_lr_pair(_overrides(args), settings.preset_defaults(args.model))
+    overrides = _overrides(args)
     if args.no_view_dependence:  # the MLP presets' flag, or the fast model's view grid
         overrides.update({"view_sh_degree": 0} if args.model == "fast" else {"view_dependent": False})
     try:
-        full = model_config(args.model, **overrides)  # unknown model or setting: one error line before any work
+        model_config(args.model, **overrides)  # unknown model or setting: one error line before any work
     except ValueError as e:
         raise ToolkitError(str(e)) from None
+    overrides = settings.resolve_lr_pair(overrides, settings.preset_defaults(args.model))
+    full = model_config(args.model, **overrides)
     validate_config(full)
     pose_settings = _pose_settings(args)
     cfg = {"model": args.model, **overrides}  # what the preset leaves open, the dataset may fill (its box)
