@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 import time
 
 import numpy as np
@@ -48,8 +50,9 @@ from .capture_settings import ImageSettings, SplitSettings, TagSettings, photo_c
 from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
+from .video import DEFAULT_MAX_FRAMES, check_frames_dir, extract_frames
 
-__all__ = ["capture_dataset", "capture_with_settings", "TagSettings", "ImageSettings", "SplitSettings",
+__all__ = ["capture_dataset", "capture_with_settings", "capture_video", "frames_dir_for", "TagSettings", "ImageSettings", "SplitSettings",
            "save_dataset", "save_report",
            # re-exported from the phases' modules (.capture_scene, .poses, .capture_report)
            "coverage", "near_far", "scene_box", "split_indices", "pose_outliers", "GL_FLIP"]
@@ -140,6 +143,62 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
     parts = CaptureParts(detected=detected, posed=posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
     return dataset_arrays(parts), capture_report(parts, tag, split, warnings, started)
+
+
+def frames_dir_for(out) -> str:
+    """The folder a video's frames are written to beside its dataset: ``data.npz`` -> ``data.frames``.
+
+    Example:
+        >>> frames_dir_for("out/data.npz")
+        'out/data.frames'
+    """
+    root, ext = os.path.splitext(os.fspath(out))
+    return (root if ext.lower() == ".npz" else os.fspath(out)) + ".frames"
+
+
+def capture_video(video, camera, frames_dir, max_frames: int = DEFAULT_MAX_FRAMES, progress: bool = False,
+                  **settings) -> tuple:
+    """:func:`capture_dataset` of a video: the sharpest frame of each window, upright, written to
+    ``frames_dir`` as JPEGs in video order (:func:`~toolkit.calibration.video.extract_frames`, at
+    most ``max_frames``), then captured like photos (``settings``: :func:`capture_dataset`'s).
+
+    ``frames_dir`` is filled only when the capture succeeds (the frames are extracted beside it
+    first); a folder of an earlier extraction is replaced, any other content refused. The report
+    gains ``video`` (:meth:`~toolkit.calibration.video.VideoFrames.report`: the kept frames in
+    order, their source index, time and sharpness, the rotation applied).
+
+    Returns:
+        ``(data, report)`` as :func:`capture_dataset`.
+
+    Raises:
+        ValueError: a bad ``frames_dir``, an unreadable video, or what :func:`capture_dataset` raises;
+        ImportError: PyAV is not installed (how to install it).
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp(); _ = open(os.path.join(d, "notes.txt"), "w").write("mine")
+        >>> capture_video("walk.mp4", None, d, tag_size=0.1)
+        Traceback (most recent call last):
+        ...
+        ValueError: frames folder '...' holds files that are not extracted frames (notes.txt): give another --frames-dir
+    """
+    target = os.path.abspath(check_frames_dir(frames_dir))
+    parent = os.path.dirname(target)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(target)}.")
+    try:
+        frames = extract_frames(video, tmp, max_frames=max_frames, progress=progress)
+        data, report = capture_dataset(frames.paths, camera, progress=progress, **settings)
+        if os.path.isdir(target):
+            shutil.rmtree(target)  # an earlier extraction only (check_frames_dir)
+        os.replace(tmp, target)
+    finally:
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp)
+    entry = frames.report(video)
+    entry["frames_dir"] = os.fspath(frames_dir)
+    report["video"] = entry
+    return data, report
 
 
 def save_dataset(path: str | os.PathLike, data: dict) -> None:

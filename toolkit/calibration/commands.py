@@ -10,8 +10,8 @@ import json
 import os
 import time
 
-from ..arguments import (check_output_file, finite_floats, float_at_most, fraction, int_at_least, nonnegative_float,
-                         nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
+from ..arguments import (check_output_dir, check_output_file, finite_floats, float_at_most, fraction, int_at_least,
+                         nonnegative_float, nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
 from ..errors import ToolkitError
 
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "check_camera"]
@@ -155,6 +155,7 @@ def capture_command(args) -> int:
     check_output_file(args.out, (".npz",), inputs, reads=IMAGE_EXTENSIONS)
     rpath = args.report or report_path_for(args.out)
     check_output_file(rpath, (".json",), [*inputs, args.out], name="--report", reads=IMAGE_EXTENSIONS)
+    video = _video_input(args, [*inputs, args.out, rpath])
     try:
         camera = load_camera(args.camera)
     except ValueError as exc:
@@ -165,18 +166,29 @@ def capture_command(args) -> int:
         raise ToolkitError("give --tag-size (the tag's side in metres), or --board (a sheet's layout)")
     center = args.center
     t0 = time.perf_counter()
+    settings = dict(
+        tag_size=args.tag_size, tag_id=args.tag_id, board=board, width=args.width,
+        dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
+        crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
+        max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
+        progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
+        max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
     try:
-        data, report = capture_dataset(
-            args.photos, camera, tag_size=args.tag_size, tag_id=args.tag_id, board=board, width=args.width,
-            dictionary=args.dictionary, val_fraction=args.val_fraction, n_test=args.n_test,
-            crop_valid=not args.no_crop, center=center, object_radius=args.object_radius,
-            max_error_px=args.max_error, max_side=args.max_side, min_sharpness=args.min_sharpness,
-            progress=not args.quiet, alpha=args.alpha, undistort_images=not args.no_undistort,
-            max_error_frac=args.max_error_frac, view_fraction=args.view_fraction)
-    except ValueError as exc:
+        if video is not None:
+            from .capture import capture_video
+
+            data, report = capture_video(video, camera, args.frames_dir, max_frames=args.max_frames, **settings)
+        else:
+            data, report = capture_dataset(args.photos, camera, **settings)
+    except (ValueError, ImportError) as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
     save_report(rpath, report)
+    if "video" in report:
+        v = report["video"]
+        print(f"video {v['file']}: {v['n_decoded']} frame(s) decoded, the sharpest of every {v['window']} kept: "
+              f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (rotated {v['rotation_deg']} deg) "
+              f"in {v['seconds']:.1f} s -> {v['frames_dir']}")
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
           f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
@@ -190,6 +202,36 @@ def capture_command(args) -> int:
     for w in report["warnings"]:
         print(f"  warning: {w}")
     return 0
+
+
+def _video_input(args, others) -> str | None:
+    """The capture's video when its input is one (a regular file with a video extension), with
+    ``args.frames_dir`` resolved and checked; None for photos. Refuses a video among other inputs,
+    a video that is not a regular file, a missing backend and an unusable frames folder."""
+    from ..data.images import check_regular_file
+    from .capture import frames_dir_for
+    from .video import VIDEO_EXTENSIONS, check_frames_dir, require_av
+
+    named = [p for p in args.photos if os.fspath(p).lower().endswith(VIDEO_EXTENSIONS)]
+    if not named:
+        if args.frames_dir is not None:
+            raise ToolkitError("--frames-dir is for a video input; the inputs are photos")
+        return None
+    if len(args.photos) > 1:
+        raise ToolkitError(f"capture: give one video alone, or photos (got {len(args.photos)} inputs, "
+                           f"video {named[0]!r} among them)")
+    video = os.fspath(check_regular_file(named[0], "video"))
+    try:
+        require_av()
+    except ImportError as exc:
+        raise ToolkitError(str(exc)) from None
+    args.frames_dir = args.frames_dir or frames_dir_for(args.out)
+    check_output_dir(args.frames_dir, [video, *others], name="--frames-dir")
+    try:
+        check_frames_dir(args.frames_dir)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+    return video
 
 
 def _refined_cameras(checkpoint, ds, split):
@@ -285,6 +327,8 @@ def register(subparsers) -> None:
         >>> p.parse_args(["calibrate", "photos/", "--tag-size", "0.04", "--out", "c.json"]).tag_size
         0.04
     """
+    from .video import DEFAULT_MAX_FRAMES
+
     p = subparsers.add_parser("calibrate", help="camera intrinsics and distortion from photos of ArUco tags",
                               description="Detect ArUco tags in every photo, calibrate (cv2.calibrateCamera) and "
                                           "write K, distortion, RMS and per-photo errors to a camera.json.")
@@ -308,8 +352,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("capture", help="object photos beside a tag -> CS180-layout dataset + report",
                               description="Solve each photo's pose from the tag, undistort, resize, split and "
                                           "write the npz dataset and a JSON report.")
-    p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order")
+    p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order; or one video "
+                                             "(.mp4 .mov .m4v .avi .mkv)")
     p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
+    p.add_argument("--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES,
+                   help=f"video input: keep at most this many frames, the sharpest of each equal window "
+                        f"(default {DEFAULT_MAX_FRAMES})")
+    p.add_argument("--frames-dir", help="video input: folder the kept frames are written to as JPEGs "
+                                        "(default: beside --out, <name>.frames)")
     p.add_argument("--tag-id", type=nonnegative_int, default=0)
     p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board)")
     p.add_argument("--board", help="JSON layout of the sheet of tags the object sits on (as for `toolkit calibrate "
