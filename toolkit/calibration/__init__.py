@@ -5,7 +5,8 @@ Modules, by job: :mod:`.photos` (reading photos, detecting over folders), :mod:`
 one image), :mod:`.board` (tag and board geometry), :mod:`.calibrate` (intrinsics), :mod:`.uncertainty`
 (how well the photos pin them), :mod:`.camera_io` (camera.json), :mod:`.poses` (a camera's pose from a tag), :mod:`.undistort`, :mod:`.capture`
 (packaging a dataset: the composition of its phases, :mod:`.capture_settings`, :mod:`.capture_poses`,
-:mod:`.capture_images`, :mod:`.capture_scene`, :mod:`.capture_report`), :mod:`.synthetic`
+:mod:`.capture_images`, :mod:`.capture_scene`, :mod:`.capture_report`), :mod:`.video` (a video's
+sharpest frames, upright, as a capture's input; PyAV, the ``video`` extra), :mod:`.synthetic`
 (ground-truth test captures), :mod:`.commands` (the CLI).
 
 Every step is a function you can call from your own code::
@@ -26,24 +27,26 @@ Example:
 from .board import grid_board, infer_board, load_board, tag_object_points
 from .calibrate import CalibrationResult, calibrate_camera, calibrate_photos
 from .camera_io import load_camera, save_camera
-from .capture import capture_dataset, capture_with_settings, coverage, near_far, pose_outliers, save_dataset, save_report, \
-    split_indices
+from .capture import capture_dataset, capture_video, capture_with_settings, coverage, near_far, pose_outliers, \
+    save_dataset, save_report, split_indices
 from .capture_settings import ImageSettings, SplitSettings, TagSettings
 from .consistency import exposure_check, floor_agreement
 from .detection import TagDetection, detect_tags, get_dictionary, identify_dictionary, refine_corners_edges, sharpness
 from .photos import detect_in_photos, list_images, read_image
 from .poses import TagPose, reprojection_errors, rotation_error_deg, solve_tag_pose, w2c_to_c2w
 from .undistort import crop, resize, undistort, undistort_crop_resize, valid_box
+from .video import extract_frames
 
 __all__ = [
     "grid_board", "infer_board", "load_board", "tag_object_points",
     "CalibrationResult", "calibrate_camera", "calibrate_photos",
     "load_camera", "save_camera",
-    "capture_dataset", "capture_with_settings", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report",
+    "capture_dataset", "capture_video", "capture_with_settings", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report",
     "split_indices", "TagSettings", "ImageSettings", "SplitSettings",
     "exposure_check", "floor_agreement",
     "TagDetection", "detect_tags", "get_dictionary", "identify_dictionary", "refine_corners_edges", "sharpness",
     "detect_in_photos", "list_images", "read_image",
     "TagPose", "reprojection_errors", "rotation_error_deg", "solve_tag_pose", "w2c_to_c2w",
     "crop", "resize", "undistort", "undistort_crop_resize", "valid_box",
+    "extract_frames",
 ]

@@ -19,6 +19,10 @@
 8. the dataset's arrays and the report (:func:`~.capture_report.dataset_arrays`,
    :func:`~.capture_report.capture_report`).
 
+A video (:func:`capture_video`) first becomes photos: its sharpest frame of each window, upright,
+written as JPEGs in video order (:func:`~toolkit.calibration.video.extract_frames`); the report's
+``video`` entry lists them.
+
 The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
