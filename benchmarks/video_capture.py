@@ -1,0 +1,149 @@
+"""capture_mouse as a phone video: a video made from the 54 object photos (ordered by name, 600 x 800,
+three frames per photo blurred by Gaussians of 0, 1.5 and 3 px in turn, 30 fps, stored sideways with a
+display rotation of -90 degrees as a portrait phone video is), captured by ``toolkit capture VIDEO``
+and, beside it, the photos themselves by ``toolkit capture PHOTOS``.
+
+Writes ``<out>/video_capture.md`` and ``.json``: the frames decoded, kept and posed, whether each
+kept frame is the photo's sharp one (the ground truth of the video's making), the skipped frames
+with their reasons, and the times (``time.perf_counter``, one thread; the machine may be shared).
+With ``--runs PHOTOS_RUN VIDEO_RUN`` (two ``toolkit train`` folders) it adds their last val PSNR.
+
+Usage (from the repository root; PyAV installed, ``pip install -e ".[video]"``)::
+
+    OMP_NUM_THREADS=1 PYTHONPATH=$PWD python benchmarks/video_capture.py --camera camera.json \\
+        --data ../shared/data/capture_mouse --work-dir /tmp/video_bench --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import io
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _last_val_psnr(run) -> float | None:
+    with open(Path(run) / "metrics.csv") as f:
+        vals = [r["val_psnr"] for r in csv.DictReader(f) if r.get("val_psnr")]
+    return float(vals[-1]) if vals else None
+
+
+def _capture(argv) -> tuple:
+    """``toolkit capture`` in-process: ``(seconds, stdout)``; raises on a non-zero exit."""
+    from toolkit.cli import main
+
+    out = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(out):
+        rc = main([str(a) for a in argv])
+    if rc != 0:
+        raise SystemExit(f"toolkit capture failed ({rc}): {out.getvalue()}")
+    return time.perf_counter() - t0, out.getvalue()
+
+
+def _measure(args, work: Path) -> dict:
+    from toolkit.calibration import list_images
+    from toolkit.calibration.video import video_from_photos, video_info
+
+    photos = list_images(str(Path(args.data) / "object"))
+    video = work / "capture_mouse.mp4"
+    t0 = time.perf_counter()
+    sharpest = video_from_photos(photos, video, width=args.video_width, rotation_deg=-90)
+    make_s = time.perf_counter() - t0
+    common = ["--camera", args.camera, "--tag-id", "0", "--tag-size", "0.1", "--width", str(args.width), "--quiet"]
+    video_s, video_out = _capture(["capture", video, *common, "--out", work / "video.npz"])
+    photos_s, _ = _capture(["capture", Path(args.data) / "object", *common, "--out", work / "photos.npz"])
+    rv = json.loads((work / "video.report.json").read_text())
+    rp = json.loads((work / "photos.report.json").read_text())
+    kept = [f["index"] for f in rv["video"]["frames"]]
+    source = {f["file"]: os.path.basename(photos[f["index"] // 3]) for f in rv["video"]["frames"]}
+    return {
+        "video": {"file": str(video), "bytes": video.stat().st_size, **video_info(video), "make_s": round(make_s, 1)},
+        "n_photos": len(photos), "n_decoded": rv["video"]["n_decoded"], "n_kept": rv["video"]["n_kept"],
+        "window": rv["video"]["window"], "sharp_frame_kept": sum(a == b for a, b in zip(kept, sharpest)),
+        "video_posed": rv["n_frames"], "photos_posed": rp["n_frames"],
+        "video_skipped": [{"file": s["file"], "photo": source.get(s["file"]), "reason": s["reason"]}
+                          for s in rv["skipped"]],
+        "photos_skipped": [s["file"] for s in rp["skipped"]],
+        "extract_s": rv["video"]["seconds"], "video_capture_s": round(video_s, 1), "photos_capture_s": round(photos_s, 1),
+        "video_reprojection_px": rv["reprojection_error_px"], "photos_reprojection_px": rp["reprojection_error_px"],
+        "printed": video_out.splitlines()[0],
+    }
+
+
+def _markdown(m: dict, args) -> str:
+    lines = [
+        "# capture_mouse as a phone video", "",
+        f"The video is made from the {m['n_photos']} object photos (`toolkit.calibration.video.video_from_photos`: "
+        f"{args.video_width} px wide, 3 frames a photo blurred by 0 / 1.5 / 3 px in turn, 30 fps, stored sideways "
+        "with a -90 degree display rotation); no real phone video of this scene is at hand.", "",
+        "```bash",
+        "OMP_NUM_THREADS=1 PYTHONPATH=$PWD python benchmarks/video_capture.py --camera CAMERA.json "
+        f"--data {args.data} --work-dir {args.work_dir} --out {args.out}",
+        "```", "",
+        f"CAMERA.json: `toolkit calibrate {args.data}/calibration --tag-size 0.06 --out CAMERA.json`. "
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with other "
+        "jobs while measured (times are wall clock under that load).", "",
+        "| | video | photos |", "|---|---|---|",
+        f"| frames decoded / kept | {m['n_decoded']} / {m['n_kept']} (windows of {m['window']}) | {m['n_photos']} photos |",
+        f"| kept frame = the photo's sharp frame | {m['sharp_frame_kept']} of {m['n_kept']} | |",
+        f"| posed | {m['video_posed']} of {m['n_kept']} | {m['photos_posed']} of {m['n_photos']} |",
+        f"| tag reprojection RMS, mean / max px | {m['video_reprojection_px']['mean']} / "
+        f"{m['video_reprojection_px']['max']} | {m['photos_reprojection_px']['mean']} / {m['photos_reprojection_px']['max']} |",
+        f"| extraction (decode, sharpness, JPEGs) | {m['extract_s']} s | |",
+        f"| `toolkit capture`, whole | {m['video_capture_s']} s | {m['photos_capture_s']} s |", "",
+        f"Making the video took {m['video']['make_s']} s ({m['video']['bytes'] / 1e6:.1f} MB). Skipped video frames: "
+        + "; ".join(f"{s['file']} ({s['photo']}): {s['reason']}" for s in m["video_skipped"])
+        + f". The photo capture skips {', '.join(m['photos_skipped'])}.", "",
+        f"`toolkit capture` printed: `{m['printed']}`",
+    ]
+    if "runs" in m:
+        r = m["runs"]
+        lines += ["", "## Training, 5 minutes, fast model, side by side", "",
+                  "```bash",
+                  "OMP_NUM_THREADS=1 python -m toolkit train WORK/photos.npz --model fast --minutes 5 --val-every 500 "
+                  "--out RUN_PHOTOS --quiet &",
+                  "OMP_NUM_THREADS=1 python -m toolkit train WORK/video.npz --model fast --minutes 5 --val-every 500 "
+                  "--out RUN_VIDEO --quiet",
+                  "```", "",
+                  "| dataset | val PSNR (last) |", "|---|---|",
+                  f"| photos | {r['photos_val_psnr']} dB |", f"| video | {r['video_val_psnr']} dB |"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "capture_mouse"))
+    p.add_argument("--camera", required=True, help="camera.json of the capture_mouse calibration")
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    p.add_argument("--work-dir", default="/tmp/video_bench")
+    p.add_argument("--width", type=int, default=200, help="the datasets' image width")
+    p.add_argument("--video-width", type=int, default=600)
+    p.add_argument("--runs", nargs=2, metavar=("PHOTOS_RUN", "VIDEO_RUN"), help="two toolkit train folders")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    work = Path(args.work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    m = _measure(args, work)
+    if args.runs:
+        m["runs"] = {"photos_val_psnr": _last_val_psnr(args.runs[0]), "video_val_psnr": _last_val_psnr(args.runs[1])}
+    os.makedirs(args.out, exist_ok=True)
+    Path(args.out, "video_capture.json").write_text(json.dumps(m, indent=2) + "\n")
+    Path(args.out, "video_capture.md").write_text(_markdown(m, args))
+    print(_markdown(m, args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
