@@ -74,10 +74,13 @@ def test_sharpest_frame_of_each_window_is_kept(av, tmp_path):
         assert int(np.argmin(diffs)) == i - w * window, diffs
 
 
-def test_max_frames_bounds_the_count(av, tmp_path):
-    V.write_video(tmp_path / "v.mp4", [_scene(seed=i % 3) for i in range(20)], fps=10)
+@pytest.mark.parametrize("ext", [".mp4", ".mkv"])  # an mkv stream states no frame count: its packets are counted
+def test_max_frames_bounds_the_count(av, tmp_path, ext):
+    video = tmp_path / f"v{ext}"
+    V.write_video(video, [_scene(seed=i % 3) for i in range(20)], fps=10)
+    assert V.video_info(video)["n_frames"] == 20
     for max_frames, expected in ((20, 20), (6, 5), (1, 1)):  # windows of 1, 4 and 20 frames
-        out = V.extract_frames(tmp_path / "v.mp4", tmp_path / f"f{max_frames}", max_frames=max_frames)
+        out = V.extract_frames(video, tmp_path / f"f{max_frames}", max_frames=max_frames)
         assert len(out.paths) == expected <= max_frames
 
 
@@ -192,6 +195,7 @@ def mouse_video(tmp_path_factory):
             "sharpest": sharpest}
 
 
+@pytest.mark.slow  # a real capture end to end, as tests/calibration/test_calibration_capture_mouse.py
 def test_capture_from_a_video(mouse_video, capsys):
     d = mouse_video["dir"]
     n = mouse_video["n_photos"]
@@ -213,6 +217,7 @@ def test_capture_from_a_video(mouse_video, capsys):
         assert len(z["images_train"]) + len(z["images_val"]) == report["n_frames"]
 
 
+@pytest.mark.slow
 def test_capture_again_replaces_the_frames(mouse_video, capsys):
     d = mouse_video["dir"]
     frames = d / "again.frames"

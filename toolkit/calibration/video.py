@@ -172,8 +172,9 @@ def sharpest_in_windows(frames, window: int, score=laplacian_variance):
 
 def video_info(path) -> dict:
     """``{"n_frames", "fps", "rotation_deg", "stored_size"}`` of a video's first video stream:
-    the frame count from the container (``stream.frames``, else duration x rate), the display
-    rotation of its first frame (counter-clockwise degrees, 0 when it has none), ``(W, H)`` as stored.
+    the frame count from the container (``stream.frames``, else duration x rate, else its packets
+    counted), the display rotation of its first frame (counter-clockwise degrees, 0 when it has
+    none), ``(W, H)`` as stored.
 
     Raises:
         ImportError: PyAV is not installed (how to install it); ValueError: no video stream or an unreadable file.
@@ -201,8 +202,11 @@ def video_info(path) -> dict:
             first = next(container.decode(video=0), None)
             if first is None:
                 raise ValueError(f"video {p!r} holds no decodable frame")
-            return {"n_frames": n, "fps": fps, "rotation_deg": int(round(first.rotation or 0)),
-                    "stored_size": (int(first.width), int(first.height))}
+        if n <= 0:  # neither a frame count nor a duration in the container: count the packets
+            with av.open(p) as container:
+                n = sum(1 for packet in container.demux(video=0) if packet.size)
+        return {"n_frames": n, "fps": fps, "rotation_deg": int(round(first.rotation or 0)),
+                "stored_size": (int(first.width), int(first.height))}
     except av.FFmpegError as exc:
         raise ValueError(f"video {p!r} could not be read: {exc}") from None
 
