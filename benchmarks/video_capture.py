@@ -6,7 +6,7 @@ and, beside it, the photos themselves by ``toolkit capture PHOTOS``.
 Writes ``<out>/video_capture.md`` and ``.json``: the frames decoded, kept and posed, whether each
 kept frame is the photo's sharp one (the ground truth of the video's making), the skipped frames
 with their reasons, and the times (``time.perf_counter``, one thread; the machine may be shared).
-With ``--runs PHOTOS_RUN VIDEO_RUN`` (two ``toolkit train`` folders) it adds their last val PSNR.
+With ``--runs PHOTOS_RUN VIDEO_RUN`` (two ``toolkit train`` folders, repeatable) it adds their last val PSNR.
 
 Usage (from the repository root; PyAV installed, ``pip install -e ".[video]"``)::
 
@@ -31,10 +31,34 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _last_val_psnr(run) -> float | None:
+def _last_val(run) -> dict:
+    """The run's last val PSNR and the step it was reached at (``metrics.csv``)."""
     with open(Path(run) / "metrics.csv") as f:
-        vals = [r["val_psnr"] for r in csv.DictReader(f) if r.get("val_psnr")]
-    return float(vals[-1]) if vals else None
+        rows = [r for r in csv.DictReader(f) if r.get("val_psnr")]
+    return {"run": str(run), "val_psnr": float(rows[-1]["val_psnr"]), "step": int(rows[-1]["step"]),
+            "seconds": float(rows[-1]["seconds"])} if rows else {"run": str(run)}
+
+
+def _pose_agreement(rv: dict, rp: dict, source: dict) -> dict:
+    """Each video frame's tag pose against its photo's (rotation degrees, position mm), and the val photos."""
+    import numpy as np
+
+    from toolkit.calibration.poses import rotation_error_deg
+
+    photo = {f["file"]: np.array(f["c2w_opencv"]) for f in rp["frames"]}
+    rot, pos = [], []
+    for f in rv["frames"]:
+        a, b = np.array(f["c2w_opencv"]), photo[source[f["file"]]]
+        rot.append(float(rotation_error_deg(a, b)))
+        pos.append(1000 * float(np.linalg.norm(a[:3, 3] - b[:3, 3])))
+
+    def stats(v):
+        return {"median": round(float(np.median(v)), 3), "p90": round(float(np.percentile(v, 90)), 3),
+                "max": round(float(np.max(v)), 3)}
+
+    return {"pose_vs_photo": {"rotation_deg": stats(rot), "position_mm": stats(pos)},
+            "val_photos_video": [source[f["file"]] for f in rv["frames"] if f["split"] == "val"],
+            "val_photos": [f["file"] for f in rp["frames"] if f["split"] == "val"]}
 
 
 def _capture(argv) -> tuple:
@@ -66,7 +90,7 @@ def _measure(args, work: Path) -> dict:
     rp = json.loads((work / "photos.report.json").read_text())
     kept = [f["index"] for f in rv["video"]["frames"]]
     source = {f["file"]: os.path.basename(photos[f["index"] // 3]) for f in rv["video"]["frames"]}
-    return {
+    return {**_pose_agreement(rv, rp, source),
         "video": {"file": str(video), "bytes": video.stat().st_size, **video_info(video), "make_s": round(make_s, 1)},
         "n_photos": len(photos), "n_decoded": rv["video"]["n_decoded"], "n_kept": rv["video"]["n_kept"],
         "window": rv["video"]["window"], "sharp_frame_kept": sum(a == b for a, b in zip(kept, sharpest)),
@@ -104,7 +128,16 @@ def _markdown(m: dict, args) -> str:
         f"Making the video took {m['video']['make_s']} s ({m['video']['bytes'] / 1e6:.1f} MB). Skipped video frames: "
         + "; ".join(f"{s['file']} ({s['photo']}): {s['reason']}" for s in m["video_skipped"])
         + f". The photo capture skips {', '.join(m['photos_skipped'])}.", "",
-        f"`toolkit capture` printed: `{m['printed']}`",
+        f"`toolkit capture` printed: `{m['printed']}`", "",
+        "Each video frame's tag pose against its photo's: rotation "
+        f"{m['pose_vs_photo']['rotation_deg']['median']} deg median (p90 {m['pose_vs_photo']['rotation_deg']['p90']}, "
+        f"max {m['pose_vs_photo']['rotation_deg']['max']}), position {m['pose_vs_photo']['position_mm']['median']} mm "
+        f"median (p90 {m['pose_vs_photo']['position_mm']['p90']}, max {m['pose_vs_photo']['position_mm']['max']}). "
+        f"Val photos: video {', '.join(m['val_photos_video'])}; photos {', '.join(m['val_photos'])}.", "",
+        "How to read it: the frames are 600 x 800 where the photos are 1512 x 2016, so the video's capture "
+        "detects on 6x fewer pixels (hence most of its speed) and its reprojection RMS is in smaller pixels "
+        "(about 2.5x larger each); it says nothing of a better pose. The val images of the video's dataset are "
+        "the same photos' frames after H.264 and a 600-px downscale, not the photos' own pixels.",
     ]
     if "runs" in m:
         r = m["runs"]
@@ -115,8 +148,13 @@ def _markdown(m: dict, args) -> str:
                   "OMP_NUM_THREADS=1 python -m toolkit train WORK/video.npz --model fast --minutes 5 --val-every 500 "
                   "--out RUN_VIDEO --quiet",
                   "```", "",
-                  "| dataset | val PSNR (last) |", "|---|---|",
-                  f"| photos | {r['photos_val_psnr']} dB |", f"| video | {r['video_val_psnr']} dB |"]
+                  "Each pair ran at the same time (one thread each) on a machine other jobs shared: the steps "
+                  "reached in the 5 minutes say how loaded it was (the photos' 20.6 dB of docs/capture.md was "
+                  "measured with the machine to itself). The runs were trained on datasets made by the same two "
+                  "`toolkit capture` commands as above.", "",
+                  "| pair | photos: val PSNR (last), steps | video: val PSNR (last), steps |", "|---|---|---|"]
+        lines += [f"| {i + 1} | {a.get('val_psnr')} dB, {a.get('step')} | {b.get('val_psnr')} dB, {b.get('step')} |"
+                  for i, (a, b) in enumerate(r)]
     return "\n".join(lines) + "\n"
 
 
@@ -128,7 +166,8 @@ def main(argv=None) -> int:
     p.add_argument("--work-dir", default="/tmp/video_bench")
     p.add_argument("--width", type=int, default=200, help="the datasets' image width")
     p.add_argument("--video-width", type=int, default=600)
-    p.add_argument("--runs", nargs=2, metavar=("PHOTOS_RUN", "VIDEO_RUN"), help="two toolkit train folders")
+    p.add_argument("--runs", nargs=2, action="append", metavar=("PHOTOS_RUN", "VIDEO_RUN"),
+                   help="two toolkit train folders run side by side (repeat for more pairs)")
     args = p.parse_args(argv)
     import torch
 
@@ -137,7 +176,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     m = _measure(args, work)
     if args.runs:
-        m["runs"] = {"photos_val_psnr": _last_val_psnr(args.runs[0]), "video_val_psnr": _last_val_psnr(args.runs[1])}
+        m["runs"] = [(_last_val(a), _last_val(b)) for a, b in args.runs]
     os.makedirs(args.out, exist_ok=True)
     Path(args.out, "video_capture.json").write_text(json.dumps(m, indent=2) + "\n")
     Path(args.out, "video_capture.md").write_text(_markdown(m, args))
