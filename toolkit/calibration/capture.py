@@ -56,7 +56,8 @@ from .photos import list_images
 from .poses import pose_outliers
 from .video import DEFAULT_MAX_FRAMES, check_frames_dir, extract_frames
 
-__all__ = ["capture_dataset", "capture_with_settings", "capture_video", "frames_dir_for", "TagSettings", "ImageSettings", "SplitSettings",
+__all__ = ["capture_dataset", "capture_with_settings", "capture_video", "frames_dir_for",
+           "TagSettings", "ImageSettings", "SplitSettings",
            "save_dataset", "save_report",
            # re-exported from the phases' modules (.capture_scene, .poses, .capture_report)
            "coverage", "near_far", "scene_box", "split_indices", "pose_outliers", "GL_FLIP"]

@@ -184,24 +184,29 @@ def capture_command(args) -> int:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
     save_report(rpath, report)
+    _print_capture(report, args.out, rpath, time.perf_counter() - t0)
+    return 0
+
+
+def _print_capture(report: dict, out: str, rpath: str, seconds: float) -> None:
+    """What ``toolkit capture`` prints: the video's frames, the frames used, the box, skips, warnings."""
     if "video" in report:
         v = report["video"]
         print(f"video {v['file']}: {v['n_decoded']} frame(s) decoded, the sharpest of every {v['window']} kept: "
-              f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (rotated {v['rotation_deg']} deg) "
-              f"in {v['seconds']:.1f} s -> {v['frames_dir']}")
+              f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (turned {v['rotation_deg']} deg "
+              f"counter-clockwise) in {v['seconds']:.1f} s -> {v['frames_dir']}")
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
           f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
           f"{report['image_size'][1]}, focal {report['focal']:.2f}, near {report['near']:.3f} far {report['far']:.3f}, "
           f"azimuth spread {cov['azimuth_spread_deg']:.0f} deg, elevation {cov['elevation_min_deg']:.0f}.."
-          f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
+          f"{cov['elevation_max_deg']:.0f} deg, in {seconds:.1f} s -> {out}, {rpath}")
     b = report["scene_box"]["aabb"]
     print(f"  scene box [{', '.join(f'{v:.3f}' for v in b)}] ({report['scene_box']['method']})")
     for s in report["skipped"]:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in report["warnings"]:
         print(f"  warning: {w}")
-    return 0
 
 
 def _video_input(args, others) -> str | None:

@@ -331,8 +331,9 @@ def check_frames_dir(path) -> str:
     if os.path.isdir(p):
         others = sorted(n for n in os.listdir(p) if not _is_frame_name(n))
         if others:
-            raise ValueError(f"frames folder {p!r} holds files that are not extracted frames "
-                             f"({', '.join(others[:3])}{', ...' if len(others) > 3 else ''}): give another --frames-dir")
+            listed = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+            raise ValueError(f"frames folder {p!r} holds files that are not extracted frames ({listed}): "
+                             "give another --frames-dir")
     return p
 
 
