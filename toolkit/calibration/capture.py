@@ -23,6 +23,10 @@ With ``calibration_photos`` (``--refine-intrinsics``), phase 3 runs twice: the c
 refined over the calibration photos and the first poses' tags in between
 (:func:`~.refine_intrinsics.refine_capture_camera`), and the photos posed again with them.
 
+A video (:func:`capture_video`) first becomes photos: its sharpest frame of each window, upright,
+written as JPEGs in video order (:func:`~toolkit.calibration.video.extract_frames`); the report's
+``video`` entry lists them.
+
 The npz keys: ``images_train`` (N, H, W, 3) uint8, ``c2ws_train`` (N, 4, 4) float32,
 ``images_val``, ``c2ws_val``, ``c2ws_test`` (M, 4, 4), ``focal`` (fx at the packaged resolution),
 and the optional ``K`` (3, 3) float32 (toolkit pixel convention, centres at +0.5), ``near``,
@@ -38,6 +42,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import replace
 
@@ -56,8 +62,10 @@ from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
 from .refine_intrinsics import refine_capture_camera
+from .video import DEFAULT_MAX_FRAMES, check_frames_dir, extract_frames
 
-__all__ = ["capture_dataset", "capture_with_settings", "TagSettings", "ImageSettings", "SplitSettings", "PoseSettings",
+__all__ = ["capture_dataset", "capture_with_settings", "capture_from_sfm", "capture_video", "frames_dir_for",
+           "TagSettings", "ImageSettings", "SplitSettings", "PoseSettings",
            "save_dataset", "save_report",
            # re-exported from the phases' modules (.capture_scene, .poses, .capture_report)
            "coverage", "near_far", "scene_box", "split_indices", "pose_outliers", "GL_FLIP"]
@@ -223,6 +231,63 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     report["sfm"] = sfm_report_entry(sp)
     for fr in report["frames"]:
         fr["tag_vs_sfm"] = sp.check["per_frame"].get(fr["file"])
+    return data, report
+
+
+def frames_dir_for(out) -> str:
+    """The folder a video's frames are written to beside its dataset: ``data.npz`` -> ``data.frames``.
+
+    Example:
+        >>> frames_dir_for("out/data.npz")
+        'out/data.frames'
+    """
+    root, ext = os.path.splitext(os.fspath(out))
+    return (root if ext.lower() == ".npz" else os.fspath(out)) + ".frames"
+
+
+def capture_video(video, camera, frames_dir, max_frames: int = DEFAULT_MAX_FRAMES, progress: bool = False,
+                  **groups) -> tuple:
+    """:func:`capture_with_settings` of a video: the sharpest frame of each window, upright, written to
+    ``frames_dir`` as JPEGs in video order (:func:`~toolkit.calibration.video.extract_frames`, at
+    most ``max_frames``), then captured like photos (``groups``: :func:`capture_with_settings`'s
+    ``tag``, ``image``, ``split``, ``poses``, ``calibration_photos``).
+
+    ``frames_dir`` is filled only when the capture succeeds (the frames are extracted beside it
+    first); a folder of an earlier extraction is replaced, any other content refused. The report
+    gains ``video`` (:meth:`~toolkit.calibration.video.VideoFrames.report`: the kept frames in
+    order, their source index, time and sharpness, the rotation applied).
+
+    Returns:
+        ``(data, report)`` as :func:`capture_with_settings`.
+
+    Raises:
+        ValueError: a bad ``frames_dir``, an unreadable video, or what :func:`capture_with_settings` raises;
+        ImportError: PyAV is not installed (how to install it).
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp(); _ = open(os.path.join(d, "notes.txt"), "w").write("mine")
+        >>> capture_video("walk.mp4", None, d, tag=TagSettings(tag_size=0.1))
+        Traceback (most recent call last):
+        ...
+        ValueError: frames folder '...' holds files that are not extracted frames (notes.txt): give another --frames-dir
+    """
+    target = os.path.abspath(check_frames_dir(frames_dir))
+    parent = os.path.dirname(target)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(target)}.")
+    try:
+        frames = extract_frames(video, tmp, max_frames=max_frames, progress=progress)
+        data, report = capture_with_settings(frames.paths, camera, progress=progress, **groups)
+        if os.path.isdir(target):
+            shutil.rmtree(target)  # an earlier extraction only (check_frames_dir)
+        os.replace(tmp, target)
+    finally:
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp)
+    entry = frames.report(video)
+    entry["frames_dir"] = os.fspath(frames_dir)
+    report["video"] = entry
     return data, report
 
 

@@ -10,8 +10,8 @@ import json
 import os
 import time
 
-from ..arguments import (check_output_file, finite_floats, float_at_most, fraction, int_at_least, nonnegative_float,
-                         nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
+from ..arguments import (check_output_dir, check_output_file, finite_floats, float_at_most, fraction, int_at_least,
+                         nonnegative_float, nonnegative_int, positive_float, positive_int, positive_ints, unit_float)
 from ..errors import ToolkitError
 
 __all__ = ["register", "calibrate_command", "capture_command", "show_command", "report_path_for", "refined_camera_path",
@@ -201,6 +201,7 @@ def capture_command(args) -> int:
     rpath = args.report or report_path_for(args.out)
     check_output_file(rpath, (".json",), [*inputs, args.out], name="--report", reads=IMAGE_EXTENSIONS)
     cpath = _refined_camera_path(args, inputs, rpath)
+    video = _video_input(args, [*inputs, args.out, rpath])
     try:
         camera = load_camera(args.camera)
     except ValueError as exc:
@@ -220,21 +221,37 @@ def capture_command(args) -> int:
         split = SplitSettings(val_fraction=args.val_fraction, n_test=args.n_test, center=center,
                               object_radius=args.object_radius, view_fraction=args.view_fraction)
         poses = PoseSettings(source=args.poses, max_size=args.sfm_max_size, camera_model=args.sfm_camera_model)
-        data, report = capture_with_settings(args.photos, camera, tag, image, split, progress=not args.quiet,
-                                             poses=poses,
-                                             calibration_photos=args.calibration_photos if args.refine_intrinsics else None)
-    except ValueError as exc:
+        groups = dict(tag=tag, image=image, split=split, progress=not args.quiet, poses=poses,
+                      calibration_photos=args.calibration_photos if args.refine_intrinsics else None)
+        if video is not None:
+            from .capture import capture_video
+
+            data, report = capture_video(video, camera, args.frames_dir, max_frames=args.max_frames, **groups)
+        else:
+            data, report = capture_with_settings(args.photos, camera, **groups)
+    except (ValueError, ImportError) as exc:
         raise ToolkitError(str(exc)) from None
     save_dataset(args.out, data)
     save_report(rpath, report)
     if cpath is not None:
         _print_refined(report["refined_intrinsics"], cpath)
+    _print_capture(report, args.out, rpath, time.perf_counter() - t0)
+    return 0
+
+
+def _print_capture(report: dict, out: str, rpath: str, seconds: float) -> None:
+    """What ``toolkit capture`` prints: the video's frames, the frames used, the box, skips, warnings."""
+    if "video" in report:
+        v = report["video"]
+        print(f"video {v['file']}: {v['n_decoded']} frame(s) decoded, the sharpest of every {v['window']} kept: "
+              f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (turned {v['rotation_deg']} deg "
+              f"counter-clockwise) in {v['seconds']:.1f} s -> {v['frames_dir']}")
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
           f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
           f"{report['image_size'][1]}, focal {report['focal']:.2f}, near {report['near']:.3f} far {report['far']:.3f}, "
           f"azimuth spread {cov['azimuth_spread_deg']:.0f} deg, elevation {cov['elevation_min_deg']:.0f}.."
-          f"{cov['elevation_max_deg']:.0f} deg, in {time.perf_counter() - t0:.1f} s -> {args.out}, {rpath}")
+          f"{cov['elevation_max_deg']:.0f} deg, in {seconds:.1f} s -> {out}, {rpath}")
     b = report["scene_box"]["aabb"]
     print(f"  scene box [{', '.join(f'{v:.3f}' for v in b)}] ({report['scene_box']['method']})")
     if "sfm" in report:
@@ -243,7 +260,36 @@ def capture_command(args) -> int:
         print(f"  skipped {s['file']}: {s['reason']}")
     for w in report["warnings"]:
         print(f"  warning: {w}")
-    return 0
+
+
+def _video_input(args, others) -> str | None:
+    """The capture's video when its input is one (a regular file with a video extension), with
+    ``args.frames_dir`` resolved and checked; None for photos. Refuses a video among other inputs,
+    a video that is not a regular file, a missing backend and an unusable frames folder."""
+    from ..data.images import check_regular_file
+    from .capture import frames_dir_for
+    from .video import VIDEO_EXTENSIONS, check_frames_dir, require_av
+
+    named = [p for p in args.photos if os.fspath(p).lower().endswith(VIDEO_EXTENSIONS)]
+    if not named:
+        if args.frames_dir is not None:
+            raise ToolkitError("--frames-dir is for a video input; the inputs are photos")
+        return None
+    if len(args.photos) > 1:
+        raise ToolkitError(f"capture: give one video alone, or photos (got {len(args.photos)} inputs, "
+                           f"video {named[0]!r} among them)")
+    video = os.fspath(check_regular_file(named[0], "video"))
+    try:
+        require_av()
+    except ImportError as exc:
+        raise ToolkitError(str(exc)) from None
+    args.frames_dir = args.frames_dir or frames_dir_for(args.out)
+    check_output_dir(args.frames_dir, [video, *others], name="--frames-dir")
+    try:
+        check_frames_dir(args.frames_dir)
+    except ValueError as exc:
+        raise ToolkitError(str(exc)) from None
+    return video
 
 
 def _sfm_summary(sfm: dict) -> str:
@@ -356,6 +402,8 @@ def register(subparsers) -> None:
         >>> p.parse_args(["calibrate", "photos/", "--tag-size", "0.04", "--out", "c.json"]).tag_size
         0.04
     """
+    from .video import DEFAULT_MAX_FRAMES
+
     p = subparsers.add_parser("calibrate", help="camera intrinsics and distortion from photos of ArUco tags",
                               description="Detect ArUco tags in every photo, calibrate (cv2.calibrateCamera) and "
                                           "write K, distortion, RMS and per-photo errors to a camera.json.")
@@ -379,8 +427,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("capture", help="object photos beside a tag -> CS180-layout dataset + report",
                               description="Solve each photo's pose from the tag, undistort, resize, split and "
                                           "write the npz dataset and a JSON report.")
-    p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order")
+    p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order; or one video "
+                                             "(.mp4 .mov .m4v .avi .mkv)")
     p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
+    p.add_argument("--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES,
+                   help=f"video input: keep at most this many frames, the sharpest of each equal window "
+                        f"(default {DEFAULT_MAX_FRAMES})")
+    p.add_argument("--frames-dir", help="video input: folder the kept frames are written to as JPEGs "
+                                        "(default: beside --out, <name>.frames)")
     p.add_argument("--tag-id", type=nonnegative_int, default=0)
     p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board)")
     p.add_argument("--board", help="JSON layout of the sheet of tags the object sits on (as for `toolkit calibrate "
