@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -45,7 +46,7 @@ from .capture_poses import detect_photos, pose_frames, repair_flips
 from .capture_report import GL_FLIP, CaptureParts, capture_report, capture_warnings, dataset_arrays
 from .capture_scene import coverage, lay_out_scene, near_far, scene_box, split_indices
 from .capture_settings import ImageSettings, PoseSettings, SplitSettings, TagSettings, photo_camera
-from .capture_sfm import sfm_layout_split, sfm_poses, sfm_report_entry
+from .capture_sfm import TAGLESS_WORLD, clip_box_to_points, sfm_layout_split, sfm_poses, sfm_report_entry
 from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
@@ -154,6 +155,9 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     (:func:`~toolkit.calibration.capture_sfm.sfm_poses`); the images undistorted with the SfM camera,
     the val photos the tag capture's, the sparse points (tag frame) in ``points_xyz`` / ``points_rgb``,
     and the report's ``sfm`` entry (registration, reprojection error, tag-vs-SfM disagreement).
+    When no photo has a usable tag the capture is tagless: the world from the reconstruction alone
+    (:func:`~toolkit.calibration.sfm_frame.tagless_frame`, unit: the median camera distance = 1),
+    the box clipped to the sparse points, and the report says so (``tagless``, ``unit``).
     ``started``: the ``time.perf_counter()`` the capture began at.
 
     Example:
@@ -167,6 +171,8 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     images = package_images(sp.posed.frames, sp.recon.camera, image)
     layout = lay_out_scene(np.stack([f.pose.c2w for f in sp.posed.frames]), images.K, *images.size, split)
     layout = sfm_layout_split(layout, sp, split.val_fraction)
+    if sp.tagless:
+        layout = _tagless_layout(layout, sp, split)
     agreement = exposure_check(images.images, layout.c2ws, images.K, layout.box["aabb"])
     parts = CaptureParts(detected=sp.detected, posed=sp.posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
@@ -181,9 +187,23 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     report = capture_report(parts, tag, split, warnings, started)
     report["poses"] = "sfm"
     report["sfm"] = sfm_report_entry(sp)
+    report["tagless"] = sp.tagless
+    report["unit"] = sp.frame["unit"] if sp.tagless else "metres"
+    if sp.tagless:
+        report["conventions"]["world"] = TAGLESS_WORLD
+        report["tag"] = {**report["tag"], "found": False}
     for fr in report["frames"]:
         fr["tag_vs_sfm"] = sp.check["per_frame"].get(fr["file"])
     return data, report
+
+
+def _tagless_layout(layout, sp, split: SplitSettings):
+    """A tagless layout's box clipped to the sparse points (world frame), near/far following it
+    unless ``split.object_radius`` sets them."""
+    box = clip_box_to_points(layout.box, sp.similarity(sp.recon.points_xyz), sp.recon.points_track, layout.c2ws)
+    if split.object_radius is not None:
+        return replace(layout, box=box)
+    return replace(layout, box=box, near=box["near"], far=box["far"])
 
 
 def save_dataset(path: str | os.PathLike, data: dict) -> None:

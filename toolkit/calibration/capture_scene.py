@@ -15,7 +15,8 @@ import numpy as np
 
 from .._checks import check_array_shape, check_in_interval, check_not_empty, check_positive_int, check_positive_number
 
-__all__ = ["split_indices", "coverage", "near_far", "scene_box", "orbit_around", "SceneLayout", "lay_out_scene"]
+__all__ = ["split_indices", "coverage", "near_far", "scene_box", "point_nearest_axes", "box_near_far", "orbit_around",
+           "SceneLayout", "lay_out_scene"]
 
 
 def split_indices(n: int, val_fraction: float = 0.1) -> tuple:
@@ -89,8 +90,16 @@ def near_far(positions, center=(0.0, 0.0, 0.0), object_radius: float | None = No
     return round(near, 6), round(float(d.max()) + r, 6)
 
 
-def _point_nearest_axes(c2ws) -> np.ndarray:
-    """Least-squares point nearest every camera's optical axis (the point the photos are aimed at)."""
+def point_nearest_axes(c2ws) -> np.ndarray:
+    """Least-squares point nearest every camera's optical axis (the point the photos are aimed at),
+    ``(3,)`` from ``(N, 4, 4)`` camera-to-world (OpenCV axes, the axis is +z), N >= 2.
+
+    Example:
+        >>> from toolkit.cameras import orbit_poses
+        >>> p = point_nearest_axes(orbit_poses(6, 3.0, 20.0, target=(0.0, 0.0, 0.5)).double().numpy())
+        >>> np.round(p, 6).tolist()
+        [0.0, 0.0, 0.5]
+    """
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for T in c2ws:
@@ -134,7 +143,7 @@ def scene_box(c2ws, K, width: int, height: int, min_views: int = 3, view_fractio
     K = check_array_shape("K", np.asarray(K, dtype=np.float64), (3, 3))
     n = len(c2ws)
     need = int(min(n, max(min_views, int(np.ceil(view_fraction * n)))))
-    centre = _point_nearest_axes(c2ws) if n >= 2 else c2ws[0, :3, 3] + c2ws[0, :3, 2]
+    centre = point_nearest_axes(c2ws) if n >= 2 else c2ws[0, :3, 3] + c2ws[0, :3, 2]
     dist = np.linalg.norm(c2ws[:, :3, 3] - centre, axis=1)
     half = float(np.median(dist))
     g = np.linspace(-half, half, resolution)
@@ -156,17 +165,32 @@ def scene_box(c2ws, K, width: int, height: int, min_views: int = 3, view_fractio
     lo, hi = sel.min(0) - cell, sel.max(0) + cell
     if ground_z is not None:
         lo[2] = ground_z - 0.02 * float(np.max(hi - lo))
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    cams = c2ws[:, :3, 3]
-    to_box = np.linalg.norm(np.maximum(np.maximum(lo - cams, cams - hi), 0.0), axis=1)
-    far = float(np.linalg.norm(cams[:, None] - corners[None], axis=-1).max())
-    near = max(0.9 * float(to_box.min()), 0.01 * far)
+    near, far = box_near_far(c2ws, np.concatenate([lo, hi]))
     return {"aabb": [round(float(v), 6) for v in np.concatenate([lo, hi])],
             "center_of_view": [round(float(v), 6) for v in centre], "near": round(near, 6), "far": round(far, 6),
             "min_views": need,
             "method": f"bounding box of the points seen by at least {need} of the {n} cameras (in front, inside the "
                       f"image) in a cube of half side {half:.4g} (the median camera distance) around the point "
                       "nearest all optical axes" + ("" if ground_z is None else f", above the tag's plane z = {ground_z:g}")}
+
+
+def box_near_far(c2ws, aabb) -> tuple:
+    """``(near, far)`` of cameras ``(N, 4, 4)`` around a box ``[xmin, ymin, zmin, xmax, ymax, zmax]``:
+    0.9 x the smallest camera distance to the box (at least 1 % of far), and the largest distance
+    from a camera to a box corner.
+
+    Example:
+        >>> c2ws = np.eye(4)[None].copy(); c2ws[0, :3, 3] = [0, 0, -2]
+        >>> box_near_far(c2ws, [-1, -1, -1, 1, 1, 1])
+        (0.9, 3.3166247903554)
+    """
+    box = np.asarray(aabb, dtype=np.float64).reshape(6)
+    lo, hi = box[:3], box[3:]
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cams = np.asarray(c2ws, dtype=np.float64)[:, :3, 3]
+    to_box = np.linalg.norm(np.maximum(np.maximum(lo - cams, cams - hi), 0.0), axis=1)
+    far = float(np.linalg.norm(cams[:, None] - corners[None], axis=-1).max())
+    return max(0.9 * float(to_box.min()), 0.01 * far), far
 
 
 def orbit_around(n: int, radius: float, elevation_deg: float, target) -> np.ndarray:

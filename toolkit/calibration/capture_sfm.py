@@ -20,13 +20,19 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .capture_poses import DetectedPhotos, Frame, PosedFrames, detect_photos, pose_frames
-from .capture_scene import split_indices
+from .capture_scene import box_near_far, split_indices
 from .capture_settings import PhotoCamera, PoseSettings, TagSettings
 from .poses import TagPose
 from .sfm import SfmReconstruction, reconstruct
 from .sfm_align import DISAGREEMENT_BOUND, align_to_tag, apply_similarity, disagreement_summary, pose_disagreement
+from .sfm_frame import TAGLESS_UNIT, points_box, tagless_frame
 
-__all__ = ["SfmPoses", "sfm_poses", "sfm_check", "same_val_split"]
+__all__ = ["SfmPoses", "sfm_poses", "sfm_check", "same_val_split", "clip_box_to_points", "TAGLESS_WORLD"]
+
+#: The report's ``conventions.world`` of a tagless capture.
+TAGLESS_WORLD = ("tagless: z up along the floor's normal (the cameras' mean up without a floor plane), origin on "
+                 "the floor below the point nearest all optical axes, x towards the first camera; "
+                 f"unit: {TAGLESS_UNIT}")
 
 
 @dataclass(frozen=True)
@@ -34,7 +40,9 @@ class SfmPoses:
     """The SfM phase's result: ``detected`` (the tag detections), ``tag_posed`` (the tag's
     :class:`~toolkit.calibration.capture_poses.PosedFrames`, None when no photo has a usable tag),
     ``posed`` (every registered photo, its pose the aligned SfM one), ``recon`` (the reconstruction),
-    ``similarity`` (reconstruction -> tag frame) with the ``method`` used, and ``check`` (:func:`sfm_check`)."""
+    ``similarity`` (reconstruction -> tag frame) with the ``method`` used (``"tagless"``: no tag, the
+    frame from the reconstruction alone, :func:`~toolkit.calibration.sfm_frame.tagless_frame`, whose
+    ``info`` is ``frame``; None with a tag), and ``check`` (:func:`sfm_check`)."""
 
     detected: DetectedPhotos
     tag_posed: PosedFrames | None
@@ -43,6 +51,12 @@ class SfmPoses:
     similarity: object
     method: str
     check: dict
+    frame: dict | None = None
+
+    @property
+    def tagless(self) -> bool:
+        """True when no photo had a usable tag and the world comes from the reconstruction alone."""
+        return self.tag_posed is None
 
 
 def same_val_split(names, tag_names, val_fraction: float) -> tuple:
@@ -108,30 +122,77 @@ def _sfm_frames(recon: SfmReconstruction, c2ws, detected: DetectedPhotos, tag_po
 
 def sfm_poses(paths, camera: PhotoCamera, tag: TagSettings, poses: PoseSettings, progress: bool = False) -> SfmPoses:
     """Detect the tag, reconstruct every photo, align the reconstruction to the tag's frame and
-    compare the poses (see the module docstring).
+    compare the poses (see the module docstring). When no photo has a usable tag, the world frame
+    comes from the reconstruction alone (:func:`~toolkit.calibration.sfm_frame.tagless_frame`).
 
     Raises:
         ToolkitError: pycolmap missing, the reconstruction failed or split (photos named).
-        ValueError: no photo posed by the tag and SfM both, to align them.
+        ValueError: too few photos posed by the tag and SfM both to align them.
     """
     detected = detect_photos(paths, camera, tag, progress=progress)
     tag_posed = _tag_poses(detected, tag)
     recon = reconstruct(paths, detected.camera if detected.size else camera, max_size=poses.max_size,
                         matcher=poses.matcher, camera_model=poses.camera_model, progress=progress)
     if tag_posed is None:
-        raise ValueError(f"photos: the tag was not posed in any photo; structure-from-motion registered "
-                         f"{len(recon.registered)} photos but has no tag to fix the scale and the world frame")
+        return _tagless_poses(detected, recon, tag)
     tag_c2ws = {f.file: f.pose.c2w for f in tag_posed.frames}
     corners = {f.file: f.record["detections"][0].corners for f in tag_posed.frames} if tag.board is None else {}
     sim, method = align_to_tag(recon, tag_c2ws, corners, tag.tag_size or 1.0,
                                method=poses.align if tag.board is None else "centres")
     c2ws = apply_similarity(sim, recon.c2ws)
     frames = _sfm_frames(recon, c2ws, detected, tag_posed)
-    skipped = [{"file": n, "reason": "not registered by structure-from-motion"} for n in recon.unregistered]
-    posed = PosedFrames(frames=frames, skipped=skipped, floor_px=tag_posed.floor_px, seconds=sum(recon.seconds.values()))
+    posed = PosedFrames(frames=frames, skipped=_unregistered(recon), floor_px=tag_posed.floor_px,
+                        seconds=sum(recon.seconds.values()))
     check = sfm_check(tag_posed.frames, recon.registered, c2ws)
     return SfmPoses(detected=detected, tag_posed=tag_posed, posed=posed, recon=recon, similarity=sim,
                     method=method, check=check)
+
+
+def _unregistered(recon: SfmReconstruction) -> list:
+    return [{"file": n, "reason": "not registered by structure-from-motion"} for n in recon.unregistered]
+
+
+def _tagless_poses(detected: DetectedPhotos, recon: SfmReconstruction, tag: TagSettings) -> SfmPoses:
+    """The SfM phase without a tag: the world from the reconstruction, the photos' size and camera
+    the reconstruction's (no detection fixed them)."""
+    sim, info = tagless_frame(recon.c2ws, recon.points_xyz, recon.points_track)
+    c2ws = apply_similarity(sim, recon.c2ws)
+    detected = replace(detected, size=tuple(recon.size), camera=recon.camera)
+    frames = _sfm_frames(recon, c2ws, detected, None)
+    floor_px = tag.max_error_px * min(1.0, max(recon.size) / 1000.0)
+    posed = PosedFrames(frames=frames, skipped=_unregistered(recon), floor_px=floor_px,
+                        seconds=sum(recon.seconds.values()))
+    return SfmPoses(detected=detected, tag_posed=None, posed=posed, recon=recon, similarity=sim, method="tagless",
+                    check=sfm_check([], recon.registered, c2ws), frame=info)
+
+
+def clip_box_to_points(box: dict, points_xyz, points_track, c2ws, margin: float = 0.1) -> dict:
+    """The scene box ``box`` (:func:`~toolkit.calibration.capture_scene.scene_box`) clipped to the
+    robust box of the sparse points seen by 3 photos or more (:func:`~toolkit.calibration.sfm_frame.points_box`,
+    grown by ``margin`` of its size on each side; its floor kept), near/far refitted; unchanged when
+    too few points or the two boxes do not overlap. The points' box is kept as ``points_aabb``.
+
+    Example:
+        >>> c2ws = np.eye(4)[None].copy(); c2ws[0, :3, 3] = [0, 0, -5]
+        >>> pts = np.random.default_rng(0).uniform(-0.5, 0.5, (500, 3))
+        >>> b = clip_box_to_points({"aabb": [-2, -2, -2, 2, 2, 2], "method": "m"}, pts, np.full(500, 3), c2ws)
+        >>> [round(v, 1) for v in b["aabb"]]
+        [-0.6, -0.6, -2.0, 0.6, 0.6, 0.6]
+    """
+    pbox = points_box(points_xyz, points_track)
+    if pbox is None:
+        return box
+    grow = margin * (pbox[3:] - pbox[:3])
+    lo, hi = np.array(box["aabb"][:3], dtype=np.float64), np.array(box["aabb"][3:], dtype=np.float64)
+    lo2, hi2 = np.maximum(lo, pbox[:3] - grow), np.minimum(hi, pbox[3:] + grow)
+    lo2[2] = lo[2]  # the floor the view box reaches stays in
+    if np.any(hi2 <= lo2):
+        return {**box, "points_aabb": [round(float(v), 6) for v in pbox]}
+    near, far = box_near_far(c2ws, np.concatenate([lo2, hi2]))
+    return {**box, "aabb": [round(float(v), 6) for v in np.concatenate([lo2, hi2])], "near": round(near, 6),
+            "far": round(far, 6), "points_aabb": [round(float(v), 6) for v in pbox],
+            "method": box["method"] + f", clipped to the sparse points seen by 3 photos or more (0.5..99.5 "
+                                      f"percentile box grown by {100 * margin:g} %)"}
 
 
 def sfm_layout_split(layout, sp: SfmPoses, val_fraction: float):
@@ -151,5 +212,5 @@ def sfm_report_entry(sp: SfmPoses) -> dict:
             "K_photo": np.round(r.K, 4).tolist(), "dist": np.round(r.dist, 6).tolist(),
             "n_points": int(len(r.points_xyz)), "seconds": dict(r.seconds),
             "alignment": {"method": sp.method, "scale": float(sp.similarity.scale), "rms": float(sp.similarity.rms),
-                          "inliers": int(np.sum(sp.similarity.inliers))},
+                          "inliers": int(np.sum(sp.similarity.inliers)), **(sp.frame or {})},
             "tag_vs_sfm": sp.check}

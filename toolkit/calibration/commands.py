@@ -202,13 +202,20 @@ def _sfm_summary(sfm: dict) -> str:
     """The printed line of a capture's structure-from-motion: registration, error, disagreement."""
     line = (f"  sfm: {sfm['registered']} of {sfm['of']} photos registered ({sfm['camera_model']}, {sfm['matcher']}), "
             f"mean reprojection error {sfm['mean_reprojection_error_px']:.2f} px at {sfm['work_size'][0]}x"
-            f"{sfm['work_size'][1]}, {sfm['n_points']} points, aligned by the tag's {sfm['alignment']['method']}")
+            f"{sfm['work_size'][1]}, {sfm['n_points']} points, " + _sfm_frame_words(sfm["alignment"]))
     check = sfm["tag_vs_sfm"]
     if check["n"]:
         line += (f"; tag vs SfM over {check['n']} frames: rotation median {check['rotation_deg']['median']:.2f} deg "
                  f"(p90 {check['rotation_deg']['p90']:.2f}), position median {1000 * check['position_m']['median']:.1f} mm "
                  f"(p90 {1000 * check['position_m']['p90']:.1f}), {len(check['flagged'])} flagged")
     return line
+
+
+def _sfm_frame_words(alignment: dict) -> str:
+    """How the reconstruction got its world frame, in words."""
+    if alignment["method"] == "tagless":
+        return f"tagless (no tag found): world from the reconstruction, up from {alignment['up_from']}, {alignment['unit']}"
+    return f"aligned by the tag's {alignment['method']}"
 
 
 def _refined_cameras(checkpoint, ds, split):
