@@ -44,12 +44,14 @@ def camera_up(c2ws) -> np.ndarray:
     return up / n
 
 
-def floor_plane(points, up, tol: float, max_tilt_deg: float = 20.0, min_fraction: float = 0.15,
-                trials: int = 300, seed: int = 0):
+def floor_plane(points, up, tol: float, max_tilt_deg: float = 60.0, min_fraction: float = 0.15,
+                above=None, trials: int = 300, seed: int = 0):
     """The largest plane of ``points`` ``(P, 3)`` (RANSAC over point triples, inliers within
-    ``tol``) whose normal lies within ``max_tilt_deg`` of ``up``: ``(normal, height, fraction)``
-    with the normal on ``up``'s side and ``normal . x = height`` on the plane, refitted on its
-    inliers; None when no such plane holds ``min_fraction`` of the points.
+    ``tol``) whose normal lies within ``max_tilt_deg`` of ``up`` and with 90 % of the ``above``
+    points ``(M, 3)`` (the cameras) on its upper side: ``(normal, height, fraction)`` with the
+    normal on ``up``'s side and ``normal . x = height`` on the plane, refitted on its inliers; None
+    when no such plane holds ``min_fraction`` of the points. (A few photos on one side of an object
+    look down at it: their mean up leans towards them by tens of degrees, hence the wide tilt.)
 
     Example:
         >>> rng = np.random.default_rng(0)
@@ -62,6 +64,7 @@ def floor_plane(points, up, tol: float, max_tilt_deg: float = 20.0, min_fraction
     up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
     if len(pts) < 3:
         return None
+    above = np.zeros((0, 3)) if above is None else np.asarray(above, dtype=np.float64).reshape(-1, 3)
     rng = np.random.default_rng(seed)
     cos_max = np.cos(np.radians(max_tilt_deg))
     best, best_count = None, 0
@@ -72,7 +75,7 @@ def floor_plane(points, up, tol: float, max_tilt_deg: float = 20.0, min_fraction
             continue
         n = n / np.linalg.norm(n)
         n = n if n @ up >= 0 else -n
-        if n @ up < cos_max:
+        if n @ up < cos_max or (len(above) and np.mean(above @ n > n @ a) < 0.9):
             continue
         inl = np.abs(pts @ n - n @ a) <= tol
         if inl.sum() > best_count:
@@ -120,7 +123,7 @@ def tagless_frame(c2ws, points_xyz, points_track=None, min_track: int = 3) -> tu
     if not dist > 0:
         raise ValueError("the registered cameras all sit at the point they look at: no scale")
     up0 = camera_up(c2ws)
-    plane = floor_plane(pts, up0, tol=0.01 * dist)
+    plane = floor_plane(pts, up0, tol=0.01 * dist, above=c2ws[:, :3, 3])
     if plane is not None:
         z, height, fraction = plane
         up_from = f"the floor: the plane of {100 * fraction:.0f} % of the sparse points"
