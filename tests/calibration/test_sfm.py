@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import data_dir
+from sfm_fixtures import ROOT, half_size_copies, need_pycolmap_and_data
 from toolkit.calibration.board import tag_object_points
 from toolkit.calibration.sfm_align import (align_similarity, align_to_tag, apply_similarity, pose_disagreement,
                                            triangulate_corners)
@@ -24,7 +24,6 @@ from toolkit.calibration.synthetic import project_points
 from toolkit.cameras import look_at
 from toolkit.errors import ToolkitError
 
-ROOT = data_dir() / "capture_mouse"
 OBJECT_PHOTOS = slice(0, 10)  # IMG_4529..IMG_4538: the first 10 (the mouse hides the tag in some)
 
 
@@ -145,47 +144,19 @@ def test_capture_sfm_without_pycolmap_says_how_to_install(tmp_path, monkeypatch,
 # -- pycolmap on real photos ---------------------------------------------------------------------
 
 
-def _need_pycolmap_and_data():
-    pytest.importorskip("pycolmap", reason='pycolmap not installed (pip install -e ".[sfm]")')
-    if not (ROOT / "calibration").is_dir() or not (ROOT / "object").is_dir():
-        pytest.skip(f"real data {ROOT} not found (set TOOLKIT_DATA to the folder holding capture_mouse/)")
-
-
-def _half_size_copies(paths, folder, black_tag=False):
-    """Upright half-size copies of ``paths`` in ``folder``; with ``black_tag`` a black polygon over
-    the detected tag (grown by a quarter of its side), as if no tag were there."""
-    import cv2
-
-    from toolkit.calibration import read_image
-    from toolkit.calibration.detection import detect_tags
-
-    folder.mkdir()
-    for p in paths:
-        im = read_image(p)
-        im = cv2.resize(im, (im.shape[1] // 2, im.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        if black_tag:
-            for det in detect_tags(im, "DICT_4X4_50"):
-                c = det.corners.mean(0)
-                poly = c + 1.5 * (det.corners - c)
-                cv2.fillPoly(im, [np.round(poly - 0.5).astype(np.int32)], (0, 0, 0))
-        cv2.imwrite(str(folder / os.path.basename(p)), cv2.cvtColor(im, cv2.COLOR_RGB2BGR),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95])
-    return folder
-
-
 @pytest.fixture(scope="module")
 def mouse(tmp_path_factory):
     """capture_mouse at half size: a camera from every fourth calibration photo, the tag capture and
     the SfM capture of 10 object photos, and copies of those with the tag blacked out."""
-    _need_pycolmap_and_data()
+    need_pycolmap_and_data()
     from toolkit.calibration import calibrate_photos, list_images
     from toolkit.calibration.capture import (ImageSettings, PoseSettings, SplitSettings, TagSettings,
                                              capture_with_settings)
 
     d = tmp_path_factory.mktemp("sfm_mouse")
-    calib = _half_size_copies(list_images(str(ROOT / "calibration"))[::4], d / "calibration")
+    calib = half_size_copies(list_images(str(ROOT / "calibration"))[::4], d / "calibration")
     photos = list_images(str(ROOT / "object"))[OBJECT_PHOTOS]
-    obj = _half_size_copies(photos, d / "object")
+    obj = half_size_copies(photos, d / "object")
     cam = calibrate_photos(str(calib), tag_size=0.06)
     groups = (TagSettings(tag_size=0.1), ImageSettings(width=64), SplitSettings(n_test=2, min_frames=5))
     tag = capture_with_settings(str(obj), cam, *groups)
@@ -228,7 +199,7 @@ def test_sfm_capture_validates_on_the_tag_captures_val_photos(mouse):
 def test_sfm_registers_the_photos_with_the_tag_blacked_out(mouse):
     from toolkit.calibration.sfm import reconstruct
 
-    dark = _half_size_copies(mouse["photos"], mouse["folder"] / "tagless", black_tag=True)
+    dark = half_size_copies(mouse["photos"], mouse["folder"] / "tagless", black_tag=True)
     recon = reconstruct(sorted(str(p) for p in dark.iterdir()), max_size=512, progress=False)
     assert len(recon.registered) >= 9 and recon.reprojection_error_px < 1.0
 
