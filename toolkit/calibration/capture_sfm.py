@@ -170,7 +170,8 @@ def clip_box_to_points(box: dict, points_xyz, points_track, c2ws, margin: float 
     """The scene box ``box`` (:func:`~toolkit.calibration.capture_scene.scene_box`) clipped to the
     robust box of the sparse points seen by 3 photos or more (:func:`~toolkit.calibration.sfm_frame.points_box`,
     grown by ``margin`` of its size on each side; its floor kept), near/far refitted; unchanged when
-    too few points or the two boxes do not overlap. The points' box is kept as ``points_aabb``.
+    too few points or the two boxes do not overlap. The points' box is kept as ``points_aabb``; the
+    ``method`` text names the floor (a tagless world's z = 0) where it named the tag's plane.
 
     Example:
         >>> c2ws = np.eye(4)[None].copy(); c2ws[0, :3, 3] = [0, 0, -5]
@@ -179,6 +180,7 @@ def clip_box_to_points(box: dict, points_xyz, points_track, c2ws, margin: float 
         >>> [round(v, 1) for v in b["aabb"]]
         [-0.6, -0.6, -2.0, 0.6, 0.6, 0.6]
     """
+    box = {**box, "method": box["method"].replace("the tag's plane", "the floor")}
     pbox = points_box(points_xyz, points_track)
     if pbox is None:
         return box
