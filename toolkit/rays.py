@@ -133,6 +133,7 @@ def pixel_to_ray(K: torch.Tensor, c2w: torch.Tensor, uv: torch.Tensor) -> tuple[
         >>> o, d
         (tensor([[ 0., -4.,  0.]]), tensor([[0., 1., 0.]]))
     """
+    check_last_dims("K", K, (3, 3))
     check_last_dims("c2w", c2w, (4, 4))
     check_last_dims("uv", uv, (2,))
     x_c = pixel_to_camera(K, uv, 1.0)

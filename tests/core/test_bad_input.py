@@ -34,7 +34,7 @@ def _tripwire(name):
 @pytest.fixture
 def no_work(monkeypatch):
     """Replace the kernels the library calls after its checks with tripwires."""
-    monkeypatch.setattr(rays_mod, "unproject_points", _tripwire("unproject_points"))
+    monkeypatch.setattr(rays_mod, "pixel_to_camera", _tripwire("pixel_to_camera"))  # pixel_to_ray past its checks
     monkeypatch.setattr(rays_mod, "transform_points", _tripwire("transform_points"))
     monkeypatch.setattr(cameras_mod, "camtoworld_graphics_to_vision_4x4", _tripwire("graphics_to_vision"))
     monkeypatch.setattr(cameras_mod, "camtoworld_vision_to_graphics_4x4", _tripwire("vision_to_graphics"))

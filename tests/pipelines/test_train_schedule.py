@@ -51,7 +51,8 @@ def test_budget_fraction_takes_the_budget_that_ends_first():
 def test_checkpoints_on_a_wall_clock_interval(tmp_path, monkeypatch):
     saved = []
     real = train_module.save_checkpoint
-    monkeypatch.setattr(train_module, "save_checkpoint", lambda path, obj: (saved.append(obj["step"]), real(path, obj))[1])
+    monkeypatch.setattr(train_module, "save_checkpoint",
+                        lambda path, obj, **kw: (saved.append(obj["step"]), real(path, obj, **kw))[1])
     train_nerf(_dataset(), TINY, tmp_path / "a", steps=6, val_every=1000, checkpoint_every=1000,
                checkpoint_minutes=1e-9, progress=False)
     assert saved == [1, 2, 3, 4, 5, 6, 6]  # every step (the interval has always passed), then the final one
