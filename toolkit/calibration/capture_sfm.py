@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .capture_poses import DetectedPhotos, Frame, PosedFrames, detect_photos, pose_frames
+from .capture_poses import DEFAULT_FLOOR_PX, DetectedPhotos, Frame, PosedFrames, detect_photos, pose_frames
 from .capture_scene import box_near_far, split_indices
 from .capture_settings import PhotoCamera, PoseSettings, TagSettings
 from .poses import TagPose
@@ -159,7 +159,8 @@ def _tagless_poses(detected: DetectedPhotos, recon: SfmReconstruction, tag: TagS
     c2ws = apply_similarity(sim, recon.c2ws)
     detected = replace(detected, size=tuple(recon.size), camera=recon.camera)
     frames = _sfm_frames(recon, c2ws, detected, None)
-    floor_px = tag.max_error_px * min(1.0, max(recon.size) / 1000.0)
+    given = tag.max_error_px if tag.max_error_px is not None else DEFAULT_FLOOR_PX  # no tag: no corner noise to derive it from
+    floor_px = given * min(1.0, max(recon.size) / 1000.0)
     posed = PosedFrames(frames=frames, skipped=_unregistered(recon), floor_px=floor_px,
                         seconds=sum(recon.seconds.values()))
     return SfmPoses(detected=detected, tag_posed=None, posed=posed, recon=recon, similarity=sim, method="tagless",
