@@ -136,12 +136,7 @@ def build_scene(
     if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
         raise ValueError(f"height and width must be positive integers, got {height!r}, {width!r}")
     K = _np(K, "K", (3, 3))
-    if images is not None:
-        images = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
-        if images.ndim != 4 or images.shape[0] != n or images.shape[-1] not in (3, 4):
-            raise ValueError(f"images must have shape ({n}, H, W, 3), got {images.shape}")
-        if images.dtype != np.uint8:
-            images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
+    images = _texture_images(images, n)
     ray_origins = _np(ray_origins, "ray_origins", (3,))
     ray_dirs = _np(ray_dirs, "ray_dirs", (3,))
     if (ray_origins is None) != (ray_dirs is None):
@@ -156,41 +151,11 @@ def build_scene(
     pl = pv.Plotter(off_screen=off_screen, window_size=list(window_size))
     pl.set_background("white")
     corners = frustum_corners(c2ws, K, height, width, depth)
-    if colors is None:
-        import matplotlib
-
-        cmap = matplotlib.colormaps["viridis"]
-        cols = [cmap(i / max(1, n - 1))[:3] for i in range(n)]
-    elif isinstance(colors, str):
-        cols = [colors] * n
-    else:
-        cols = [tuple(c) for c in np.asarray(colors, dtype=np.float64).reshape(n, 3)]
-    # wireframe frustums, all in one PolyData per colour for speed
-    for i in range(n):
-        pts = np.vstack([centres[i][None], corners[i]])
-        lines = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
-        pl.add_mesh(pv.PolyData(pts, lines=lines), color=cols[i], line_width=2)
-        if images is not None:
-            quad = pv.PolyData(corners[i], faces=np.array([4, 0, 1, 2, 3]))
-            quad.active_texture_coordinates = np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
-            pl.add_mesh(quad, texture=pv.Texture(np.ascontiguousarray(images[i][..., :3])))
+    _draw_frustums(pl, centres, corners, _frustum_colors(colors, n), images=images)
     if ray_origins is not None:
-        o = ray_origins.reshape(-1, 3)
-        d = ray_dirs.reshape(-1, 3)
-        length = ray_length if ray_length is not None else 3.0 * depth
-        seg = np.empty((2 * len(o), 3))
-        seg[0::2] = o
-        seg[1::2] = o + length * d / np.linalg.norm(d, axis=1, keepdims=True)
-        lines = np.hstack([np.full((len(o), 1), 2), np.arange(2 * len(o)).reshape(-1, 2)]).ravel()
-        pl.add_mesh(pv.PolyData(seg, lines=lines), color="tomato", line_width=1, opacity=0.6)
+        _draw_rays(pl, ray_origins, ray_dirs, ray_length if ray_length is not None else 3.0 * depth)
     if points is not None:
-        cloud = pv.PolyData(points.reshape(-1, 3))
-        if point_colors is not None:
-            pc = np.asarray(point_colors, dtype=np.float64).reshape(-1, 3)
-            cloud["rgb"] = np.clip(pc if pc.max() > 1.0 else pc * 255.0, 0, 255).astype(np.uint8)
-            pl.add_mesh(cloud, scalars="rgb", rgb=True, point_size=4, render_points_as_spheres=True)
-        else:
-            pl.add_mesh(cloud, color="black", point_size=3, render_points_as_spheres=True)
+        _draw_points(pl, points, point_colors)
     if tag_corners is not None:
         for tc in tag_corners.reshape(-1, 4, 3):
             pl.add_mesh(pv.PolyData(tc, faces=np.array([4, 0, 1, 2, 3])), color="black", opacity=0.9)
@@ -210,6 +175,69 @@ def build_scene(
     return pl
 
 
+def _texture_images(images, n: int):
+    """``images`` as ``(n, H, W, 3|4)`` uint8 (None stays None)."""
+    if images is None:
+        return None
+    images = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
+    if images.ndim != 4 or images.shape[0] != n or images.shape[-1] not in (3, 4):
+        raise ValueError(f"images must have shape ({n}, H, W, 3), got {images.shape}")
+    if images.dtype != np.uint8:
+        images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
+    return images
+
+
+def _frustum_colors(colors, n: int) -> list:
+    """One colour per camera: by index along viridis (None), one name for all, or ``(n, 3)`` floats."""
+    if colors is None:
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"]
+        return [cmap(i / max(1, n - 1))[:3] for i in range(n)]
+    if isinstance(colors, str):
+        return [colors] * n
+    return [tuple(c) for c in np.asarray(colors, dtype=np.float64).reshape(n, 3)]
+
+
+_FRUSTUM_LINES = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
+
+
+def _draw_frustums(pl, centres, corners, cols, images=None, line_width: int = 2) -> None:
+    """Wireframe frustums (centre to the four far corners, and the far rectangle), the far face
+    textured with the camera's image when ``images`` is given."""
+    pv = import_pyvista()
+    for i in range(len(centres)):
+        pts = np.vstack([centres[i][None], corners[i]])
+        pl.add_mesh(pv.PolyData(pts, lines=_FRUSTUM_LINES), color=cols[i], line_width=line_width)
+        if images is not None:
+            quad = pv.PolyData(corners[i], faces=np.array([4, 0, 1, 2, 3]))
+            quad.active_texture_coordinates = np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
+            pl.add_mesh(quad, texture=pv.Texture(np.ascontiguousarray(images[i][..., :3])))
+
+
+def _draw_rays(pl, origins, dirs, length: float) -> None:
+    """The rays as segments of ``length`` from their origins, in one mesh."""
+    pv = import_pyvista()
+    o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    seg = np.empty((2 * len(o), 3))
+    seg[0::2] = o
+    seg[1::2] = o + length * d / np.linalg.norm(d, axis=1, keepdims=True)
+    lines = np.hstack([np.full((len(o), 1), 2), np.arange(2 * len(o)).reshape(-1, 2)]).ravel()
+    pl.add_mesh(pv.PolyData(seg, lines=lines), color="tomato", line_width=1, opacity=0.6)
+
+
+def _draw_points(pl, points, point_colors) -> None:
+    """Points as small spheres, in their colours (floats in [0, 1] or 0-255) or black."""
+    pv = import_pyvista()
+    cloud = pv.PolyData(points.reshape(-1, 3))
+    if point_colors is not None:
+        pc = np.asarray(point_colors, dtype=np.float64).reshape(-1, 3)
+        cloud["rgb"] = np.clip(pc if pc.max() > 1.0 else pc * 255.0, 0, 255).astype(np.uint8)
+        pl.add_mesh(cloud, scalars="rgb", rgb=True, point_size=4, render_points_as_spheres=True)
+    else:
+        pl.add_mesh(cloud, color="black", point_size=3, render_points_as_spheres=True)
+
+
 def add_frustums(plotter, c2ws, K, height: int, width: int, depth: float, color="crimson", line_width: int = 2):
     """Draw wireframe camera frustums ``(N, 4, 4)`` (OpenCV axes) of length ``depth`` on an existing plotter.
 
@@ -221,13 +249,9 @@ def add_frustums(plotter, c2ws, K, height: int, width: int, depth: float, color=
         >>> p = build_scene(orbit_poses(2, 3.0).numpy(), K, 12, 16, off_screen=True, window_size=(64, 48))
         >>> add_frustums(p, orbit_poses(2, 3.0).numpy(), K, 12, 16, 0.5); p.close()
     """
-    pv = import_pyvista()
     c2ws = _np(c2ws, "c2ws", (4, 4)).reshape(-1, 4, 4)
     corners = frustum_corners(c2ws, _np(K, "K", (3, 3)), height, width, depth)
-    lines = np.array([2, 0, 1, 2, 0, 2, 2, 0, 3, 2, 0, 4, 2, 1, 2, 2, 2, 3, 2, 3, 4, 2, 4, 1])
-    for i in range(c2ws.shape[0]):
-        pl_pts = np.vstack([c2ws[i, :3, 3][None], corners[i]])
-        plotter.add_mesh(pv.PolyData(pl_pts, lines=lines), color=color, line_width=line_width)
+    _draw_frustums(plotter, c2ws[:, :3, 3], corners, [color] * len(c2ws), line_width=line_width)
 
 
 def save_scene_png(path: str | os.PathLike, plotter=None, view_from=None, **scene_kwargs) -> str:
