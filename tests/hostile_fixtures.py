@@ -9,6 +9,9 @@ import os
 from pathlib import Path
 
 from toolkit.cli import main
+from toolkit.data.demo_scene import make_demo_dataset
+
+TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]  # a model trained in seconds
 
 
 def snapshot(folder: Path) -> dict:
@@ -53,3 +56,10 @@ def assert_refused(fixtures: Path, argv, words, tmp_path: Path, monkeypatch, cap
     assert snapshot(fixtures) == before, "the fixture folder changed"
     assert list(fresh.iterdir()) == [], "a failed command left files behind"
     return err[0]
+
+
+def good_dataset_and_run(folder: Path) -> None:
+    """``folder/good.npz`` (a tiny demo scene) and ``folder/run`` (two steps of a :data:`TINY` model on it)."""
+    make_demo_dataset(folder / "good.npz", size=8, n_train=3, n_val=1, n_test=2)
+    assert main(["train", str(folder / "good.npz"), "--out", str(folder / "run"), "--steps", "2", "--val-every", "2",
+                 *TINY]) == 0

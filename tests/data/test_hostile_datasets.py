@@ -21,16 +21,13 @@ from numpy.lib import format as npy_format
 
 from toolkit import memory
 from toolkit.cameras import orbit_poses
-from toolkit.cli import main
 from toolkit.data import load_npz
-from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.data.npz_headers import npz_members
 from toolkit.errors import ToolkitError
 from toolkit.models import build_model, model_config
 
-from hostile_fixtures import assert_refused, run_cli
+from hostile_fixtures import TINY, assert_refused, good_dataset_and_run, run_cli
 
-TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 BOMB_SHAPE = (600, 256, 256, 3)
 
 
@@ -61,8 +58,7 @@ def _declared(path: Path, shape, compression=zipfile.ZIP_DEFLATED, data: bytes =
 def F(tmp_path_factory):
     """The fixture folder: a good dataset and a run trained on it, and the hostile datasets."""
     f = tmp_path_factory.mktemp("datasets")
-    make_demo_dataset(f / "good.npz", size=8, n_train=3, n_val=1, n_test=2)
-    assert main(["train", str(f / "good.npz"), "--out", str(f / "run"), "--steps", "2", "--val-every", "2", *TINY]) == 0
+    good_dataset_and_run(f)
     base = _base(BOMB_SHAPE[0])
     np.savez_compressed(f / "bomb.npz", **dict(base, images_train=np.zeros(BOMB_SHAPE, np.uint8)))
     _declared(f / "huge.npz", (1_000_000, 1000, 1000, 3))  # 3e12 elements in a file of a few hundred bytes

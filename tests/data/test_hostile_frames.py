@@ -29,9 +29,8 @@ from toolkit.errors import ToolkitError
 from toolkit.rays import camera_rays, rays_from_pixels
 
 from conftest import data_dir
-from hostile_fixtures import assert_refused
+from hostile_fixtures import TINY, assert_refused
 
-TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 POSE = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]
 GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL (nerfstudio, Blender): y and z flipped
 

@@ -21,17 +21,14 @@ import pytest
 import torch
 
 from toolkit.checkpoints import save_checkpoint
-from toolkit.cli import main
 from toolkit.data import load_dataset
-from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.errors import ToolkitError
 from toolkit.models.base import Model
 from toolkit.pipelines import evaluate
 from toolkit.pipelines.render import model_from_checkpoint
 
-from hostile_fixtures import assert_refused, run_cli
+from hostile_fixtures import TINY, assert_refused, good_dataset_and_run, run_cli
 
-TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 NAN_AT = "field.density_head.weight"
 INF_AT = "field.trunk.layers.0.weight"
 
@@ -64,8 +61,7 @@ def _poisoned(t: torch.Tensor, value: float) -> torch.Tensor:
 def G(tmp_path_factory):
     """A tiny trained run, checkpoints crafted from it, run folders holding them, an exactly matching dataset."""
     g = tmp_path_factory.mktemp("ckpt_fixtures")
-    make_demo_dataset(g / "good.npz", size=8, n_train=3, n_val=1, n_test=2)
-    assert main(["train", str(g / "good.npz"), "--out", str(g / "run"), "--steps", "2", "--val-every", "2", *TINY]) == 0
+    good_dataset_and_run(g)
     ck = torch.load(g / "run" / "checkpoint.pt", weights_only=True)
     c = g / "ckpt"
     c.mkdir()

@@ -38,10 +38,9 @@ from toolkit.cli import build_parser, main
 from toolkit.data import load_blender, load_npz, save_npz
 from toolkit.data.demo_scene import make_demo_dataset
 
-from hostile_fixtures import assert_refused, run_cli, snapshot
+from hostile_fixtures import TINY, assert_refused, good_dataset_and_run, run_cli, snapshot
 from pipeline_fixtures import ROOT
 
-TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 POSE = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]
 
 
@@ -74,9 +73,8 @@ def _camera(path: Path, K, dist=(0, 0, 0, 0, 0), size=(64, 48)) -> Path:
 def F(tmp_path_factory):
     """The fixture folder: good and bad datasets, photos, cameras, checkpoints and one trained run."""
     f = tmp_path_factory.mktemp("fixtures")
-    make_demo_dataset(f / "good.npz", size=8, n_train=3, n_val=1, n_test=2)
+    good_dataset_and_run(f)
     make_demo_dataset(f / "other.npz", size=8, n_train=4, n_val=1, n_test=2, seed=5)
-    assert main(["train", str(f / "good.npz"), "--out", str(f / "run"), "--steps", "2", "--val-every", "2", *TINY]) == 0
     # datasets
     _npz(f / "zero_train.npz", images_train=np.zeros((0, 4, 4, 3), np.uint8), c2ws_train=np.zeros((0, 4, 4), np.float32))
     _npz(f / "negative.npz", images_train=np.full((2, 4, 4, 3), -0.5, np.float32))
