@@ -10,7 +10,8 @@ from ._atomic import write_failure
 from .arguments import ToolkitArgumentParser, one_line
 from .errors import ToolkitError
 
-COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands", "toolkit.export.commands"]
+COMMAND_MODULES = ["toolkit.pipelines.commands", "toolkit.calibration.commands", "toolkit.export.commands",
+                   "toolkit.viewer.commands"]
 
 
 def build_parser() -> argparse.ArgumentParser:

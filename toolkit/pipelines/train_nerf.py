@@ -231,7 +231,8 @@ def train_step(state: TrainState, opts: TrainOptions, callbacks: Callbacks, rank
     state.completed, rays_drawn = state.step, state.batch
     if state.batch_samples:
         state.batch = next_batch(state.batch_samples, state.batch, state.model.samples_evaluated(), state.batch_cap)
-    state.seconds += time.perf_counter() - t0
+    state.seconds += time.perf_counter() - t0 - state.idle
+    state.idle = 0.0
     return loss, losses["rgb"], rays_drawn
 
 

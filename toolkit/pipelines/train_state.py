@@ -60,6 +60,7 @@ class TrainState:
     lr: float = 0.0
     completed: int = 0
     stop: bool = False
+    idle: float = 0.0  # seconds of the current step a callback held the run (a paused viewer): not training time
 
     @property
     def ckpt_path(self) -> Path:

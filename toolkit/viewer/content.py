@@ -61,18 +61,57 @@ class ViewContent:
     up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     source: str = ""
 
+    def centre(self) -> np.ndarray:
+        """What the cameras look at: the box's centre, else the point nearest to all optical axes."""
+        if self.aabb is not None:
+            return np.asarray(self.aabb, dtype=np.float64).reshape(2, 3).mean(0)
+        if not self.cameras:
+            return np.zeros(3)
+        c2w = np.stack([c.c2w for c in self.cameras])
+        o, z = c2w[:, :3, 3], c2w[:, :3, 2]
+        A = np.eye(3)[None] - z[:, :, None] * z[:, None, :]
+        if np.linalg.cond(A.sum(0)) > 1e8:  # parallel axes (a sweep): their mean position
+            return o.mean(0)
+        return np.linalg.solve(A.sum(0), (A @ o[:, :, None]).sum(0))[:, 0]
+
+    def camera_distance(self) -> float:
+        """The cameras' mean distance from :meth:`centre` (1 without cameras)."""
+        if not self.cameras:
+            return 1.0
+        d = float(np.mean([np.linalg.norm(c.c2w[:3, 3] - self.centre()) for c in self.cameras]))
+        return d if d > 0 else 1.0
+
     def centre_and_radius(self) -> tuple[np.ndarray, float]:
         """A point to orbit and a distance that frames the cameras and the box."""
+        centre = self.centre()
         pts = [c.c2w[:3, 3] for c in self.cameras]
         if self.aabb is not None:
             a = np.asarray(self.aabb, dtype=np.float64)
             pts += [a[:3], a[3:]]
         if not pts:
-            return np.zeros(3), 1.0
-        pts = np.stack(pts)
-        centre = np.asarray(self.aabb, dtype=np.float64).reshape(2, 3).mean(0) if self.aabb is not None else pts.mean(0)
-        radius = float(np.linalg.norm(pts - centre, axis=1).max())
+            return centre, 1.0
+        radius = float(np.linalg.norm(np.stack(pts) - centre, axis=1).max())
         return centre, radius if radius > 0 else 1.0
+
+    def overview(self) -> np.ndarray:
+        """A pose (c2w, OpenCV axes) outside the cameras looking at the centre from their side, the world's up up."""
+        centre, dist = self.centre(), self.camera_distance()
+        side = np.mean([c.c2w[:3, 3] for c in self.cameras], axis=0) - centre if self.cameras else -np.array([0, 1.0, 0])
+        if np.linalg.norm(side) < 1e-9 * dist:
+            side = self.cameras[0].c2w[:3, 3] - centre
+        side = side / np.linalg.norm(side)
+        up = np.asarray(self.up, dtype=np.float64)
+        if abs(side @ up) > 0.95:  # looking straight down: tilt towards a horizontal axis
+            side = side + 0.5 * np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+            side = side / np.linalg.norm(side)
+        pos = centre + 1.8 * dist * side
+        z = (centre - pos) / np.linalg.norm(centre - pos)
+        x = np.cross(z, -up)
+        x = x / np.linalg.norm(x)
+        c2w = np.eye(4)
+        c2w[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+        c2w[:3, 3] = pos
+        return c2w
 
 
 def thumbnail(image, longest: int = THUMBNAIL_PX) -> np.ndarray:
