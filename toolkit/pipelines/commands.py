@@ -12,6 +12,7 @@ from ..arguments import (check_output_dir, float_at_most, int_at_least, nonnegat
                          positive_float, positive_int, positive_ints, seed_int, unit_float, unit_interval_floats)
 from .. import settings
 from ..errors import ToolkitError
+from ..viewer.commands import add_server_flags
 from ..settings import POSITIVE_SETTINGS, SETTING_RANGES  # noqa: F401  (importable from here, as before)
 
 __all__ = ["register", "validate_config", "SETTING_RANGES", "POSITIVE_SETTINGS"]
@@ -215,18 +216,51 @@ def _train(args) -> int:
         dataset.far = args.far if args.far is not None else dataset.far
         if not 0 <= dataset.near < dataset.far:
             raise ToolkitError(f"need 0 <= near < far, got {dataset.near}, {dataset.far}")
+    callbacks = _viewer_callbacks(args)
     with distributed.session():  # under torchrun: one rank of a data-parallel run (docs/distributed.md)
         res = train_nerf(dataset, cfg, args.out, steps=args.steps, minutes=args.minutes, val_every=args.val_every,
                          val_views=args.val_views, checkpoint_every=args.checkpoint_every,
                          checkpoint_minutes=args.checkpoint_minutes, resume=args.resume, overwrite=args.overwrite,
                          seed=args.seed, progress=not args.quiet, data_path=str(Path(args.data).resolve()), log_every=args.log_every,
-                         refine_poses=args.refine_poses, refine_focal=args.refine_focal, pose_settings=pose_settings)
+                         refine_poses=args.refine_poses, refine_focal=args.refine_focal, pose_settings=pose_settings,
+                         callbacks=callbacks)
         if not distributed.is_main():
             return 130 if res.interrupted else 0
     val = "n/a" if res.val_psnr is None else f"{res.val_psnr:.2f} dB"
     print(f"{'interrupted at' if res.interrupted else 'stopped at'} step {res.step} after {res.seconds:.1f} s of training; "
-          f"val PSNR {val}; wrote {args.out}/metrics.csv, psnr.png, val/, checkpoint.pt")
+          f"val PSNR {val}; wrote {args.out}/metrics.csv, psnr.png, val/, checkpoint.pt", flush=True)
+    if callbacks and not res.interrupted:
+        _linger(callbacks[0].viewer)
     return 130 if res.interrupted else 0
+
+
+def _viewer_callbacks(args) -> list:
+    """``--viewer``: the browser viewer as a training callback (rank 0 of a distributed run only)."""
+    if not args.viewer:
+        return []
+    from .. import distributed
+
+    if distributed.is_distributed():
+        raise ToolkitError("--viewer watches a one-process run; leave it out under torchrun")
+    from ..viewer.commands import require_viser
+    from ..viewer.content import tag_corners_for
+    from ..viewer.training import ViewerCallback, viewer_for_run
+
+    require_viser()
+    return [ViewerCallback(make_viewer=viewer_for_run(args.viewer_host, args.viewer_port, tag_corners_for(args.data)))]
+
+
+def _linger(viewer) -> None:
+    """After a --viewer run: keep showing the last weights until Ctrl-C."""
+    if viewer is None:
+        return
+    try:  # a Ctrl-C right after the line is printed still lands inside
+        print(f"viewer: still at {viewer.url} with the final weights; Ctrl-C to stop", flush=True)
+        viewer.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
 
 
 POSE_FLAGS = {"pose_lr": "lr", "pose_lr_final": "lr_final", "pose_warmup_steps": "warmup_steps", "pose_weight": "weight",
@@ -277,7 +311,14 @@ def _render(args) -> int:
     model, ckpt = model_from_checkpoint(args.checkpoint)
     scene = ckpt["scene"]
     H, W = scene["height"], scene["width"]
-    if args.poses == "test":
+    fov = None
+    if args.path:
+        from ..camera_path import load_path
+
+        path = load_path(args.path)
+        c2w, fov = (torch.as_tensor(a, dtype=torch.float32) for a in path.poses())
+        args.fps = path.fps if args.fps is None else args.fps
+    elif args.poses == "test":
         data = args.data or scene.get("data")
         if not data:
             raise ToolkitError("the checkpoint names no dataset; pass --data")
@@ -290,18 +331,30 @@ def _render(args) -> int:
     else:  # the orbit about the cameras the model was trained with (the refined ones where refined)
         c2w = scene_orbit(scene.get("refined_c2ws", scene["train_c2ws"]), args.frames)
     if args.max_frames:
-        c2w = c2w[: args.max_frames]
-    cams = Cameras.from_K(scene["refined_K"][0] if "refined_K" in scene else scene["K"], c2w, H, W)
+        c2w, fov = c2w[: args.max_frames], None if fov is None else fov[: args.max_frames]
+    cams = _path_cameras(c2w, fov, H, W) if fov is not None else \
+        Cameras.from_K(scene["refined_K"][0] if "refined_K" in scene else scene["K"], c2w, H, W)
     if args.scale != 1.0:
         cams = cams.resize(max(1, round(H * args.scale)), max(1, round(W * args.scale)))
     bg = args.background if args.background else scene.get("background")
     background = None if bg is None else torch.tensor(bg, dtype=torch.float32)
     with distributed.session("cpu"):  # under torchrun the ranks share the frames
         written = render_path(model, cams, scene["near"], scene["far"], args.out, outputs, background, args.acc_thresh,
-                              chunk=args.chunk, progress=not args.quiet, fps=args.fps)
+                              chunk=args.chunk, progress=not args.quiet, fps=args.fps or 15)
     for k, paths in written.items():
         print(f"{k}: {len(cams)} frames in {Path(args.out) / k}/, video {paths[-1] if paths[-1].suffix == '.mp4' else paths[-1]}")
     return 0
+
+
+def _path_cameras(c2w, fov, height: int, width: int):
+    """Cameras of a camera path: each frame's vertical field of view at the trained image size (square pixels, centred)."""
+    import torch
+
+    from ..cameras import Cameras
+    from ..viewer.frames import camera_K
+
+    K = torch.stack([torch.as_tensor(camera_K(float(f), height, width), dtype=torch.float32) for f in fov])
+    return Cameras.from_K(K, c2w, height, width)
 
 
 # ---------------------------------------------------------------- eval
@@ -414,6 +467,9 @@ def register(subparsers) -> None:
     p.add_argument("--pose-pivot", choices=list(settings.POSE_SETTINGS["pivot"].choices),
                    help="turn each camera about the point of its axis nearest the scene centre (default) or its own centre")
     p.add_argument("--pose-zero-mean", action=argparse.BooleanOptionalAction, default=None, help=_pose_help("zero_mean"))
+    p.add_argument("--viewer", action="store_true", help="watch the run in the browser (prints the URL; after the run it "
+                   "stays up with the final weights until Ctrl-C); needs the viewer extra")
+    add_server_flags(p, "viewer-")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
@@ -422,6 +478,7 @@ def register(subparsers) -> None:
     p.add_argument("checkpoint")
     p.add_argument("--out", required=True)
     p.add_argument("--poses", choices=["test", "orbit"], default="orbit")
+    p.add_argument("--path", help="a camera path JSON (the viewer's Save button writes one): render along it instead of --poses")
     p.add_argument("--data", help="dataset with c2ws_test (default: the one the checkpoint was trained on)")
     p.add_argument("--outputs", default="rgb", help="comma-separated: rgb,depth,opacity")
     p.add_argument("--background", type=unit_interval_floats(3), help="r,g,b in [0,1]")
@@ -430,7 +487,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-frames", type=positive_int)
     p.add_argument("--scale", type=float_at_most(MAX_SCALE), default=1.0,
                    help=f"resolution scale in (0, {MAX_SCALE}] (intrinsics scaled exactly)")
-    p.add_argument("--fps", type=positive_int, default=15)
+    p.add_argument("--fps", type=positive_int, help="default 15 (a --path: its own)")
     p.add_argument("--chunk", type=positive_int, default=8192, help="rays per forward pass (memory)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_render)

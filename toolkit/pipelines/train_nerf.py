@@ -220,6 +220,7 @@ def train_step(state: TrainState, opts: TrainOptions, callbacks: Callbacks, rank
         rays = callbacks.rays(state, rays, state.sampler.cameras)
     losses = state.model.loss_dict(state.model(rays, outputs=("rgb",), background=state.background,
                                                generator=state.generator), target)
+    evaluated = state.model.samples_evaluated()  # this forward's, whatever a callback renders after it
     loss, extra = sum(losses.values()), callbacks.loss(state)
     if extra is not None:
         loss = loss + extra
@@ -230,7 +231,7 @@ def train_step(state: TrainState, opts: TrainOptions, callbacks: Callbacks, rank
     callbacks.after_step(state)
     state.completed, rays_drawn = state.step, state.batch
     if state.batch_samples:
-        state.batch = next_batch(state.batch_samples, state.batch, state.model.samples_evaluated(), state.batch_cap)
+        state.batch = next_batch(state.batch_samples, state.batch, evaluated, state.batch_cap)
     state.seconds += time.perf_counter() - t0 - state.idle
     state.idle = 0.0
     return loss, losses["rgb"], rays_drawn

@@ -61,8 +61,8 @@ def _view(args) -> int:
     viewer = Viewer(target.content, target.renderer, host=args.host, port=args.port, full_height=args.height,
                     path_file=path_file, title=f"toolkit: {Path(args.target).name}")
     what = "rendering the model" if target.renderer else "cameras only (give a checkpoint to render)"
-    print(f"viewer: {viewer.url} ({len(target.content.cameras)} cameras, {what}); Ctrl-C to stop", flush=True)
     try:
+        print(f"viewer: {viewer.url} ({len(target.content.cameras)} cameras, {what}); Ctrl-C to stop", flush=True)
         _serve(viewer, args.seconds)
     except KeyboardInterrupt:
         pass

@@ -48,7 +48,7 @@ class Controls:
             return
         with gui.add_folder("Render"):
             out = gui.add_dropdown("Output", OUTPUTS, initial_value="rgb")
-            res = gui.add_slider("Resolution", min=32, max=max(4 * full_height, 800), step=8, initial_value=full_height,
+            res = gui.add_slider("Resolution", min=min(32, full_height), max=max(4 * full_height, 800), step=8, initial_value=full_height,
                                  hint="height of the refined image, pixels")
             near = gui.add_number("Near", initial_value=renderer.near, min=0.0, step=0.01)
             far = gui.add_number("Far", initial_value=renderer.far, min=0.001, step=0.01)
