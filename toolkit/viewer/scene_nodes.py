@@ -35,6 +35,10 @@ def add_content(scene, content: ViewContent, on_camera_click: Optional[Callable]
     ``on_camera_click(event, camera)`` is called when a frustum is clicked.
     """
     centre, radius = content.centre_and_radius()
+    # no shadows, no environment map: a browser without a GPU renders every frame in software
+    scene.configure_default_lights(enabled=True, cast_shadow=False)
+    scene.configure_environment_map(None)
+    scene.set_up_direction(tuple(float(v) for v in content.up))
     handles = {"cameras": [], "frustum_scale": 0.06 * radius}
     handles["axes"] = scene.add_frame("/world_axes", axes_length=0.25 * radius, axes_radius=0.006 * radius)
     for cam in content.cameras:
@@ -61,7 +65,7 @@ def _add_camera(scene, cam: ViewCamera, scale: float):
     return scene.add_camera_frustum(f"/cameras/{cam.name}", fov=cam.fov_y, aspect=cam.width / cam.height, scale=scale,
                                     color=colour, image=cam.thumbnail, format="jpeg", jpeg_quality=80,
                                     wxyz=rotation_to_quaternion(cam.c2w[:3, :3]), position=cam.c2w[:3, 3],
-                                    thickness=1.5, thickness_units="screen")
+                                    thickness=1.5, thickness_units="screen", cast_shadow=False, receive_shadow=False)
 
 
 def _add_points(scene, points, size: float):

@@ -40,6 +40,7 @@ from .scene_nodes import add_content
 __all__ = ["Viewer", "client_c2w", "look_through"]
 
 STILL_SECONDS = 0.12  # a camera unmoved this long gets the next level up
+REFRESH_SECONDS = 2.0  # a still view of a training model gets the new weights this often
 
 
 @dataclass
@@ -50,6 +51,7 @@ class ClientView:
     height: Optional[int] = None
     version: int = -1
     moved_at: float = 0.0
+    sent_at: float = 0.0
     frames: int = 0
 
 
@@ -142,7 +144,7 @@ class Viewer:
         full = height >= self.levels.full
         client.scene.set_background_image(img, format="png" if full else "jpeg", jpeg_quality=85)
         dt = time.perf_counter() - t0
-        view.height, view.version, view.frames = height, self.model_version, view.frames + 1
+        view.height, view.version, view.frames, view.sent_at = height, self.model_version, view.frames + 1, time.monotonic()
         self.render_seconds += dt
         self.frames_sent += 1
         if view.frames == 1 or height == self.levels.lowest:
@@ -168,7 +170,8 @@ class Viewer:
             view.key, view.moved_at, view.height = key, now, None
             return self.levels.heights[0]
         if view.version != self.model_version and view.height is not None:
-            return view.height  # new weights: the same level again
+            # new weights: the same level again, at most every REFRESH_SECONDS (each image costs the browser a frame)
+            return view.height if now - view.sent_at >= REFRESH_SECONDS else None
         if now - view.moved_at < STILL_SECONDS:
             return None
         return self.levels.next(view.height)
