@@ -101,9 +101,14 @@ class ViewContent:
             side = self.cameras[0].c2w[:3, 3] - centre
         side = side / np.linalg.norm(side)
         up = np.asarray(self.up, dtype=np.float64)
-        if abs(side @ up) > 0.95:  # looking straight down: tilt towards a horizontal axis
-            side = side + 0.5 * np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
-            side = side / np.linalg.norm(side)
+        level = side - (side @ up) * up  # seen from at most 40 degrees above: the cameras' dome from its side
+        if np.linalg.norm(level) < 1e-3 and self.cameras:
+            first = self.cameras[0].c2w[:3, 3] - centre
+            level = first - (first @ up) * up
+        if np.linalg.norm(level) < 1e-3:
+            level = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+        elev = np.clip(np.arcsin(np.clip(side @ up, -1, 1)), -np.radians(40), np.radians(40))
+        side = np.cos(elev) * level / np.linalg.norm(level) + np.sin(elev) * up
         pos = centre + 1.8 * dist * side
         z = (centre - pos) / np.linalg.norm(centre - pos)
         x = np.cross(z, -up)

@@ -128,7 +128,7 @@ class Controls:
             return self.said("add a keyframe first")
         c2w, fov = self.path.poses()
         for pose, f in zip(c2w, fov):
-            look_through(client, pose, f)
+            look_through(client, pose, f, self.viewer.content.centre())
             time.sleep(1.0 / self.path.fps)
 
     def save_path(self) -> Optional[Path]:
@@ -154,7 +154,8 @@ class _TrainPanel:
             self.psnr: list = []
             self.plot = gui.add_uplot(data=(np.zeros(2), np.zeros(2)), series=(uplot.Series(label="seconds"),
                                       uplot.Series(label="val PSNR (dB)", stroke="red", width=2)),
-                                      title="val PSNR against seconds", aspect=1.6)
+                                      title="val PSNR against seconds", aspect=1.6,
+                                      scales={"x": {"time": False, "auto": True}, "y": {"auto": True}})
 
         @self.pause.on_click
         def _(_):

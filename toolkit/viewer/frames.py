@@ -62,6 +62,7 @@ class FrameRenderer:
         self.centre = None if centre is None else np.asarray(centre, dtype=np.float64)
         self.distance = distance
         self.seconds_per_ray: Optional[float] = None
+        self.timings: list = []  # (rays, seconds) of the recent frames
 
     def ray_range(self, c2w) -> tuple[float, float]:
         """The ray interval for a camera at ``c2w``: ``(near, far)`` moved by its distance to the
@@ -110,8 +111,20 @@ class FrameRenderer:
         return colorize(depth, near, far, (acc >= 0.05).numpy())
 
     def _measured(self, seconds: float, rays: int) -> None:
+        self.timings = (self.timings + [(rays, seconds)])[-24:]
         per = seconds / max(rays, 1)
         self.seconds_per_ray = per if self.seconds_per_ray is None else 0.7 * self.seconds_per_ray + 0.3 * per
+
+    def cost_model(self) -> Optional[tuple[float, float]]:
+        """``(seconds a frame, seconds a ray)`` fitted to the recent frames (a line: small frames pay a
+        fixed cost too), or ``None`` before two frames of different sizes."""
+        t = np.array(self.timings, dtype=np.float64)
+        if len(t) < 2 or np.ptp(t[:, 0]) == 0:
+            return None
+        b, a = np.polyfit(t[:, 0], t[:, 1], 1)
+        if b <= 0:
+            return None
+        return max(float(a), 0.0), float(b)
 
 
 class Levels:
@@ -132,11 +145,22 @@ class Levels:
             h *= 2
         return out + [self.full]
 
-    def fit(self, seconds_per_ray: Optional[float], aspect: float) -> None:
-        """Size the lowest level so that ``lowest^2 * aspect`` rays take ``frame_budget`` seconds."""
-        if not seconds_per_ray:
+    def fit(self, cost, aspect: float) -> None:
+        """Size the lowest level so that its ``lowest^2 * aspect`` rays take ``frame_budget`` seconds.
+
+        ``cost`` is seconds a ray, or ``(seconds a frame, seconds a ray)``
+        (:meth:`FrameRenderer.cost_model`); a frame's fixed cost over the budget gives the smallest level.
+
+        Example:
+            >>> lv = Levels(full=200)
+            >>> lv.fit((0.02, 1e-5), 1.0); lv.lowest     # (0.08 - 0.02) / 1e-5 rays
+            77
+        """
+        if not cost:
             return
-        h = int(np.sqrt(self.frame_budget / (seconds_per_ray * max(aspect, 1e-3))))
+        fixed, per_ray = (0.0, cost) if np.isscalar(cost) else cost
+        room = self.frame_budget - fixed
+        h = int(np.sqrt(room / (per_ray * max(aspect, 1e-3)))) if room > 0 else 0
         self.lowest = int(np.clip(h, min(self.smallest, self.full), self.full))
 
     def next(self, rendered: Optional[int]) -> Optional[int]:

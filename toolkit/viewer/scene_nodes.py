@@ -10,7 +10,7 @@ import numpy as np
 from ..camera_path import rotation_to_quaternion
 from .content import ViewCamera, ViewContent
 
-__all__ = ["add_content", "box_segments", "SPLIT_COLOURS", "MAX_POINTS"]
+__all__ = ["add_content", "box_segments", "frustum_size", "SPLIT_COLOURS", "MAX_POINTS"]
 
 SPLIT_COLOURS = {"train": (220, 40, 60), "val": (40, 120, 220), "test": (40, 170, 90)}
 MAX_POINTS = 200_000  # points sent to a browser; more are thinned evenly
@@ -29,6 +29,27 @@ def box_segments(aabb) -> np.ndarray:
     return np.stack([[corners[p], corners[q]] for p, q in edges])
 
 
+def frustum_size(content: ViewContent, radius: float) -> float:
+    """How deep to draw a frustum: 0.6 x the median distance between neighbouring cameras (a dense
+    capture gets small frustums), at most 6 % of the scene's radius.
+
+    Example:
+        >>> from toolkit.viewer.content import ViewCamera
+        >>> poses = [np.eye(4) for _ in range(3)]
+        >>> for i, p in enumerate(poses):
+        ...     p[0, 3] = i          # cameras 1 apart on a line
+        >>> cams = [ViewCamera(str(i), "train", p, np.eye(3), 4, 4) for i, p in enumerate(poses)]
+        >>> round(frustum_size(ViewContent(cams), 100.0), 3)
+        0.6
+    """
+    if len(content.cameras) < 2:
+        return 0.06 * radius
+    centres = np.stack([c.c2w[:3, 3] for c in content.cameras])
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return float(min(0.6 * np.median(d.min(1)), 0.06 * radius))
+
+
 def add_content(scene, content: ViewContent, on_camera_click: Optional[Callable] = None) -> dict:
     """Draw ``content`` into a viser ``scene`` (a server's or a client's); returns the handles by kind.
 
@@ -39,7 +60,7 @@ def add_content(scene, content: ViewContent, on_camera_click: Optional[Callable]
     scene.configure_default_lights(enabled=True, cast_shadow=False)
     scene.configure_environment_map(None)
     scene.set_up_direction(tuple(float(v) for v in content.up))
-    handles = {"cameras": [], "frustum_scale": 0.06 * radius}
+    handles = {"cameras": [], "frustum_scale": frustum_size(content, radius)}
     handles["axes"] = scene.add_frame("/world_axes", axes_length=0.25 * radius, axes_radius=0.006 * radius)
     for cam in content.cameras:
         h = _add_camera(scene, cam, handles["frustum_scale"])

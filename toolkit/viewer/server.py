@@ -63,13 +63,16 @@ def client_c2w(camera) -> np.ndarray:
     return c2w
 
 
-def look_through(client, c2w: np.ndarray, fov_y: float) -> None:
-    """Set a browser's camera to ``c2w`` (OpenCV axes) and ``fov_y``: position, then look-at and up, so the roll is exact."""
+def look_through(client, c2w: np.ndarray, fov_y: float, pivot=None) -> None:
+    """Set a browser's camera to ``c2w`` (OpenCV axes) and ``fov_y``: position, then look-at and up, so
+    the roll is exact. The look-at point (what the mouse orbits) is the point of the optical axis
+    nearest to ``pivot`` (the scene's centre), else one unit ahead."""
     c2w = np.asarray(c2w, dtype=np.float64)
+    ahead = 1.0 if pivot is None else float((np.asarray(pivot) - c2w[:3, 3]) @ c2w[:3, 2])
     with client.atomic():
         client.camera.fov = float(fov_y)
         client.camera.position = c2w[:3, 3]
-        client.camera.look_at = c2w[:3, 3] + c2w[:3, 2]
+        client.camera.look_at = c2w[:3, 3] + c2w[:3, 2] * (ahead if ahead > 1e-6 else 1.0)
         client.camera.up_direction = -c2w[:3, 1]
 
 
@@ -109,7 +112,7 @@ class Viewer:
     def _on_connect(self, client) -> None:
         """A new browser starts outside the cameras, looking at the scene's centre."""
         fov = self.content.cameras[0].fov_y if self.content.cameras else 0.8
-        look_through(client, self.content.overview(), fov)
+        look_through(client, self.content.overview(), fov, self.content.centre())
 
     def jump_to(self, event, camera) -> None:
         """A clicked frustum: look through that camera (its own frustum hidden, the last one's shown again)."""
@@ -118,7 +121,7 @@ class Viewer:
             self.handles["cameras"][self._hidden].visible = self.controls.show_cameras.value
         self.handles["cameras"][index].visible = False
         self._hidden = index
-        look_through(event.client, camera.c2w, camera.fov_y)
+        look_through(event.client, camera.c2w, camera.fov_y, self.content.centre())
         self.controls.said(f"looking through {camera.name}")
 
     def poll(self) -> float:
@@ -147,8 +150,7 @@ class Viewer:
         view.height, view.version, view.frames, view.sent_at = height, self.model_version, view.frames + 1, time.monotonic()
         self.render_seconds += dt
         self.frames_sent += 1
-        if view.frames == 1 or height == self.levels.lowest:
-            self.levels.fit(self.renderer.seconds_per_ray, aspect)
+        self.levels.fit(self.renderer.cost_model() or self.renderer.seconds_per_ray, aspect)
         return dt
 
     def _camera_state(self, client):
@@ -169,12 +171,14 @@ class Viewer:
         if key != view.key:
             view.key, view.moved_at, view.height = key, now, None
             return self.levels.heights[0]
-        if view.version != self.model_version and view.height is not None:
-            # new weights: the same level again, at most every REFRESH_SECONDS (each image costs the browser a frame)
-            return view.height if now - view.sent_at >= REFRESH_SECONDS else None
         if now - view.moved_at < STILL_SECONDS:
             return None
-        return self.levels.next(view.height)
+        higher = self.levels.next(view.height)
+        if higher is not None:
+            return higher
+        if view.version != self.model_version and now - view.sent_at >= REFRESH_SECONDS:
+            return view.height  # new weights, at most every REFRESH_SECONDS (each image costs the browser a frame)
+        return None
 
     def serve_forever(self, idle: float = 0.01) -> None:
         """Poll until Ctrl-C (a KeyboardInterrupt leaves it)."""
