@@ -21,7 +21,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,7 +76,7 @@ def run(data: str, out_dir: Path, minutes: float, mode: str) -> dict:
     if watcher is not None:
         watcher.join()
     if mode != "alone":
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)  # a background job ignores SIGINT
     _, status, usage = os.wait4(proc.pid, 0)
     rows = list(csv.DictReader(open(out_dir / "metrics.csv")))
     last = rows[-1]

@@ -32,7 +32,6 @@ from toolkit.camera_path import CameraPath, Keyframe, save_path
 from toolkit.cameras import orbit_poses
 from toolkit.data import load_dataset
 from toolkit.data.demo_scene import make_demo_dataset
-from toolkit.models import build_model
 from toolkit.pipelines.train_nerf import train_nerf
 from toolkit.viewer.content import content_from_dataset
 from toolkit.viewer.frames import Levels

@@ -3,6 +3,7 @@ browser download), and a decoder for the frames viser sends the page."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -17,9 +18,7 @@ def why_no_browser() -> str | None:
     """Why the browser tests cannot run here, or ``None``."""
     if not CHROMIUM.is_file():
         return f"no chromium at {CHROMIUM} (apt-get install chromium; .ci/run does)"
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("playwright") is None:
         return "playwright is not installed (pip install '.[dev]')"
     return None
 

@@ -254,9 +254,12 @@ def _linger(viewer) -> None:
     """After a --viewer run: keep showing the last weights until Ctrl-C."""
     if viewer is None:
         return
-    try:  # a Ctrl-C right after the line is printed still lands inside
-        print(f"viewer: still at {viewer.url} with the final weights; Ctrl-C to stop", flush=True)
-        viewer.serve_forever()
+    from .train_nerf import sigterm_as_interrupt
+
+    try:  # a Ctrl-C (or SIGTERM) right after the line is printed still lands inside
+        with sigterm_as_interrupt():
+            print(f"viewer: still at {viewer.url} with the final weights; Ctrl-C to stop", flush=True)
+            viewer.serve_forever()
     except KeyboardInterrupt:
         pass
     finally:

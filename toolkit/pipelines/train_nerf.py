@@ -189,7 +189,7 @@ def run_loop(state: TrainState, opts: TrainOptions, log: TrainLog, callbacks: Ca
     last_checkpoint = time.monotonic()
     state.model.train()
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             stop = False
             while not stop and not opts.spent(state.step, state.seconds):
                 loss, mse, rays = train_step(state, opts, callbacks, ranks)
@@ -257,8 +257,9 @@ def _report(state: TrainState, opts: TrainOptions, log: TrainLog, callbacks: Cal
 
 
 @contextmanager
-def _sigterm_as_interrupt():
-    """SIGTERM (a stopped job) raises KeyboardInterrupt inside, so the last state is saved."""
+def sigterm_as_interrupt():
+    """SIGTERM (a stopped job) raises KeyboardInterrupt inside, so the last state is saved (and a
+    server stops the way Ctrl-C stops it)."""
     def interrupt(signum, frame):
         raise KeyboardInterrupt
 

@@ -61,9 +61,12 @@ def _view(args) -> int:
     viewer = Viewer(target.content, target.renderer, host=args.host, port=args.port, full_height=args.height,
                     path_file=path_file, title=f"toolkit: {Path(args.target).name}")
     what = "rendering the model" if target.renderer else "cameras only (give a checkpoint to render)"
+    from ..pipelines.train_nerf import sigterm_as_interrupt
+
     try:
-        print(f"viewer: {viewer.url} ({len(target.content.cameras)} cameras, {what}); Ctrl-C to stop", flush=True)
-        _serve(viewer, args.seconds)
+        with sigterm_as_interrupt():  # SIGTERM stops it as Ctrl-C does
+            print(f"viewer: {viewer.url} ({len(target.content.cameras)} cameras, {what}); Ctrl-C to stop", flush=True)
+            _serve(viewer, args.seconds)
     except KeyboardInterrupt:
         pass
     finally:
