@@ -76,14 +76,14 @@ def through_browser(viewer) -> dict:
         mouse = page.page.mouse
         mouse.move(150, 300)
         mouse.down()
-        for i in range(60):  # 3 s of turning
+        for i in range(60):  # 60 small moves (3 s at least; longer when the browser is busy)
             mouse.move(150 + 3 * (i % 30), 300 + (i % 5))
             page.page.wait_for_timeout(50)
         mouse.up()
         up = time.monotonic()
         moving = page.count("BackgroundImageMessage", after=t0) - page.count("BackgroundImageMessage", after=up)
         refined = _until_full(viewer, page, up)
-        return {"first_image_s": round(first, 3), "images_while_moving_3s": moving,
+        return {"first_image_s": round(first, 3), "turning_s": round(up - t0, 2), "images_while_moving": moving,
                 "moving_images_per_s": round(moving / (up - t0), 2), "frames_rendered_while_moving": viewer.frames_sent - sent0,
                 "mouse_up_to_full_s": None if refined is None else round(refined, 3), "console_errors": len(page.errors)}
     finally:

@@ -41,6 +41,7 @@ def watch(url: str, stop: threading.Event, stats: dict) -> None:
 
     page.on("websocket", lambda ws: ws.on("framereceived", frame))
     page.goto(url)
+    cpu0 = browser_cpu()
     mouse = page.mouse
     while not stop.is_set():
         mouse.move(150, 300)
@@ -53,8 +54,23 @@ def watch(url: str, stop: threading.Event, stats: dict) -> None:
             if stop.is_set():
                 break
             page.wait_for_timeout(100)
+    stats["browser_cpu_s"] = round(browser_cpu() - cpu0, 1)
     browser.close()
     pw.stop()
+
+
+def browser_cpu() -> float:
+    """CPU seconds (user + system) of every chromium process so far."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if b"chrom" not in (stat.parent / "cmdline").read_bytes():
+                continue
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
 
 
 def run(data: str, out_dir: Path, minutes: float, mode: str) -> dict:
@@ -70,6 +86,8 @@ def run(data: str, out_dir: Path, minutes: float, mode: str) -> dict:
             watcher.start()
         if line.startswith(("stopped at", "interrupted at")):
             summary = line.strip()
+        if "frames rendered during the run" in line:
+            stats["viewer"] = line.strip()
         if "still at" in line or (mode == "alone" and summary):
             break
     stop.set()
@@ -82,7 +100,8 @@ def run(data: str, out_dir: Path, minutes: float, mode: str) -> dict:
     last = rows[-1]
     return {"mode": mode, "minutes": minutes, "steps": int(last["step"]), "seconds": float(last["seconds"]),
             "val_psnr": float(last["val_psnr"]) if last.get("val_psnr") else None, "max_rss_mib": round(usage.ru_maxrss / 1024),
-            "images_received": stats.get("images", 0), "summary": summary}
+            "images_received": stats.get("images", 0), "browser_cpu_s": stats.get("browser_cpu_s"),
+            "viewer": stats.get("viewer", ""), "summary": summary}
 
 
 def main() -> None:

@@ -65,7 +65,8 @@ def test_view_export_writes_a_page_with_rendered_views(run, tmp_path, capsys):
     assert text.count("data:image/png;base64,") >= 2 and "https://" not in text
 
 
-def test_train_with_viewer_serves_then_stops_on_ctrl_c(tmp_path):
+def test_train_with_viewer_serves_then_stops_on_sigterm(tmp_path):
+    """After the run the page stays up; SIGTERM (what a job manager sends; Ctrl-C likewise) ends it with status 0."""
     pytest.importorskip("viser")
     make_demo_dataset(tmp_path / "demo.npz", size=12, n_train=4, n_val=1, n_test=1)
     cmd = [sys.executable, "-m", "toolkit", "train", str(tmp_path / "demo.npz"), "--out", str(tmp_path / "run"), "--steps",
@@ -78,7 +79,7 @@ def test_train_with_viewer_serves_then_stops_on_ctrl_c(tmp_path):
         lines.append(line)
         if "still at" in line or not line:
             break
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)  # a background job (CI) ignores SIGINT; SIGTERM is handled the same way
     out, err = proc.communicate(timeout=30)
     text = "".join(lines) + out
     assert proc.returncode == 0, (text, err)

@@ -66,8 +66,13 @@ class ViewerCallback(TrainingCallback):
             self.viewer.controls.train.update(row)
 
     def on_end(self, state) -> None:
-        if self.viewer is not None:
-            self.viewer.controls.said(f"training ended at step {state.step}; the last weights stay on view")
+        v = self.viewer
+        if v is None:
+            return
+        v.controls.said(f"training ended at step {state.step}; the last weights stay on view")
+        wall = max(time.monotonic() - self.started, 1e-9)
+        print(f"viewer: {v.frames_sent} frames rendered during the run, {v.render_seconds:.1f} s "
+              f"({100 * v.render_seconds / wall:.1f} % of its wall clock)", flush=True)
 
 
 def viewer_for_run(host: str, port: int, tag=None):
