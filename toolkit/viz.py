@@ -171,8 +171,29 @@ def build_scene(
     if show_axes:
         pl.add_axes()
     pl.view_isometric()  # an oblique view from above (z up), the usual way to look at a capture
-    pl.reset_camera()
+    pl.reset_camera(bounds=framing_bounds(np.concatenate([corners.reshape(-1, 3), centres]), tag_corners, aabb))
+    pl.camera_position = pl.camera_position  # set explicitly: the first render would frame every actor again
     return pl
+
+
+def framing_bounds(camera_points, tag_corners=None, aabb=None) -> tuple:
+    """``(xmin, xmax, ymin, ymax, zmin, zmax)`` of the cameras (their centres and frustum corners), the tags and the box: what the view
+    frames. Points and rays are left out, so a few far structure-from-motion points do not shrink
+    the cameras to a speck.
+
+    Example:
+        >>> framing_bounds(np.zeros((1, 5, 3)), aabb=[-1, -2, -3, 1, 2, 3])
+        (-1.0, 1.0, -2.0, 2.0, -3.0, 3.0)
+    """
+    pts = [np.asarray(camera_points, dtype=np.float64).reshape(-1, 3)]
+    if tag_corners is not None:
+        pts.append(np.asarray(tag_corners, dtype=np.float64).reshape(-1, 3))
+    if aabb is not None:
+        box = np.asarray(aabb, dtype=np.float64).reshape(2, 3)
+        pts.append(box)
+    p = np.concatenate(pts)
+    lo, hi = p.min(0), p.max(0)
+    return tuple(float(v) for pair in zip(lo, hi) for v in pair)
 
 
 def _texture_images(images, n: int):

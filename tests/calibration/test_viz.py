@@ -90,3 +90,18 @@ def test_show_command_on_lego(tmp_path):
                               "6", "--window", "320,240"])
     assert args.func(args) == 0
     assert _png(out).shape[:2] == (240, 320)
+
+
+def test_far_points_do_not_zoom_the_view_out():
+    """The view frames the cameras, the box and the tag; a few far SfM points are drawn but not framed."""
+    K = np.array([[20.0, 0, 8], [0, 20, 6], [0, 0, 1]])
+    c2ws = orbit_poses(6, 3.0).numpy()
+    near_pts = np.random.default_rng(0).uniform(-1, 1, (200, 3))
+    views = []
+    for pts in (near_pts, np.concatenate([near_pts, [[200.0, 200, 200], [-300, 50, 10]]])):
+        pl = build_scene(c2ws, K, 12, 16, off_screen=True, window_size=(64, 48), points=pts, aabb=[-1, -1, -1, 1, 1, 1])
+        pl.screenshot(return_img=True)  # the first render must keep the framing
+        views.append(np.asarray(pl.camera_position[0]))
+        pl.close()
+    assert np.allclose(views[0], views[1])
+    assert np.linalg.norm(views[0]) < 30  # a few radii of the cameras' ring, not hundreds
