@@ -175,3 +175,28 @@ def test_a_path_saved_by_the_viewer_is_the_file_render_reads(tmp_path):
     assert path["format"] == "toolkit-camera-path" and len(path["keyframes"]) == 2
     assert load_path(saved).poses()[0].shape == (60, 4, 4)
     assert np.allclose(np.array(path["keyframes"][1]["c2w"])[:3, 3], [1.0, 0, -4])
+
+
+def test_a_mesh_and_a_point_cloud_from_files_join_the_scene(run, tmp_path, capsys):
+    import pyvista as pv
+
+    from toolkit.viewer.targets import load_geometry
+
+    sphere = pv.Sphere(radius=0.5, theta_resolution=8, phi_resolution=8)
+    sphere.save(tmp_path / "mesh.ply")
+    cloud = pv.PolyData(np.random.default_rng(0).uniform(-1, 1, (50, 3)))
+    cloud.point_data["RGB"] = np.full((50, 3), 200, np.uint8)
+    cloud.save(tmp_path / "cloud.ply", texture="RGB")
+    kind, (v, f, _) = load_geometry(tmp_path / "mesh.ply")
+    assert kind == "mesh" and len(v) == sphere.n_points and f.shape == (sphere.triangulate().n_cells, 3)
+    kind, (xyz, rgb) = load_geometry(tmp_path / "cloud.ply")
+    assert kind == "points" and xyz.shape == (50, 3) and (rgb == 200).all()
+    assert main(["view", str(run), "--mesh", str(tmp_path / "mesh.ply"), "--points", str(tmp_path / "cloud.ply"),
+                 "--export", str(tmp_path / "p.html"), "--views", "1"]) == 0
+    import re
+
+    data = json.loads(re.search(r'<script type="application/json" id="scene-data">(.*?)</script>',
+                                (tmp_path / "p.html").read_text(), re.S).group(1))
+    assert data["mesh"]["faces"] == f.shape[0] and data["points"]["n"] == 50
+    with pytest.raises(ToolkitError, match="no such mesh"):
+        load_geometry(tmp_path / "missing.ply")

@@ -110,11 +110,10 @@ def load_geometry(path) -> tuple:
         raise ToolkitError(f"cannot read {path} as a mesh or point cloud: {e}") from None
     xyz = np.asarray(data.points, dtype=np.float32)
     colours = _point_colours(data, len(xyz))
-    if getattr(data, "n_faces_strict", data.n_cells if hasattr(data, "n_cells") else 0) and hasattr(data, "triangulate"):
+    if len(getattr(data, "faces", ())):  # a surface: its triangles (polygons split)
         tri = data.triangulate()
-        faces = np.asarray(tri.faces).reshape(-1, 4)[:, 1:] if tri.n_cells and len(tri.faces) else np.zeros((0, 3), int)
-        if len(faces):
-            return "mesh", (np.asarray(tri.points, dtype=np.float32), faces, _point_colours(tri, tri.n_points))
+        faces = np.asarray(tri.faces).reshape(-1, 4)[:, 1:]
+        return "mesh", (np.asarray(tri.points, dtype=np.float32), faces, _point_colours(tri, tri.n_points))
     return "points", (xyz, colours if colours is not None else np.full((len(xyz), 3), 200, np.uint8))
 
 
