@@ -28,6 +28,7 @@ from typing import Optional, Sequence
 import torch
 from torch import nn
 
+from . import kernels as _kernels
 from ._checks import check_last_dims, check_nonnegative_int, check_positive_int
 
 __all__ = [
@@ -185,7 +186,11 @@ def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) ->
         raise ValueError(f"table must have shape (T, C), got {tuple(table.shape)}")
     dtype = torch.float64 if table.dtype == torch.float64 and w.dtype == torch.float64 else torch.float32
     with torch.autocast(device_type=table.device.type, enabled=False):
-        return _Interp.apply(table.to(dtype), idx, w.to(dtype))
+        table, w = table.to(dtype), w.to(dtype)
+        # the fused C++ kernels (toolkit.kernels) on contiguous CPU tensors unless TOOLKIT_FUSED_KERNELS=0
+        if _kernels.can_fuse(table, idx, w):
+            return _kernels.fused_interpolate(table, idx, w)
+        return _Interp.apply(table, idx, w)
 
 
 def _check_coords(x: torch.Tensor, d: int) -> None:
