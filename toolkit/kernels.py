@@ -11,11 +11,13 @@ adds ``w[m, k] * grad[m, c]`` into ``grad_table[idx[m, k], c]`` and, when ``w`` 
   that build prints one line and takes tens of seconds. It lands in ``~/.cache/toolkit/kernels``
   (or ``$TOOLKIT_KERNEL_CACHE``) in a folder keyed by a hash of the source, the flags and the torch
   version, so a changed source or another torch rebuilds and later processes just load it.
-* Threads: ``at::parallel_for`` over the samples, so the kernels use torch's thread count
-  (``torch.set_num_threads``). The table's gradient is correct under index collisions either way:
-  each thread adds into a private copy of the gradient, summed at the end, when the table is
-  small beside the work (``(threads - 1) * T * C <= M * K * C``), else atomic adds into the one
-  gradient (:data:`SCATTER` forces one or the other); one thread adds plainly.
+* Threads: ``at::parallel_for`` (OpenMP), so the kernels use torch's thread count
+  (``torch.set_num_threads``). The forward and the weights' gradient split the samples. The
+  table's gradient must be right under index collisions: by default each thread owns a slab of
+  the table's rows, reads every sample and adds plainly into its own rows only (no atomics, no
+  extra memory, and the same sums in the same order whatever the thread count: deterministic).
+  :data:`SCATTER` picks another way for measuring: ``"atomic"`` (CAS adds, samples split),
+  ``"buffers"`` (a zeroed private gradient per thread, summed at the end) or ``"serial"``.
 * ``TOOLKIT_FUSED_KERNELS=0`` in the environment switches the fused path off: ``grid_interpolate``
   then runs the PyTorch reference (read at each call). Where the extension cannot be built (no
   compiler, no ninja) a one-line warning says so, once a process, and the reference path runs, with
@@ -43,10 +45,10 @@ import torch
 
 __all__ = ["available", "enabled", "fused_interpolate", "can_fuse", "cache_dir", "SCATTER"]
 
-#: how the table's gradient is made parallel: "auto" (per-thread copies when the table is small
-#: beside the work, else atomics), "buffers" or "atomic"
+#: how the table's gradient is made parallel: "auto" (= "partition": threads own row slabs),
+#: "atomic", "buffers" (per-thread copies) or "serial"
 SCATTER = "auto"
-_MODES = {"auto": 0, "atomic": 1, "buffers": 2}
+_MODES = {"auto": 0, "atomic": 1, "buffers": 2, "serial": 3, "partition": 4}
 
 _SOURCE = r"""
 #include <torch/extension.h>
@@ -104,8 +106,10 @@ template <typename scalar_t, int CS, int MODE>
 void backward_rows(const scalar_t* __restrict__ table, const int64_t* __restrict__ idx,
                    const scalar_t* __restrict__ w, const scalar_t* __restrict__ grad,
                    scalar_t* gt, scalar_t* __restrict__ gw,
-                   int64_t begin, int64_t end, int64_t K, int64_t Cd, int64_t T, std::atomic<bool>& bad) {
+                   int64_t begin, int64_t end, int64_t K, int64_t Cd, int64_t T, std::atomic<bool>& bad,
+                   int64_t lo = 0, int64_t hi = -1) {
   const int64_t C = CS > 0 ? CS : Cd;
+  if (hi < 0) hi = T;
   for (int64_t m = begin; m < end; ++m) {
     const int64_t* im = idx + m * K;
     const scalar_t* wm = w + m * K;
@@ -115,7 +119,7 @@ void backward_rows(const scalar_t* __restrict__ table, const int64_t* __restrict
     for (int64_t k = 0; k < K; ++k) {
       const int64_t r = im[k];
       if ((uint64_t)r >= (uint64_t)T) { bad = true; continue; }
-      if (gt) {
+      if (gt && r >= lo && r < hi) {
         const scalar_t wk = wm[k];
         scalar_t* row = gt + r * C;
         if (CS > 0) {
@@ -196,11 +200,9 @@ std::vector<at::Tensor> interp_backward(const at::Tensor& grad, const at::Tensor
   const int64_t nt = at::in_parallel_region() ? 1 : std::max<int64_t>(1, at::get_num_threads());
   // the work in chunks of GRAIN samples at least, one chunk a thread
   const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(nt, (M + GRAIN - 1) / GRAIN));
-  bool buffers = false;
-  if (need_table && chunks > 1) {
-    if (mode == 2) buffers = true;
-    else if (mode == 0) buffers = (chunks - 1) * T * C <= M * K * C;
-  }
+  // auto (0) is the row partition: measured as fast as or faster than atomics and per-thread
+  // copies here (benchmarks/results/fused_kernels.md), deterministic, and no extra memory
+  const bool buffers = mode == 2, serial = mode == 3, partition = mode == 0 || mode == 4;
   std::atomic<bool> bad{false};
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "toolkit_interp_backward", [&] {
     const scalar_t* tp = table.data_ptr<scalar_t>();
@@ -211,10 +213,22 @@ std::vector<at::Tensor> interp_backward(const at::Tensor& grad, const at::Tensor
     scalar_t* gwp = need_w ? gw.data_ptr<scalar_t>() : nullptr;
     const int64_t per = (M + chunks - 1) / chunks;
     TK_DISPATCH_C(C, CS, {
-      if (chunks == 1 || !need_table) {
-        if (chunks == 1) {
+      if (chunks == 1 || !need_table || serial) {
+        if (chunks == 1 || serial) {
           backward_rows<scalar_t, CS, 0>(tp, ip, wp, gp, gtp, gwp, 0, M, K, C, T, bad);
         } else {  // grad_w only: no collisions
+          at::parallel_for(0, M, GRAIN, [&](int64_t b, int64_t e) {
+            backward_rows<scalar_t, CS, 0>(tp, ip, wp, gp, nullptr, gwp, b, e, K, C, T, bad);
+          });
+        }
+      } else if (partition) {
+        // thread j owns the rows [j T / n, (j + 1) T / n): every thread reads every sample, adds plainly
+        at::parallel_for(0, chunks, 1, [&](int64_t b, int64_t e) {
+          for (int64_t j = b; j < e; ++j)
+            backward_rows<scalar_t, CS, 0>(tp, ip, wp, gp, gtp, nullptr, 0, M, K, C, T, bad,
+                                           j * T / chunks, (j + 1) * T / chunks);
+        });
+        if (need_w) {
           at::parallel_for(0, M, GRAIN, [&](int64_t b, int64_t e) {
             backward_rows<scalar_t, CS, 0>(tp, ip, wp, gp, nullptr, gwp, b, e, K, C, T, bad);
           });

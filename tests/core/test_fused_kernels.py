@@ -71,7 +71,7 @@ def _run(fn, table, idx, w, grad):
     return out.detach(), t.grad, ww.grad
 
 
-@pytest.mark.parametrize("mode", ["auto", "atomic", "buffers"])
+@pytest.mark.parametrize("mode", ["auto", "atomic", "buffers", "serial", "partition"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("C,M,T", [(1, 100_000, 50), (3, 100_000, 37), (12, 40_000, 20), (27, 20_000, 11),
                                    (3, 50_000, 200_000), (5, 30_000, 7)])
@@ -211,3 +211,17 @@ def test_import_toolkit_builds_nothing():
             "assert 'torch.utils.cpp_extension' not in sys.modules")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT, timeout=120)
+
+
+def test_the_default_table_gradient_is_deterministic(ext, monkeypatch):
+    monkeypatch.setattr(kernels, "SCATTER", "auto")
+    table, idx, w, grad = _case(40, 30_000, 3, seed=5)
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for nt in (1, 2, 2):
+            torch.set_num_threads(nt)
+            grads.append(_run(kernels.fused_interpolate, table, idx, w, grad)[1])
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[1], grads[2])
