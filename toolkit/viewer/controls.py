@@ -12,6 +12,7 @@ from typing import Optional
 import numpy as np
 
 from ..camera_path import CameraPath, Keyframe, rotation_to_quaternion, save_path
+from .browser_camera import client_c2w, look_through
 from .frames import OUTPUTS
 
 __all__ = ["Controls"]
@@ -105,8 +106,6 @@ class Controls:
             self.path.frames = max(1, int(frames.value))
 
     def add_keyframe(self, client) -> None:
-        from .server import client_c2w
-
         c2w = client_c2w(client.camera)
         self.path.keyframes.append(Keyframe(c2w, float(client.camera.fov)))
         n = len(self.path.keyframes)
@@ -122,8 +121,6 @@ class Controls:
 
     def play(self, client) -> None:
         """Fly the path in this browser at its fps (rendering follows the camera)."""
-        from .server import look_through
-
         if not self.path.keyframes:
             return self.said("add a keyframe first")
         c2w, fov = self.path.poses()
