@@ -4,7 +4,10 @@ Measures, in one process and run:
 
 1. the machine: streaming bandwidth (a 256 MB copy, read + write) and the rate of random trilinear
    gathers and scatter-adds from/into a 128^3 table (the corners of random points, as
-   ``grid_corners`` makes them), for 1 channel (density) and the colour grid's channels;
+   ``grid_corners`` makes them), for 1 channel (density) and the colour grid's channels, by torch's
+   ``index_select`` / ``index_add_`` and by the fused kernel (:mod:`toolkit.kernels`) where it
+   builds; the floor takes the faster of the two (the fused kernel's rate is itself a
+   measurement of what this machine's random access allows, not the hardware's limit);
 2. the step: the fast model trained ``--warmup`` steps on Lego (so the occupancy grid has carved the
    box), then ``--steps`` steps timed, counting the samples whose density is looked up, those whose
    colour is, and the table rows the optimiser moves;
@@ -51,13 +54,27 @@ def machine(channels: list, samples: int = 2 ** 19, res: int = 128) -> dict:
     idx, w = grid_corners(torch.rand(samples, 3), (res, res, res))
     flat = idx.reshape(-1)
     out = {"stream_gb_s": round(stream, 2)}
+    from toolkit import kernels
+    from toolkit.encodings import grid_interpolate
+
     for C in channels:
         table = torch.rand(res ** 3, C)
         src = torch.rand(flat.numel(), C)
         g = best_of(lambda: table.index_select(0, flat))
         s = best_of(lambda: torch.zeros_like(table).index_add_(0, flat, src))
-        out[f"gather_c{C}_m_s"] = round(flat.numel() / g / 1e6, 1)
-        out[f"scatter_c{C}_m_s"] = round(flat.numel() / s / 1e6, 1)
+        rates = {"gather": flat.numel() / g, "scatter": flat.numel() / s}
+        if kernels.can_fuse(table, idx, w):  # the fused kernel's rates, where it runs: the better of the two counts
+            grad = torch.rand(samples, C)
+            leaf = table.clone().requires_grad_()
+            fg = best_of(lambda: grid_interpolate(table, idx, w))
+            fb = best_of(lambda: grid_interpolate(leaf, idx, w).backward(grad)) - fg
+            out[f"fused_gather_c{C}_m_s"] = round(flat.numel() / fg / 1e6, 1)
+            out[f"fused_scatter_c{C}_m_s"] = round(flat.numel() / max(fb, 1e-9) / 1e6, 1)
+            rates = {"gather": max(rates["gather"], flat.numel() / fg), "scatter": max(rates["scatter"], flat.numel() / max(fb, 1e-9))}
+        out[f"torch_gather_c{C}_m_s"] = round(flat.numel() / g / 1e6, 1)
+        out[f"torch_scatter_c{C}_m_s"] = round(flat.numel() / s / 1e6, 1)
+        out[f"gather_c{C}_m_s"] = round(rates["gather"] / 1e6, 1)
+        out[f"scatter_c{C}_m_s"] = round(rates["scatter"] / 1e6, 1)
     return out
 
 

@@ -6,7 +6,8 @@ a benchmark measures, in the same process and run as its results, three small ke
 for the toolkit's hot paths (forward + backward, million samples a second):
 
 * ``dense_grid``: :class:`toolkit.encodings.DenseGrid` 128^3 with 1 + 3 channels (the fast field's
-  density and colour; gather + ``index_add_``);
+  density and colour; PyTorch's gather + scatter-add, the reference path: the fused kernels of
+  :mod:`toolkit.kernels` do not move this figure);
 * ``grid_sample``: ``torch.nn.functional.grid_sample`` on a dense 128^3 x 4 volume;
 * ``mlp_head``: a 32-64-64-4 MLP (compute-bound).
 
@@ -36,7 +37,7 @@ def reference_throughputs(threads: int | None = None, samples: int = 2 ** 16, re
     import torch
     from torch.nn import functional as F
 
-    from toolkit.encodings import DenseGrid
+    from toolkit.encodings import DenseGrid, grid_interpolate
 
     if threads is not None:
         previous = torch.get_num_threads()
@@ -49,9 +50,9 @@ def reference_throughputs(threads: int | None = None, samples: int = 2 ** 16, re
                               torch.nn.Linear(64, 4))
     feats = torch.rand(samples, 32, generator=gen)
 
-    def dense():
+    def dense():  # always PyTorch's own ops (the reference path), so the figure stays the machine's, fused kernels or not
         idx, w = dg.corners(x)
-        return torch.cat([dg.interpolate(idx, w), cg.interpolate(idx, w)], -1)
+        return torch.cat([grid_interpolate(dg.table, idx, w, fused=False), grid_interpolate(cg.table, idx, w, fused=False)], -1)
 
     kernels = {
         "dense_grid": (dense, [dg.table, cg.table]),

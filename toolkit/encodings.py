@@ -165,8 +165,11 @@ class _Interp(torch.autograd.Function):
         return grad_table, None, grad_w
 
 
-def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor, fused: bool = True) -> torch.Tensor:
     """Weighted gather of table rows: ``(T, C)`` table, ``(M, K)`` indices and weights -> ``(M, C)``.
+
+    ``fused=False`` always takes PyTorch's own ops (the reference path); by default the fused
+    kernels of :mod:`toolkit.kernels` run where they can.
 
     Differentiable in ``table`` (its gradient is a scatter-add) and in ``w`` (a second gather,
     run only when ``w`` requires a gradient, so the coordinates behind it get one too).
@@ -188,7 +191,7 @@ def grid_interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) ->
     with torch.autocast(device_type=table.device.type, enabled=False):
         table, w = table.to(dtype), w.to(dtype)
         # the fused C++ kernels (toolkit.kernels) on contiguous CPU tensors unless TOOLKIT_FUSED_KERNELS=0
-        if _kernels.can_fuse(table, idx, w):
+        if fused and _kernels.can_fuse(table, idx, w):
             return _kernels.fused_interpolate(table, idx, w)
         return _Interp.apply(table, idx, w)
 
