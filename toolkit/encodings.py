@@ -222,6 +222,8 @@ class DenseGrid(nn.Module):
         (3, torch.Size([2, 7, 3]), torch.Size([120, 3]))
     """
 
+    uses_fused_kernels = True  # its lookups go through grid_interpolate (toolkit.kernels.prepare builds them early)
+
     def __init__(self, resolution: Sequence[int], channels: int, init_std: float = 0.0, init_value: float = 0.0):
         super().__init__()
         resolution = tuple(int(r) for r in resolution)
@@ -306,6 +308,8 @@ class MultiResGridEncoding(nn.Module):
         >>> enc.resolutions, enc.out_dim, enc(torch.rand(10, 2)).shape
         ([4, 8, 16, 32], 8, torch.Size([10, 8]))
     """
+
+    uses_fused_kernels = True  # its lookups go through grid_interpolate
 
     def __init__(
         self,

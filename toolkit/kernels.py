@@ -310,7 +310,7 @@ def _build():
     if name in sys.modules:
         return sys.modules[name]
     t0 = time.perf_counter()
-    if so.exists():
+    if so.exists() and not (folder / "lock").exists():  # a build in progress holds the lock: wait on it below
         spec = importlib.util.spec_from_file_location(name, so)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
@@ -358,6 +358,21 @@ def _reset() -> None:
 def available() -> bool:
     """Whether the extension is loaded, building or loading it on the first call (``False``: it cannot be built)."""
     return _load() is not None
+
+
+def prepare(model: torch.nn.Module) -> bool:
+    """Build (or load) the extension now if ``model`` has grids that would use it (modules that say
+    ``uses_fused_kernels``, as :class:`toolkit.encodings.DenseGrid` does), so that the first
+    build's tens of seconds land before a run's clock starts, not inside its first step or frame.
+    ``False`` when the model has no grid, the fused path is off, or the build fails.
+
+    Example:
+        >>> prepare(torch.nn.Linear(2, 2))   # no grid: nothing is built
+        False
+    """
+    if not enabled() or not any(getattr(m, "uses_fused_kernels", False) for m in model.modules()):
+        return False
+    return available()
 
 
 def can_fuse(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> bool:

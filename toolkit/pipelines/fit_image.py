@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from .. import kernels
 from .._atomic import atomic_open, write_image
 from ..data.images import read_image, to_rgb
 from ..errors import ToolkitError
@@ -197,6 +198,7 @@ def fit_image(
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
     model = image_field(H, W, encoding, width, num_layers, num_frequencies).to(device)
+    kernels.prepare(model)  # a first build of the fused kernels (a grid encoding's) off the fit's clock
     coords = image_coordinates(H, W).to(device)
     colours = target.reshape(-1, 3).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=lr)

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .. import distributed as dist
+from .. import kernels
 from .._atomic import WriteError, atomic_path, write_image
 from ..cameras import Cameras, orbit_poses
 from ..arguments import one_line
@@ -84,7 +85,9 @@ def model_from_payload(ckpt: dict, source: str = "the checkpoint", device="cpu")
         model = build_model(cfg)
     except (ValueError, TypeError, KeyError) as e:
         raise ToolkitError(f"{source}: its config does not build a {cfg['model']} model: {one_line(e)}") from None
-    return load_weights(model, ckpt["model"], source).to(device).eval()
+    model = load_weights(model, ckpt["model"], source).to(device).eval()
+    kernels.prepare(model)  # a first build of the fused kernels here, not inside the first frame
+    return model
 
 
 def scene_orbit(c2ws: torch.Tensor, n: int = 60) -> torch.Tensor:

@@ -38,6 +38,7 @@ from .. import distributed as dist
 from .._checks import value_checks
 from ..data import SceneDataset
 from ..schedule import MIN_BATCH_SHARE, budget_fraction, lr_at, next_batch, set_lr, smallest_batch
+from .. import kernels
 from .callbacks import Callbacks, TrainingCallback
 from .camera_refine import PoseRefinement
 from .parallel import Ranks
@@ -167,6 +168,7 @@ def train_nerf(dataset: SceneDataset, config: dict, out_dir, steps: Optional[int
     if ranks.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     state = start_state(dataset, config, out_dir, parts, ranks, resume, seed, dist.local_device(device), data_path)
+    kernels.prepare(state.model)  # a first build of the fused kernels happens here, off the run's clock
     log = TrainLog(out_dir, dataset, validation_views(dataset, opts.val_views), ranks.is_main, opts.progress, opts.steps,
                    state.step, state.cfg["model"], opts.minutes)
     log.start(state.history)
