@@ -23,9 +23,8 @@ from toolkit.errors import ToolkitError
 from toolkit.viewer.content import ViewContent, content_from_dataset
 from toolkit.viewer.static_html import MAX_EDGES, MAX_POINTS, write_scene_html
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+from .browser import launch_browser
+
 REPO = Path(__file__).resolve().parents[2]
 LEGO_FILE = "lego_200x200.npz"
 
@@ -122,13 +121,10 @@ def test_wrong_shapes_are_value_errors(tmp_path):
 
 @pytest.fixture(scope="module")
 def browser():
-    if not CHROMIUM.is_file():
-        pytest.skip(f"no chromium at {CHROMIUM}: the page is not opened in a browser")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+    pw, b = launch_browser()  # skips, saying why, without chromium or playwright
+    yield b
+    b.close()
+    pw.stop()
 
 
 class Page:

@@ -20,8 +20,9 @@ from toolkit.cli import main
 from toolkit.data.demo_scene import make_demo_dataset
 from toolkit.errors import ToolkitError
 
+from hostile_fixtures import TINY
+
 REPO = Path(__file__).resolve().parents[2]
-TINY = ["--set", "width=16", "depth=2", "num_samples=8", "batch_rays=64", "--quiet"]
 
 
 @pytest.fixture(scope="module")

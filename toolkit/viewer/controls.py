@@ -116,7 +116,7 @@ class Controls:
 
     def clear_keyframes(self) -> None:
         self.path.keyframes.clear()
-        self.viewer.server.scene.remove_by_name("/path") if hasattr(self.viewer.server.scene, "remove_by_name") else None
+        self.viewer.server.scene.remove_by_name("/path")
         self.said("keyframes cleared")
 
     def play(self, client) -> None:
