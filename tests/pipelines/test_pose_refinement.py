@@ -179,9 +179,9 @@ def test_refinement_on_clean_poses_costs_little(tmp_path):
 
     Scored as the pose issue asks a refined model to be scored (BARF's protocol, the same for both
     runs): the val cameras moved into the model's frame (Umeyama), then each view's pose fitted to
-    its image for 100 steps with the field frozen. Measured with the default pose settings: 28.12 dB
-    without and 28.08 dB with refinement (-0.04 dB; the issue's bound is 0.3), the cameras within
-    a pixel of their exact poses (0.86 deg; a pixel is 1.2 deg). With the similarity alone the
+    its image for 100 steps with the field frozen, on all its pixels. Measured with the default pose
+    settings: 28.50 dB without and 28.46 dB with refinement (-0.04 dB; the issue's bound is 0.3), the
+    cameras within a pixel of their exact poses (0.84 deg; a pixel is 1.2 deg). With the similarity alone the
     refined run scores 25.97 dB: this scene is nearly symmetric about its centre, and the part of
     the cameras' wandering all frames share is not a similarity (docs/pose_refinement.md).
     Bounds: 0.3 dB, and under a pixel of drift.

@@ -79,3 +79,17 @@ class PixelRaySampler:
         pix = self._randint(H * W, n)
         cam = torch.full((n,), index, dtype=torch.long, device=self.images.device)
         return self._gather(cam, pix)
+
+    def image_pixels(self, index: int) -> tuple[RayBundle, torch.Tensor]:
+        """Every pixel of image ``index`` once, row by row: ``H * W`` rays and their colours.
+
+        Example:
+            >>> from toolkit.cameras import orbit_poses
+            >>> sampler = PixelRaySampler(torch.rand(2, 3, 4, 3), Cameras.from_focal(5.0, orbit_poses(2, 4.0), 3, 4), 2.0, 6.0)
+            >>> rays, rgb = sampler.image_pixels(1)
+            >>> rays.shape, bool((rgb == sampler.images[1].reshape(-1, 3)).all())
+            (torch.Size([12]), True)
+        """
+        _, H, W, _ = self.images.shape
+        dev = self.images.device
+        return self._gather(torch.full((H * W,), index, dtype=torch.long, device=dev), torch.arange(H * W, device=dev))

@@ -323,7 +323,8 @@ def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float,
 
     ``steps`` Adam steps on the colour MSE of ``batch`` random pixels, over an se(3) correction of
     ``camera`` (right product, as in training; turning about the point ``pivot_depth`` along its
-    optical axis). The model's weights are untouched.
+    optical axis). An image of at most ``batch`` pixels is fitted on every pixel once a step
+    instead (no more rays than it has). The model's weights are untouched.
 
     Example:
         >>> from toolkit.cameras import orbit_poses
@@ -344,6 +345,7 @@ def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float,
     corr = CameraCorrection(1, translation_scale=translation_scale, pivot_depths=[pivot_depth]).to(dev)
     opt = torch.optim.Adam(corr.parameters(), lr=lr)
     sampler = PixelRaySampler(image[None].to(dev), camera, near, far, torch.Generator().manual_seed(seed))
+    every = sampler.image_pixels(0) if batch >= image.shape[0] * image.shape[1] else None
     grads = [p.requires_grad for p in model.parameters()]
     was_training = model.training
     model.eval()
@@ -352,7 +354,7 @@ def optimise_view_pose(model, camera: Cameras, image: torch.Tensor, near: float,
     try:
         for _ in range(steps):
             with value_checks(False):
-                rays, target = sampler.sample(batch)
+                rays, target = every if every is not None else sampler.sample(batch)
                 rays = corr.correct_rays(rays, camera)
             rgb = model(rays, outputs=("rgb",), background=background)["rgb"]
             loss = torch.nn.functional.mse_loss(rgb, target)
