@@ -17,17 +17,23 @@ from .train_nerf import train_nerf
 __all__ = ["run_demo", "demo_config"]
 
 
-def demo_config(model: str | None = None) -> dict:
+def demo_config(model: str | None = None, size: int = 64) -> dict:
     """The model the demo trains: the fast grid model where available, else a small MLP NeRF.
 
+    The grid has as many vertices a side as the ``size`` x ``size`` images have pixels: the generated
+    scene fills about the box's width in the frame, so a finer grid has voxels smaller than a pixel
+    that the 40 training views cannot pin down, and it fits them while new views get worse.
 
     Example:
         >>> small = demo_config("small")
         >>> small["model"], small["width"], small["num_samples"]
         ('vanilla', 128, 48)
+        >>> fast = demo_config("fast", size=64)
+        >>> fast["resolution"], fast["coarse_resolution"]
+        (64, 32)
     """
     if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
-        return model_config("fast")
+        return model_config("fast", resolution=max(size, 8), coarse_resolution=max(size // 2, 4))
     if model not in (None, "fast", "small"):
         return model_config(model)
     return model_config("vanilla", width=128, depth=4, skips=[2], num_samples=48, batch_rays=1024, lr=2e-3, lr_final=2e-4,
@@ -52,7 +58,7 @@ def run_demo(out_dir, minutes: float = 3.0, steps: int | None = None, size: int 
     if not data_path.exists():
         make_demo_dataset(data_path, size=size, seed=seed)
     dataset = load_dataset(data_path)
-    cfg = demo_config(model)
+    cfg = demo_config(model, size)
     result = train_nerf(dataset, cfg, out / "train", steps=steps, minutes=minutes, val_every=max(10, steps // 10) if steps else 100,
                         progress=progress, data_path=str(data_path), seed=seed, lr_decay_steps=steps or 3000,
                         overwrite=overwrite)
