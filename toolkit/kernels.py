@@ -34,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import os
+import platform
 import sys
 import threading
 import time
@@ -264,16 +265,35 @@ std::vector<at::Tensor> interp_backward(const at::Tensor& grad, const at::Tensor
 }
 
 int64_t num_threads() { return at::get_num_threads(); }
+"""
 
+# after the sampling kernels' source (toolkit.kernels_sampling): one module with all of them
+_BINDINGS = r"""
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &interp_forward, "fused weighted gather");
   m.def("backward", &interp_backward, "its scatter-add backward (table) and gather backward (w)");
   m.def("num_threads", &num_threads, "at::get_num_threads() as the extension sees it");
+  register_sampling(m);
 }
 """
 
-_CFLAGS = ["-O3", "-fopenmp"]
+# -ffp-contract=off: no multiply-add is fused unless the source asks (std::fma), so the kernels round
+# as the reference does; -mfma where torch itself runs its AVX2/AVX512 kernels (an FMA unit)
+_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off"]
 _LDFLAGS = ["-fopenmp"]
+
+
+def _cflags() -> list:
+    fma = (platform.machine().lower() in ("x86_64", "amd64")
+           and torch.backends.cpu.get_cpu_capability().upper().startswith("AVX"))
+    return _CFLAGS + (["-mfma"] if fma else [])
+
+
+def _full_source() -> str:
+    """The extension's C++: the gather kernels, the sampling kernels and the bindings."""
+    from .kernels_sampling import CPP_SOURCE  # imported here: that module imports this one
+
+    return _SOURCE + CPP_SOURCE + _BINDINGS
 
 _lock = threading.Lock()
 _ext = None  # the loaded module
@@ -296,7 +316,7 @@ def cache_dir() -> Path:
 
 def _key() -> str:
     h = hashlib.sha256()
-    for part in (_SOURCE, torch.__version__, " ".join(_CFLAGS + _LDFLAGS), sys.version.split()[0]):
+    for part in (_full_source(), torch.__version__, " ".join(_cflags() + _LDFLAGS), sys.version.split()[0]):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:16]
@@ -323,7 +343,7 @@ def _build():
     folder.mkdir(parents=True, exist_ok=True)
     print(f"toolkit.kernels: building the fused CPU kernels in {folder} (first use; tens of seconds)",
           file=sys.stderr, flush=True)
-    mod = cpp_extension.load_inline(name=name, cpp_sources=[_SOURCE], extra_cflags=_CFLAGS,
+    mod = cpp_extension.load_inline(name=name, cpp_sources=[_full_source()], extra_cflags=_cflags(),
                                     extra_ldflags=_LDFLAGS, build_directory=str(folder), verbose=False)
     sys.modules[name] = mod
     last_load.update(built=True, seconds=time.perf_counter() - t0, path=str(so))
