@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from . import kernels as _kernels
+from . import kernels_sampling as _sampling
 from ._checks import check_last_dims, check_nonnegative_int, check_positive_int
 
 __all__ = [
@@ -102,7 +103,9 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
     """Corner indices and ``d``-linear weights of points in a dense grid (row-major, last axis fastest).
 
     Grid vertices sit at ``x = i / (resolution - 1)`` (``align_corners=True``); points outside
-    ``[0, 1]^d`` are clamped onto the boundary.
+    ``[0, 1]^d`` are clamped onto the boundary. For ``d = 3`` a fused kernel computes the same
+    (:func:`toolkit.kernels_sampling.grid_corners3`) on contiguous CPU points that need no gradient,
+    unless ``TOOLKIT_FUSED_KERNELS=0``; otherwise the PyTorch code below.
 
     Args:
         x: ``(M, d)`` coordinates in ``[0, 1]^d``.
@@ -118,6 +121,10 @@ def grid_corners(x: torch.Tensor, resolution: Sequence[int]) -> tuple[torch.Tens
         ([[2, 3, 4, 5]], [[1.0, 0.0, 0.0, 0.0]])
     """
     d = x.shape[-1]
+    if d == 3 and x.ndim == 2:
+        fused = _sampling.grid_corners3(x, resolution)  # None: not fusable here, the reference below
+        if fused is not None:
+            return fused
     res = torch.as_tensor(list(resolution), device=x.device)
     dtype = torch.float64 if x.dtype == torch.float64 else torch.float32
     p = x.to(dtype).clamp(0.0, 1.0) * (res - 1).to(dtype)

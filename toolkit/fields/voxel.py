@@ -20,6 +20,7 @@ from torch.nn import functional as F
 
 from .._checks import check_aabb, check_last_dims
 from ..encodings import SH_C0, DenseGrid, grid_corners, spherical_harmonics
+from ..kernels_sampling import grid_corners3
 from .base import FieldOutputs
 
 __all__ = ["VoxelField", "resolution3"]
@@ -217,7 +218,14 @@ class VoxelField(nn.Module):
         """Grid corners of flat ``(M, 3)`` world positions: ``(idx (M, 8), w (M, 8), inside (M,))``.
 
         Shared by :meth:`density_at` and :meth:`rgb_at`, so a sample's corners are found once.
+        Positions that need no gradient go through one fused kernel (box mapping and corners:
+        :func:`toolkit.kernels_sampling.grid_corners3`) where the fused path runs.
         """
+        check_last_dims("positions", positions, (3,))
+        flat = positions.reshape(-1, 3)
+        fused = grid_corners3(flat if flat.dtype == torch.float64 else flat.float(), self.density_grid.resolution, self.aabb)
+        if fused is not None:
+            return fused
         x, inside = self._normalize(positions)
         idx, w = self.density_grid.corners(x)
         return idx, w, inside
