@@ -24,11 +24,13 @@ from torch import nn
 from torch.nn import functional as F
 from torch.profiler import record_function
 
+from .. import kernels_sampling as _sampling
 from .._checks import check_aabb, check_nonnegative_int, check_positive_number
 from ..fields import VoxelField, background_field, resolution3  # noqa: F401  (background_field: importable here)
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
 from ..rays import RayBundle
 from ..rendering import RENDER_OUTPUTS, accumulate, over_background, volume_weights, weights_and_termination
+from ..samplers import StratifiedSampler
 from ..settings import VOXEL_DEFAULTS, starts_coarse
 from .parts import SampledModel, background_parts, occupancy_grid
 
@@ -151,25 +153,10 @@ class VoxelModel(SampledModel):
             # the warm-up's coarse sampling is for training only: a render always takes num_samples
             S = self.train_samples if self.training else self.num_samples
             N = rays.shape[0]
-            # only the rays that cross the box are sampled (a render's background rays cost nothing)
-            hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
-            crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
-            sub = rays if crossing is None else rays[crossing]
-            samples = self.sampler(sub, generator=generator, num_samples=S)  # (n, S) on [near, far]
-            clipped, samples = occ(sub, samples, density_fn=None)  # clip to the box, mask empty cells
-            # the kept samples as flat indices: 1-D gathers (a 2-D advanced index costs twice as much)
-            flat = samples.mask.reshape(-1).nonzero().squeeze(1)
-            self.evaluations = flat.numel()  # each kept sample's density is looked up once
-            sub_idx = flat.div(S, rounding_mode="floor")
-            samp_idx = flat - sub_idx * S
-            edges = samples.edges.reshape(-1)  # (n, S + 1): a sample's ends are edges flat + row, + 1
-            t0, t1 = edges.index_select(0, flat + sub_idx), edges.index_select(0, flat + sub_idx + 1)
-            t_mid, delta = 0.5 * (t0 + t1), _real(t1 - t0)
-            d = clipped.directions.index_select(0, sub_idx)
-            o = clipped.origins.index_select(0, sub_idx)
-            ray_idx = sub_idx if crossing is None else crossing.index_select(0, sub_idx)
+            ray_idx, samp_idx, t_mid, delta, positions, d = self._candidates(rays, S, generator)
+            self.evaluations = ray_idx.numel()  # each kept sample's density is looked up once
         with record_function("voxel.density"):
-            idx, w, inside = field.lookup(torch.addcmul(o, d, t_mid[:, None]))
+            idx, w, inside = field.lookup(positions)
             sigma = field.density_at(idx, w, inside)
         with record_function("voxel.weights"):
             # weights and early termination from one cumulative sum; colour only for the kept samples
@@ -178,7 +165,8 @@ class VoxelModel(SampledModel):
                 if not bool(keep.all()):
                     sel = keep.nonzero().squeeze(1)
                     ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights = (
-                        x.index_select(0, sel) for x in (ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights))
+                        None if x is None else x.index_select(0, sel)
+                        for x in (ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights))
             else:
                 weights = volume_weights(_real(sigma), delta, ray_idx, N)
         with record_function("voxel.colour"):
@@ -196,6 +184,58 @@ class VoxelModel(SampledModel):
             alpha = -torch.expm1(-(_real(sigma) * delta).clamp(max=80.0))
             result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
         return result
+
+    def _candidates(self, rays: RayBundle, S: int, generator) -> tuple:
+        """The kept samples of the sampler and the occupancy filter, packed:
+        ``(ray_idx, samp_idx, t_mid, delta, positions, d)``, each ``(M,)`` or ``(M, 3)``.
+
+        One fused kernel (:func:`toolkit.kernels_sampling.sample_candidates`) where the fused path
+        runs and the parts are the stock sampler and grid (the same samples, the same random
+        draws); the PyTorch reference otherwise. ``d`` (the samples' directions) is ``None`` on the
+        fused path when the field's colour does not read it (``sh_degree = 0``).
+        """
+        occ = self.sample_filter
+        if (S > 0 and type(self.sampler) is StratifiedSampler and type(occ) is OccupancyGrid
+                and _sampling.can_sample(rays.origins, rays.directions, rays.near, rays.far, occ.occupied)):
+            return self._fused_candidates(rays, S, generator)
+        return self._reference_candidates(rays, S, generator)
+
+    def _reference_candidates(self, rays: RayBundle, S: int, generator) -> tuple:
+        occ: OccupancyGrid = self.sample_filter
+        # only the rays that cross the box are sampled (a render's background rays cost nothing)
+        hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
+        crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
+        sub = rays if crossing is None else rays[crossing]
+        samples = self.sampler(sub, generator=generator, num_samples=S)  # (n, S) on [near, far]
+        clipped, samples = occ(sub, samples, density_fn=None)  # clip to the box, mask empty cells
+        # the kept samples as flat indices: 1-D gathers (a 2-D advanced index costs twice as much)
+        flat = samples.mask.reshape(-1).nonzero().squeeze(1)
+        sub_idx = flat.div(S, rounding_mode="floor")
+        edges = samples.edges.reshape(-1)  # (n, S + 1): a sample's ends are edges flat + row, + 1
+        t0, t1 = edges.index_select(0, flat + sub_idx), edges.index_select(0, flat + sub_idx + 1)
+        samp_idx = flat - sub_idx * S
+        t_mid, delta = 0.5 * (t0 + t1), _real(t1 - t0)
+        d = clipped.directions.index_select(0, sub_idx)
+        o = clipped.origins.index_select(0, sub_idx)
+        ray_idx = sub_idx if crossing is None else crossing.index_select(0, sub_idx)
+        return ray_idx, samp_idx, t_mid, delta, torch.addcmul(o, d, t_mid[:, None]), d
+
+    def _fused_candidates(self, rays: RayBundle, S: int, generator) -> tuple:
+        occ: OccupancyGrid = self.sample_filter
+        crossing, sub, uniforms = None, rays, None
+        if self.sampler.training and self.sampler.jitter:
+            # the sampler's random draw, for the same rays (those that cross the box): the same stream
+            hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
+            crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
+            sub = rays if crossing is None else rays[crossing]
+            dtype = sub.origins.dtype
+            uniforms = torch.rand(sub.shape[0], S + 1, dtype=dtype, generator=generator).to(sub.origins.device)
+        # without jitter every ray goes in: one that misses the box keeps no sample
+        sub_idx, samp_idx, t_mid, delta, positions = _sampling.sample_candidates(
+            sub.origins, sub.directions, sub.near, sub.far, occ.aabb, occ.occupied, S, uniforms, occ.skip_empty, packed=True)
+        d = sub.directions.index_select(0, sub_idx) if self.field.num_sh > 1 else None
+        ray_idx = sub_idx if crossing is None else crossing.index_select(0, sub_idx)
+        return ray_idx, samp_idx, t_mid, delta, positions, d
 
     def _deferred_view_colour(self, rays: RayBundle, weights, rgb, t_mid, ray_idx, background) -> torch.Tensor:
         """``(N, 3)`` colours with the view-dependent term added once per ray (deferred shading, as SNeRG does).
