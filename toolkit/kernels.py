@@ -5,6 +5,8 @@ PyTorch path does, ``out[m, c] = sum_k w[m, k] * table[idx[m, k], c]``, in one p
 without the ``(M, K, C)`` intermediate of rows that ``index_select`` + ``bmm`` build; its backward
 adds ``w[m, k] * grad[m, c]`` into ``grad_table[idx[m, k], c]`` and, when ``w`` requires a gradient,
 ``grad_w[m, k] = sum_c table[idx[m, k], c] * grad[m, c]``, in the same pass. float32 and float64.
+The same extension holds the voxel model's candidate pass and the 3-D grid corners, whose source
+and wiring live in :mod:`toolkit.kernels_sampling` (one build, one cache entry, one switch).
 
 * The extension is a small C++ source compiled with ``torch.utils.cpp_extension`` (``-O3 -fopenmp``,
   ninja and a C++ compiler needed) the first time a call would use it, never at ``import toolkit``;
@@ -43,6 +45,8 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+
+from ._sampling_source import CPP_SOURCE as _SAMPLING_SOURCE
 
 __all__ = ["available", "enabled", "fused_interpolate", "can_fuse", "cache_dir", "SCATTER"]
 
@@ -291,9 +295,7 @@ def _cflags() -> list:
 
 def _full_source() -> str:
     """The extension's C++: the gather kernels, the sampling kernels and the bindings."""
-    from .kernels_sampling import CPP_SOURCE  # imported here: that module imports this one
-
-    return _SOURCE + CPP_SOURCE + _BINDINGS
+    return _SOURCE + _SAMPLING_SOURCE + _BINDINGS
 
 _lock = threading.Lock()
 _ext = None  # the loaded module
