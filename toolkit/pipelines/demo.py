@@ -20,9 +20,10 @@ __all__ = ["run_demo", "demo_config"]
 def demo_config(model: str | None = None, size: int = 64) -> dict:
     """The model the demo trains: the fast grid model where available, else a small MLP NeRF.
 
-    The grid has as many vertices a side as the ``size`` x ``size`` images have pixels: the generated
-    scene fills about the box's width in the frame, so a finer grid has voxels smaller than a pixel
-    that the 40 training views cannot pin down, and it fits them while new views get worse.
+    The grid's voxels are no smaller than a pixel: the box fills about the frame's width, and the
+    model shrinks it onto the scene (about 3/4 of its side), so the grid ends with 3/4 as many
+    vertices a side as the ``size`` x ``size`` images have pixels. A finer grid has voxels the 40
+    training views cannot pin down, and fits them while new views get worse.
 
     Example:
         >>> small = demo_config("small")
@@ -30,10 +31,11 @@ def demo_config(model: str | None = None, size: int = 64) -> dict:
         ('vanilla', 128, 48)
         >>> fast = demo_config("fast", size=64)
         >>> fast["resolution"], fast["coarse_resolution"]
-        (64, 32)
+        (48, 24)
     """
     if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
-        return model_config("fast", resolution=max(size, 8), coarse_resolution=max(size // 2, 4))
+        vertices = max(3 * size // 4, 8)
+        return model_config("fast", resolution=vertices, coarse_resolution=max(vertices // 2, 4))
     if model not in (None, "fast", "small"):
         return model_config(model)
     return model_config("vanilla", width=128, depth=4, skips=[2], num_samples=48, batch_rays=1024, lr=2e-3, lr_final=2e-4,
