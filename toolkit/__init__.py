@@ -14,15 +14,7 @@ or run the pipelines behind the ``toolkit`` command (``toolkit --help``). Value 
 rigid poses, ``near <= far``) can be switched off in a hot loop: ``with toolkit.value_checks(False):``.
 """
 
-import os as _os
-
-# OpenMP's waiting threads sleep instead of spinning: beside another busy process on the same cores
-# (a second run, the tests, a browser) a spinning thread holds a core the others need
-# (benchmarks/results/shared_machine.md). OpenMP reads this when torch loads, so it acts where the
-# toolkit is imported first (the toolkit command); a value set in the environment is kept.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from ._checks import value_checks  # noqa: E402
+from ._checks import value_checks
 
 __version__ = "0.1.0"
 __all__ = ["value_checks", "__version__"]
