@@ -6,7 +6,8 @@ without the ``(M, K, C)`` intermediate of rows that ``index_select`` + ``bmm`` b
 adds ``w[m, k] * grad[m, c]`` into ``grad_table[idx[m, k], c]`` and, when ``w`` requires a gradient,
 ``grad_w[m, k] = sum_c table[idx[m, k], c] * grad[m, c]``, in the same pass. float32 and float64.
 The same extension holds the voxel model's candidate pass and the 3-D grid corners, whose source
-and wiring live in :mod:`toolkit.kernels_sampling` (one build, one cache entry, one switch).
+and wiring live in :mod:`toolkit.kernels_sampling`, and its packed weights with early termination
+(:mod:`toolkit.kernels_termination`): one build, one cache entry, one switch.
 
 * The extension is a small C++ source compiled with ``torch.utils.cpp_extension`` (``-O3 -fopenmp``,
   ninja and a C++ compiler needed) the first time a call would use it, never at ``import toolkit``;
@@ -47,6 +48,7 @@ from typing import Optional
 import torch
 
 from ._sampling_source import CPP_SOURCE as _SAMPLING_SOURCE
+from ._termination_source import CPP_SOURCE as _TERMINATION_SOURCE
 
 __all__ = ["available", "enabled", "fused_interpolate", "can_fuse", "cache_dir", "SCATTER"]
 
@@ -271,13 +273,14 @@ std::vector<at::Tensor> interp_backward(const at::Tensor& grad, const at::Tensor
 int64_t num_threads() { return at::get_num_threads(); }
 """
 
-# after the sampling kernels' source (toolkit.kernels_sampling): one module with all of them
+# after the sampling and termination kernels' sources: one module with all of them
 _BINDINGS = r"""
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &interp_forward, "fused weighted gather");
   m.def("backward", &interp_backward, "its scatter-add backward (table) and gather backward (w)");
   m.def("num_threads", &num_threads, "at::get_num_threads() as the extension sees it");
   register_sampling(m);
+  register_termination(m);
 }
 """
 
@@ -294,8 +297,8 @@ def _cflags() -> list:
 
 
 def _full_source() -> str:
-    """The extension's C++: the gather kernels, the sampling kernels and the bindings."""
-    return _SOURCE + _SAMPLING_SOURCE + _BINDINGS
+    """The extension's C++: the gather kernels, the sampling and termination kernels, and the bindings."""
+    return _SOURCE + _SAMPLING_SOURCE + _TERMINATION_SOURCE + _BINDINGS
 
 _lock = threading.Lock()
 _ext = None  # the loaded module

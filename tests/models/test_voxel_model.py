@@ -169,7 +169,7 @@ def test_hooks_train_a_step_and_checkpoint_roundtrip():
 def test_rays_that_miss_the_box_cost_nothing_and_stay_black():
     model = build_voxel_model(dict(TINY, aabb=[-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]))
     rays = RayBundle.from_tensors(torch.tensor([[3.0, 3.0, -4.0]]).expand(8, 3), torch.tensor([[0.0, 0, 1]]).expand(8, 3), 2.0, 6.0)
-    out = model(rays, outputs=("rgb", "opacity", "weights"))
+    out = {k: v.detach() for k, v in model(rays, outputs=("rgb", "opacity", "weights")).items()}
     assert float(out["opacity"].abs().max()) == 0.0 and float(out["rgb"].abs().max()) == 0.0
 
 

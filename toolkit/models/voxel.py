@@ -25,6 +25,7 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .. import kernels_sampling as _sampling
+from .. import kernels_termination as _termination
 from .._checks import check_aabb, check_nonnegative_int, check_positive_number
 from ..fields import VoxelField, background_field, resolution3  # noqa: F401  (background_field: importable here)
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
@@ -161,7 +162,7 @@ class VoxelModel(SampledModel):
         with record_function("voxel.weights"):
             # weights and early termination from one cumulative sum; colour only for the kept samples
             if occ.early_stop_eps > 0 and sigma.numel():
-                weights, keep = weights_and_termination(_real(sigma), delta, occ.early_stop_eps, ray_idx, N)
+                weights, keep = self._weights_and_termination(_real(sigma), delta, ray_idx, N)
                 if not bool(keep.all()):
                     sel = keep.nonzero().squeeze(1)
                     ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights = (
@@ -185,6 +186,13 @@ class VoxelModel(SampledModel):
             result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
         return result
 
+    def _weights_and_termination(self, sigma, delta, ray_idx, N: int) -> tuple:
+        """The packed samples' weights and early-termination mask: the fused kernel where it runs
+        (:mod:`toolkit.kernels_termination`), else :func:`~toolkit.rendering.weights_and_termination`."""
+        eps = self.sample_filter.early_stop_eps
+        fused = _termination.weights_and_termination(sigma, delta, eps, ray_idx)
+        return fused if fused is not None else weights_and_termination(sigma, delta, eps, ray_idx, N)
+
     def _candidates(self, rays: RayBundle, S: int, generator) -> tuple:
         """The kept samples of the sampler and the occupancy filter, packed:
         ``(ray_idx, samp_idx, t_mid, delta, positions, d)``, each ``(M,)`` or ``(M, 3)``.
@@ -203,9 +211,7 @@ class VoxelModel(SampledModel):
     def _reference_candidates(self, rays: RayBundle, S: int, generator) -> tuple:
         occ: OccupancyGrid = self.sample_filter
         # only the rays that cross the box are sampled (a render's background rays cost nothing)
-        hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
-        crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
-        sub = rays if crossing is None else rays[crossing]
+        crossing, sub = self._crossing_rays(rays)
         samples = self.sampler(sub, generator=generator, num_samples=S)  # (n, S) on [near, far]
         clipped, samples = occ(sub, samples, density_fn=None)  # clip to the box, mask empty cells
         # the kept samples as flat indices: 1-D gathers (a 2-D advanced index costs twice as much)
@@ -220,14 +226,18 @@ class VoxelModel(SampledModel):
         ray_idx = sub_idx if crossing is None else crossing.index_select(0, sub_idx)
         return ray_idx, samp_idx, t_mid, delta, torch.addcmul(o, d, t_mid[:, None]), d
 
+    def _crossing_rays(self, rays: RayBundle) -> tuple:
+        """``(crossing, sub)``: the indices of the rays that cross the box (``None`` when all do) and those rays."""
+        hit = intersect_aabb(rays, self.sample_filter.aabb)[1][:, 0]
+        crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
+        return crossing, (rays if crossing is None else rays[crossing])
+
     def _fused_candidates(self, rays: RayBundle, S: int, generator) -> tuple:
         occ: OccupancyGrid = self.sample_filter
         crossing, sub, uniforms = None, rays, None
         if self.sampler.training and self.sampler.jitter:
             # the sampler's random draw, for the same rays (those that cross the box): the same stream
-            hit = intersect_aabb(rays, occ.aabb)[1][:, 0]
-            crossing = None if bool(hit.all()) else hit.nonzero().squeeze(1)
-            sub = rays if crossing is None else rays[crossing]
+            crossing, sub = self._crossing_rays(rays)
             dtype = sub.origins.dtype
             uniforms = torch.rand(sub.shape[0], S + 1, dtype=dtype, generator=generator).to(sub.origins.device)
         # without jitter every ray goes in: one that misses the box keeps no sample
