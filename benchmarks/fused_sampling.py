@@ -1,9 +1,11 @@
-"""The fused candidate and corner kernels (toolkit.kernels_sampling) against the paths without them.
+"""The fused candidate, corner and early-termination kernels against the paths without them.
 
-Three modes, interleaved (A, B, C, A, B, C, ...) so that a busy machine slows them alike:
+Four modes, interleaved (A, B, C, D, A, B, ...) so that a busy machine slows them alike:
 
 * ``fused``: everything on (the default);
-* ``gather``: the new kernels off (``toolkit.kernels_sampling.FUSED = False``), the gather kernel on;
+* ``sampling``: the early-termination kernel off (``toolkit.kernels_termination.FUSED = False``);
+* ``gather``: the sampling kernels off as well (``toolkit.kernels_sampling.FUSED = False``), the
+  gather kernel on;
 * ``reference``: ``TOOLKIT_FUSED_KERNELS=0``, the PyTorch path.
 
 ``render``: a trained fast model's 200x200 frames (``render_image(..., ("rgb",), 8192)`` under
@@ -37,14 +39,15 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from toolkit import kernels, kernels_sampling  # noqa: E402
+from toolkit import kernels, kernels_sampling, kernels_termination  # noqa: E402
 
-MODES = ("fused", "gather", "reference")
+MODES = ("fused", "sampling", "gather", "reference")
 
 
 def set_mode(mode: str) -> None:
     os.environ["TOOLKIT_FUSED_KERNELS"] = "0" if mode == "reference" else "1"
-    kernels_sampling.FUSED = mode == "fused"
+    kernels_sampling.FUSED = mode in ("fused", "sampling")
+    kernels_termination.FUSED = mode == "fused"
 
 
 def machine_line() -> str:

@@ -76,7 +76,8 @@ def child(args) -> None:
                "peak_rss_mib": round(peak, 1), "loadavg_1m": os.getloadavg()[0]}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    Path(args.child_out).write_text(json.dumps(rows))
+    H, W = ds.image_size
+    Path(args.child_out).write_text(json.dumps({"rows": rows, "image_size": f"{W}x{H}"}))
 
 
 def plot(rows, path: Path, title: str) -> None:
@@ -139,22 +140,39 @@ def main() -> None:
                 for r in csv.DictReader(fh):
                     rows.append({**r, "seconds": float(r["seconds"]), "val_psnr": float(r["val_psnr"])})
         with open(out / f"{args.tag}.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["model", "seconds", "step", "val_psnr", "peak_rss_mib", "loadavg_1m"])
+            w = csv.DictWriter(fh, fieldnames=FIELDS, restval="", extrasaction="ignore")
             w.writeheader()
             w.writerows(rows)
-        plot(rows, out / f"{args.tag}.png", "Lego 200x200, val PSNR vs training time, 2-core CPU (merged runs)")
+        plot(rows, out / f"{args.tag}.png", "val PSNR vs training time, 2-core CPU (merged runs)")
         print(f"wrote {out / (args.tag + '.csv')} and .png")
         return
     # the machine's reference throughputs before and after the runs (a machine's speed drifts)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from reference_throughput import recorded
 
-    with recorded(out / f"{args.tag}_reference.json", args.threads):
-        run_models(args, out)
+    with recorded(out / f"{args.tag}_reference.json", args.threads) as ref:
+        run_models(args, out, ref["before"]["dense_grid_msamples_per_s"])
     print(f"wrote {out / (args.tag + '.csv')}, .png and _reference.json")
 
 
-def run_models(args, out) -> None:
+FIELDS = ["model", "seconds", "step", "val_psnr", "peak_rss_mib", "loadavg_1m", "steps_per_s", "steps_per_dense_grid"]
+
+
+def with_rates(row: dict, dense_grid: float) -> dict:
+    """``row`` with its mean step rate, and that rate per M samples/s of the machine's dense-grid reference.
+
+    The second figure travels between machines where a step is bound by the same memory traffic as
+    the reference kernel (``docs/performance.md``, Comparing machines).
+
+    Example:
+        >>> with_rates({"seconds": 10.0, "step": 50}, 2.0)
+        {'seconds': 10.0, 'step': 50, 'steps_per_s': 5.0, 'steps_per_dense_grid': 2.5}
+    """
+    rate = row["step"] / row["seconds"] if row["seconds"] else 0.0
+    return {**row, "steps_per_s": round(rate, 3), "steps_per_dense_grid": round(rate / dense_grid, 3)}
+
+
+def run_models(args, out, dense_grid: float) -> None:
     rows = []
     for model in args.models:
         tmp = Path(args.work_dir) / (model.replace(":", "_").replace(",", "_").replace("=", "-") + ".json")
@@ -164,12 +182,14 @@ def run_models(args, out) -> None:
                "--work-dir", args.work_dir] + (["--marks", *map(str, args.marks)] if args.marks else []) \
             + (["--one-schedule"] if args.one_schedule else [])
         subprocess.run(cmd, check=True)
-        rows += json.loads(tmp.read_text())
+        child_out = json.loads(tmp.read_text())
+        rows += [with_rates(r, dense_grid) for r in child_out["rows"]]
+        title = f"{Path(args.data).name} at {child_out['image_size']}"
         with open(out / f"{args.tag}.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["model", "seconds", "step", "val_psnr", "peak_rss_mib", "loadavg_1m"])
+            w = csv.DictWriter(fh, fieldnames=FIELDS)
             w.writeheader()
             w.writerows(rows)
-        plot(rows, out / f"{args.tag}.png", f"Lego 200x200, val PSNR ({args.val_views} views) vs training time, "
+        plot(rows, out / f"{args.tag}.png", f"{title}, val PSNR ({args.val_views} views) vs training time, "
              f"{args.threads} CPU threads")
 
 
