@@ -9,12 +9,24 @@ and runs long enough to cross the kernel's parallel chunks.
 
 from __future__ import annotations
 
+import os
+import shutil
 
 import pytest
 import torch
 
+from toolkit import kernels
 from toolkit import kernels_termination as KT
 from toolkit.rendering import weights_and_termination
+
+
+@pytest.fixture(scope="module")
+def ext():
+    if shutil.which(os.environ.get("CXX", "c++")) is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler (c++/g++) on PATH: the fused kernels cannot be built")
+    kernels._reset()
+    assert kernels.available(), f"the fused kernels failed to build: {kernels._failed}"
+    return kernels
 
 
 def _packed(N, dtype, seed, max_per_ray=40, special=True):
