@@ -13,6 +13,7 @@ reason when it is absent.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -41,6 +42,23 @@ def lego_npz():
         pytest.skip(f"real data {path} not found (set TOOLKIT_DATA to the folder holding {LEGO_FILE})")
     with np.load(path) as z:
         return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def ext():
+    """``toolkit.kernels`` freshly built (its cache of a failed build cleared); skips without a C++ compiler.
+
+    The fused-kernel tests (``core/test_fused_*.py``) take it. It lives here, not in a
+    ``core/conftest.py``: a second ``conftest`` module would shadow this one for the tests'
+    ``from conftest import data_dir``.
+    """
+    from toolkit import kernels
+
+    if shutil.which(os.environ.get("CXX", "c++")) is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler (c++/g++) on PATH: the fused kernels cannot be built")
+    kernels._reset()
+    assert kernels.available(), f"the fused kernels failed to build: {kernels._failed}"
+    return kernels
 
 
 @pytest.fixture(autouse=True)

@@ -9,7 +9,6 @@ where there is no C++ compiler; the first run builds it (tens of seconds), later
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import warnings
@@ -23,19 +22,6 @@ from toolkit.encodings import _Interp, grid_interpolate
 from toolkit.fields import VoxelField
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _have_compiler() -> bool:
-    return shutil.which(os.environ.get("CXX", "c++")) is not None or shutil.which("g++") is not None
-
-
-@pytest.fixture(scope="module")
-def ext():
-    if not _have_compiler():
-        pytest.skip("no C++ compiler (c++/g++) on PATH: the fused kernels cannot be built")
-    kernels._reset()
-    assert kernels.available(), f"the fused kernels failed to build: {kernels._failed}"
-    return kernels
 
 
 @pytest.fixture

@@ -8,9 +8,6 @@ backward, train and eval mode, with the fused kernels and with ``TOOLKIT_FUSED_K
 
 from __future__ import annotations
 
-import os
-import shutil
-
 import pytest
 import torch
 
@@ -24,15 +21,6 @@ from toolkit.rays import RayBundle
 from toolkit.samplers import StratifiedSampler
 
 BOX = [-1.0, -1.2, -0.8, 1.0, 1.2, 0.8]
-
-
-@pytest.fixture(scope="module")
-def ext():
-    if shutil.which(os.environ.get("CXX", "c++")) is None and shutil.which("g++") is None:
-        pytest.skip("no C++ compiler (c++/g++) on PATH: the fused kernels cannot be built")
-    kernels._reset()
-    assert kernels.available(), f"the fused kernels failed to build: {kernels._failed}"
-    return kernels
 
 
 @pytest.fixture
