@@ -11,7 +11,8 @@ one pass per ray from back to front. The optical depth in front of a sample is s
 ``torch.cumsum`` sums it (in order, in double), so the mask is the reference's exactly; the
 weights and the gradient agree to float rounding (the exponentials are the C library's).
 
-Used by :class:`toolkit.models.voxel.VoxelModel` where the fused path is on, the tensors are
+:func:`toolkit.rendering.weights_and_termination` calls it for packed samples (what
+:class:`toolkit.models.voxel.VoxelModel` renders with) where the fused path is on, the tensors are
 contiguous CPU tensors of one float dtype and the intervals need no gradient (pose refinement
 takes the reference).
 

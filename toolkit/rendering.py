@@ -166,13 +166,19 @@ def transmittance_mask(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float, r
 
 
 def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: float,
-                            ray_indices: Optional[torch.Tensor] = None, num_rays: Optional[int] = None):
+                            ray_indices: Optional[torch.Tensor] = None, num_rays: Optional[int] = None,
+                            fused: bool = True):
     r""":func:`volume_weights` and :func:`transmittance_mask` from one exclusive cumulative sum.
 
     Returns ``(weights, keep)``. The kept samples are a prefix of each ray's (the optical depth in
     front of a sample never decreases along the ray), so their weights are exactly what
     :func:`volume_weights` gives for the kept samples alone: a renderer may evaluate colour for
     those only and select their weights from ``weights``.
+
+    Packed samples go through the fused C++ kernel (:mod:`toolkit.kernels_termination`: one pass a
+    ray, the same mask, the weights and gradients to float rounding) where it runs (contiguous CPU
+    tensors, no gradient to ``deltas``, ``TOOLKIT_FUSED_KERNELS`` not 0) unless ``fused=False``;
+    the PyTorch code below otherwise.
 
     Example:
         >>> w, keep = weights_and_termination(torch.tensor([[1.0, 1e10, 1.0, 1.0]]), torch.ones(1, 4), 1e-4)
@@ -182,6 +188,12 @@ def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: flo
     if not 0.0 < eps < 1.0:
         raise ValueError(f"eps must lie in (0, 1), got {eps}")
     _check_samples(sigmas, deltas, ray_indices, num_rays)
+    if fused and ray_indices is not None:
+        from . import kernels_termination  # imports this module: imported at first use
+
+        out = kernels_termination.weights_and_termination(sigmas, deltas, eps, ray_indices)
+        if out is not None:
+            return out
     tau = _optical_depth(sigmas, deltas)
     excl = _exclusive_cumsum(tau, ray_indices, num_rays)
     return _weights(tau, excl), _still_visible(excl.detach(), eps)

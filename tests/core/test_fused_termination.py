@@ -9,24 +9,11 @@ and runs long enough to cross the kernel's parallel chunks.
 
 from __future__ import annotations
 
-import os
-import shutil
-
 import pytest
 import torch
 
-from toolkit import kernels
 from toolkit import kernels_termination as KT
-from toolkit.rendering import weights_and_termination
-
-
-@pytest.fixture(scope="module")
-def ext():
-    if shutil.which(os.environ.get("CXX", "c++")) is None and shutil.which("g++") is None:
-        pytest.skip("no C++ compiler (c++/g++) on PATH: the fused kernels cannot be built")
-    kernels._reset()
-    assert kernels.available(), f"the fused kernels failed to build: {kernels._failed}"
-    return kernels
+from toolkit import rendering
 
 
 def _packed(N, dtype, seed, max_per_ray=40, special=True):
@@ -59,6 +46,10 @@ def _grad_pass(fn, sigma, delta, ray_idx, N, eps):
     return w.detach(), keep, s.grad
 
 
+def _reference(s, delta, eps, ray_idx, N):
+    return rendering.weights_and_termination(s, delta, eps, ray_idx, N, fused=False)
+
+
 def _fused(s, delta, eps, ray_idx, N):
     out = KT.weights_and_termination(s, delta, eps, ray_idx)
     assert out is not None
@@ -78,7 +69,7 @@ def _close(a, b, rtol, atol=1e-12):
 def test_fused_termination_equals_the_reference(ext, dtype, eps, special):
     sigma, delta, ray_idx, N = _packed(700, dtype, seed=3, special=special)
     got = _grad_pass(_fused, sigma, delta, ray_idx, N, eps)
-    ref = _grad_pass(weights_and_termination, sigma, delta, ray_idx, N, eps)
+    ref = _grad_pass(_reference, sigma, delta, ray_idx, N, eps)
     assert torch.equal(got[1], ref[1])  # the same samples kept
     assert 0 < int(ref[1].sum()) < ref[1].numel()
     rtol = 1e-6 if dtype == torch.float32 else 1e-14
@@ -91,7 +82,7 @@ def test_long_rays_across_chunks_and_any_thread_count(ext):
     # 20 rays of up to 3000 samples: the kernel's chunks of 8192 samples start inside rays
     sigma, delta, ray_idx, N = _packed(20, torch.float32, seed=4, max_per_ray=3000, special=False)
     delta = delta * 0.01  # thin enough that many samples stay visible
-    ref = _grad_pass(weights_and_termination, sigma, delta, ray_idx, N, 1e-4)
+    ref = _grad_pass(_reference, sigma, delta, ray_idx, N, 1e-4)
     threads = torch.get_num_threads()
     try:
         for t in (1, 3):
@@ -111,7 +102,7 @@ def test_no_samples_no_gradient_and_where_it_does_not_run(ext, monkeypatch):
     sigma, delta, ray_idx, N = _packed(50, torch.float32, seed=5)
     with torch.no_grad():
         w, keep = KT.weights_and_termination(sigma, delta, 1e-4, ray_idx)
-    ref_w, ref_keep = weights_and_termination(sigma, delta, 1e-4, ray_idx, N)
+    ref_w, ref_keep = _reference(sigma, delta, 1e-4, ray_idx, N)
     assert torch.equal(keep, ref_keep) and not w.requires_grad
     _close(w, ref_w, 1e-6)
     # intervals with a gradient (pose refinement), another dtype, or the fused path off: the reference's turn
@@ -122,3 +113,16 @@ def test_no_samples_no_gradient_and_where_it_does_not_run(ext, monkeypatch):
     assert KT.weights_and_termination(sigma, delta, 1e-4, ray_idx) is None
     with pytest.raises(ValueError, match="eps"):
         KT.weights_and_termination(sigma, delta, 1.0, ray_idx)
+
+
+def test_the_rendering_function_takes_the_kernel_where_it_runs(ext, monkeypatch):
+    # toolkit.rendering.weights_and_termination dispatches packed samples to the kernel (what the voxel model calls)
+    sigma, delta, ray_idx, N = _packed(80, torch.float32, seed=6)
+    s = sigma.clone().requires_grad_()
+    w, keep = rendering.weights_and_termination(s, delta, 1e-4, ray_idx, N)
+    kw, kkeep = KT.weights_and_termination(sigma, delta, 1e-4, ray_idx)
+    assert torch.equal(w.detach(), kw) and torch.equal(keep, kkeep) and w.grad_fn is not None
+    assert "Termination" in type(w.grad_fn).__name__  # the kernel's backward, not the reference's cumsum
+    monkeypatch.setenv("TOOLKIT_FUSED_KERNELS", "0")  # the switch sends it back to the reference
+    w0, keep0 = rendering.weights_and_termination(s, delta, 1e-4, ray_idx, N)
+    assert "Termination" not in type(w0.grad_fn).__name__ and torch.equal(keep0, kkeep)

@@ -271,7 +271,7 @@ def test_weights_and_termination_agree_with_the_two_kernels(packed):
         args = (sig.reshape(-1), dl.reshape(-1), 1e-3, ray_idx, 6)
     else:
         args = (sig, dl, 1e-3)
-    w, keep = rendering.weights_and_termination(*args)
+    w, keep = rendering.weights_and_termination(*args, **({"fused": False} if packed else {}))  # the PyTorch code
     torch.testing.assert_close(w, volume_weights(args[0], args[1], *args[3:]), rtol=0, atol=0)
     assert torch.equal(keep, rendering.transmittance_mask(*args))
     assert 0 < int(keep.sum()) < keep.numel() and bool(keep.view(6, 20)[2].all()) and int(keep.view(6, 20)[3].sum()) == 5

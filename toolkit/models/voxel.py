@@ -25,7 +25,6 @@ from torch.nn import functional as F
 from torch.profiler import record_function
 
 from .. import kernels_sampling as _sampling
-from .. import kernels_termination as _termination
 from .._checks import check_aabb, check_nonnegative_int, check_positive_number
 from ..fields import VoxelField, background_field, resolution3  # noqa: F401  (background_field: importable here)
 from ..occupancy import OccupancyGrid, intersect_aabb, sample_spacing
@@ -162,7 +161,7 @@ class VoxelModel(SampledModel):
         with record_function("voxel.weights"):
             # weights and early termination from one cumulative sum; colour only for the kept samples
             if occ.early_stop_eps > 0 and sigma.numel():
-                weights, keep = self._weights_and_termination(_real(sigma), delta, ray_idx, N)
+                weights, keep = weights_and_termination(_real(sigma), delta, occ.early_stop_eps, ray_idx, N)
                 if not bool(keep.all()):
                     sel = keep.nonzero().squeeze(1)
                     ray_idx, samp_idx, t_mid, delta, d, idx, w, sigma, weights = (
@@ -185,13 +184,6 @@ class VoxelModel(SampledModel):
             alpha = -torch.expm1(-(_real(sigma) * delta).clamp(max=80.0))
             result["sparsity"] = alpha.mean() if alpha.numel() else alpha.sum()
         return result
-
-    def _weights_and_termination(self, sigma, delta, ray_idx, N: int) -> tuple:
-        """The packed samples' weights and early-termination mask: the fused kernel where it runs
-        (:mod:`toolkit.kernels_termination`), else :func:`~toolkit.rendering.weights_and_termination`."""
-        eps = self.sample_filter.early_stop_eps
-        fused = _termination.weights_and_termination(sigma, delta, eps, ray_idx)
-        return fused if fused is not None else weights_and_termination(sigma, delta, eps, ray_idx, N)
 
     def _candidates(self, rays: RayBundle, S: int, generator) -> tuple:
         """The kept samples of the sampler and the occupancy filter, packed:
