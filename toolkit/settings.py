@@ -252,11 +252,12 @@ _VOXEL = ("aabb", "resolution", "sh_degree", "view_sh_degree", "view_resolution"
           "early_stop_eps", "background", *(s.name for s in _DECLARED if s.group == _B), "batch_rays", "lr", "lr_final",
           "grid_lr_scale", "density_lr_scale", "sparse_adam")
 #: per preset: its settings in config order, and the defaults it sets otherwise than the declaration.
-#: hierarchical evaluates most of its 192 samples a ray even in a carved box: a fixed batch until a
-#: batch_samples target is measured for it, and chunked evaluation to bound its memory
+#: hierarchical sizes its batch by both passes' evaluations, as vanilla does (a fixed 4096-ray batch
+#: before the grid is carved is ~10^6 evaluations a step: benchmarks/results/mlp_first_minutes.md),
+#: and evaluates in checkpointed chunks to bound its memory
 PRESETS: dict[str, tuple[tuple, dict]] = {
     "vanilla": (_MLP, {}),
-    "hierarchical": (_MLP + ("num_fine_samples",), {"grad_chunk": 131072, "batch_samples": 0}),
+    "hierarchical": (_MLP + ("num_fine_samples",), {"grad_chunk": 131072}),
     "fast": (_VOXEL, {"num_samples": 192, "occupancy_warmup_steps": 64, "lr": 0.1, "lr_final": 0.01}),
 }
 
@@ -265,8 +266,8 @@ def preset_defaults(name: str) -> dict:
     """The default config of preset ``name`` (a fresh dict, in the preset's order).
 
     Example:
-        >>> list(preset_defaults("hierarchical"))[-1], preset_defaults("hierarchical")["batch_samples"]
-        ('num_fine_samples', 0)
+        >>> list(preset_defaults("hierarchical"))[-1], preset_defaults("hierarchical")["grad_chunk"]
+        ('num_fine_samples', 131072)
     """
     names, overrides = PRESETS[name]
     return {k: copy.deepcopy(overrides.get(k, SETTINGS[k].default)) for k in names}

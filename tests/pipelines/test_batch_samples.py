@@ -60,6 +60,16 @@ def test_the_reference_path_keeps_its_fixed_batch(tmp_path):
     assert result.model.samples_evaluated() == 64 * 4
 
 
+
+def test_hierarchical_sizes_its_batch_by_its_evaluations_by_default(tmp_path):
+    # the preset's own batch_rays (4096) and batch_samples: its first step draws the smallest batch, as
+    # vanilla's does, not 4096 rays of 64 + 192 evaluations each through an uncarved grid
+    cfg = {"model": "hierarchical", "width": 8, "depth": 2, "skips": [], "num_samples": 4, "num_fine_samples": 8,
+           "occupancy_resolution": 4}
+    result = train_nerf(_dataset(), cfg, tmp_path, steps=2, log_every=1, progress=False)
+    rays = [r["rays"] for r in result.history]
+    assert rays[0] == 4096 // 16 and result.model.sample_filter is not None
+
 class _Carving(Model):
     """A model whose rays cost 64 evaluations at first and 4 from step 4 on, as a carving grid's do."""
 
