@@ -174,6 +174,8 @@ def test_no_usable_photo_is_a_clear_error(tmp_path):
         capture_dataset(str(tmp_path), calibrated_camera(), tag_size=TAG_SIZE)
     with pytest.raises(ValueError, match="tag_size"):
         capture_dataset(str(tmp_path), calibrated_camera(), tag_size=0)
+    with pytest.raises(ValueError, match="no tag size .* --poses sfm"):  # only a tagless SfM capture does without
+        capture_dataset(str(tmp_path), calibrated_camera(), tag_size=None)
     with pytest.raises(ValueError, match="width"):
         capture_dataset(str(tmp_path), calibrated_camera(), tag_size=TAG_SIZE, width=3)
 

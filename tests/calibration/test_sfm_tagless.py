@@ -92,7 +92,7 @@ def mouse(tmp_path_factory):
     dark = half_size_copies(photos, d / "tagless", black_tag=True)
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        rc = main(["capture", str(dark), "--camera", str(d / "cam.json"), "--tag-size", "0.1", "--poses", "sfm",
+        rc = main(["capture", str(dark), "--camera", str(d / "cam.json"), "--poses", "sfm",  # no tag: no --tag-size
                    "--sfm-max-size", "512", "--width", "64", "--n-test", "4", "--out", str(d / "out" / "t.npz"),
                    "--quiet"])
     tagless = (dict(np.load(d / "out" / "t.npz")), json.load(open(d / "out" / "t.report.json")))

@@ -152,6 +152,7 @@ CASES = [
     ("calibrate-out-is-board", ["calibrate", "{F}/photos", "--board", "{F}/cam_good.json", "--out", "{F}/cam_good.json"], ["is one of the inputs"]),
     ("capture-out-is-photo", ["capture", "{F}/photos", "--camera", "{F}/cam_good.json", "--tag-size", "0.06", "--out", "{F}/photos/IMG_4429.jpg"], ["--out", "must end in .npz"]),
     ("capture-report-is-camera", ["capture", "{F}/photos", "--camera", "{F}/cam_good.json", "--tag-size", "0.06", "--out", "{T}/d.npz", "--report", "{F}/cam_good.json"], ["--report", "is one of the inputs"]),
+    ("capture-no-tag-size", ["capture", "{F}/photos", "--camera", "{F}/cam_good.json", "--out", "{T}/d.npz"], ["--tag-size", "--board", "--poses sfm"]),
     ("capture-report-is-out", ["capture", "{F}/photos", "--camera", "{F}/cam_good.json", "--tag-size", "0.06", "--out", "{T}/d.npz", "--report", "{T}/d.npz"], ["--report", "must end in .json"]),
     ("show-out-is-dataset", ["show", "{F}/good.npz", "--out", "{F}/good.npz"], ["--out", "must end in .png"]),
     ("train-out-is-blender-folder", ["train", "{F}/bl/gray_alpha", "--out", "{F}/bl/gray_alpha", *TINY], ["is one of the inputs"]),

@@ -178,6 +178,9 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
             raise ValueError("--refine-intrinsics refines the tag path's camera; --poses sfm refines its own "
                              "in the bundle adjustment: give one of them")
         return capture_from_sfm(paths, camera, tag, image, split, poses, progress, started)
+    if not tag.poses:
+        raise ValueError("no tag size (the tag's side in metres) and no board: the tag cannot pose the photos "
+                         "(a tagless capture takes its poses from structure-from-motion: --poses sfm)")
     detected = detect_photos(paths, camera, tag, progress=progress)
     refined = None
     if calibration_photos is not None:
@@ -223,6 +226,11 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     agreement = exposure_check(images.images, layout.c2ws, images.K, layout.box["aabb"])
     parts = CaptureParts(detected=sp.detected, posed=sp.posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
+    if sp.tagless and not tag.poses:
+        seen = sum(1 for r in sp.detected.records if r["detections"])
+        if seen:
+            warnings.append(f"tag {tag.tag_id} seen in {seen} photo(s), but no tag size was given: the world's "
+                            f"scale and frame come from the reconstruction alone (give --tag-size for metres)")
     flagged = sp.check["flagged"]
     if flagged:
         b = sp.check["bound"]

@@ -32,7 +32,9 @@ class TagSettings:
     """The tag (or board) a capture is posed from, its detection and the pose checks.
 
     Args:
-        tag_size: the tag's side in metres; tag_id: which tag defines the world frame.
+        tag_size: the tag's side in metres; tag_id: which tag defines the world frame. None (and
+            no board): no tag poses anything, which only a tagless SfM capture can do
+            (``PoseSettings(source="sfm")``: the world from the reconstruction alone).
         dictionary: the ArUco dictionary of the printed tags.
         board: ``{tag_id: (4, 3) corners}`` of the sheet the object sits on
             (:func:`~toolkit.calibration.board.load_board`): each photo is posed from every visible
@@ -68,10 +70,15 @@ class TagSettings:
     max_error_frac: float | None = None
     fix_flips: bool = True
 
+    @property
+    def poses(self) -> bool:
+        """Whether a tag (or the board) can pose a photo: a size or a board was given."""
+        return self.board is not None or self.tag_size is not None
+
     def __post_init__(self):
         if self.board is not None:
             check_dict("board", self.board, non_empty=True, what="a non-empty {tag_id: (4, 3) corners} dict")
-        else:
+        elif self.tag_size is not None:
             check_positive_number("tag_size", self.tag_size)
         check_nonnegative_int("tag_id", self.tag_id)
         for name in ("max_error_px", "max_error_frac"):

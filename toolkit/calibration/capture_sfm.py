@@ -94,8 +94,8 @@ def sfm_check(tag_frames, names, c2ws, bound: dict = DISAGREEMENT_BOUND) -> dict
 
 
 def _tag_poses(detected: DetectedPhotos, tag: TagSettings) -> PosedFrames | None:
-    """The tag's posed frames, or None when no photo has a usable tag."""
-    if not detected.records:
+    """The tag's posed frames, or None when no photo has a usable tag (or no tag size was given)."""
+    if not detected.records or not tag.poses:
         return None
     try:
         return pose_frames(detected, tag)

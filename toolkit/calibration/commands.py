@@ -208,8 +208,9 @@ def capture_command(args) -> int:
         raise ToolkitError(str(exc)) from None
     check_camera(camera, args.camera)
     board = _board_arg(args.board)
-    if board is None and args.tag_size is None:
-        raise ToolkitError("give --tag-size (the tag's side in metres), or --board (a sheet's layout)")
+    if board is None and args.tag_size is None and args.poses != "sfm":
+        raise ToolkitError("give --tag-size (the tag's side in metres), or --board (a sheet's layout), or "
+                           "--poses sfm for a capture without a tag")
     center = args.center
     t0 = time.perf_counter()
     try:
@@ -443,7 +444,8 @@ def register(subparsers) -> None:
     p.add_argument("--frames-dir", help="video input: folder the kept frames are written to as JPEGs "
                                         "(default: beside --out, <name>.frames)")
     p.add_argument("--tag-id", type=nonnegative_int, default=0)
-    p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board)")
+    p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board; "
+                                                           "without either, --poses sfm makes a tagless capture)")
     p.add_argument("--board", help="JSON layout of the sheet of tags the object sits on (as for `toolkit calibrate "
                                    "--board`): each photo is posed from every visible tag, the world is the board's frame")
     p.add_argument("--width", type=int_at_least(8), default=200, help="packaged image width (height keeps the aspect)")
