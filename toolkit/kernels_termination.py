@@ -32,9 +32,12 @@ import torch
 
 from . import kernels as _kernels
 from . import kernels_sampling as _sampling
-from .rendering import _TAU_MAX
 
-__all__ = ["FUSED", "weights_and_termination", "can_terminate"]
+__all__ = ["FUSED", "TAU_MAX", "weights_and_termination", "can_terminate"]
+
+#: the cap on a sample's optical depth, here and in toolkit.rendering (which imports it from this
+#: module, the leaf of the two): exp(-1e30) == 0 in every dtype, and it is finite in float32
+TAU_MAX = 1e30
 
 #: False turns this kernel off while the other fused kernels stay on (for measuring)
 FUSED = True
@@ -54,7 +57,7 @@ def can_terminate(sigma: torch.Tensor, delta: torch.Tensor, ray_idx: torch.Tenso
 class _Termination(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sigma, delta, ray_idx, thresh):
-        w, excl, keep = _kernels._ext.termination(sigma, delta, ray_idx, thresh, _TAU_MAX, True)
+        w, excl, keep = _kernels._ext.termination(sigma, delta, ray_idx, thresh, TAU_MAX, True)
         ctx.save_for_backward(sigma, delta, ray_idx, w, excl)
         ctx.mark_non_differentiable(keep)
         return w, keep
@@ -62,7 +65,7 @@ class _Termination(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_w, _grad_keep):
         sigma, delta, ray_idx, w, excl = ctx.saved_tensors
-        grad = _kernels._ext.termination_backward(grad_w.contiguous(), sigma, delta, ray_idx, w, excl, _TAU_MAX)
+        grad = _kernels._ext.termination_backward(grad_w.contiguous(), sigma, delta, ray_idx, w, excl, TAU_MAX)
         return grad, None, None, None
 
 
@@ -83,5 +86,5 @@ def weights_and_termination(sigma: torch.Tensor, delta: torch.Tensor, eps: float
     thresh = -math.log(eps)
     if torch.is_grad_enabled() and sigma.requires_grad:
         return _Termination.apply(sigma, delta, ray_idx, thresh)
-    w, _, keep = _kernels._ext.termination(sigma, delta, ray_idx, thresh, _TAU_MAX, False)
+    w, _, keep = _kernels._ext.termination(sigma, delta, ray_idx, thresh, TAU_MAX, False)
     return w, keep

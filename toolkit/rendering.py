@@ -24,7 +24,9 @@ from typing import Iterable, Optional, Union
 import torch
 from torch import nn
 
+from . import kernels_termination as _termination
 from ._checks import check_tensor
+from .kernels_termination import TAU_MAX as _TAU_MAX
 
 __all__ = [
     "volume_weights",
@@ -41,7 +43,6 @@ __all__ = [
 ]
 
 RENDER_OUTPUTS = ("rgb", "depth", "opacity", "weights")
-_TAU_MAX = 1e30  # exp(-1e30) == 0 in every dtype; finite in float32
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -189,9 +190,7 @@ def weights_and_termination(sigmas: torch.Tensor, deltas: torch.Tensor, eps: flo
         raise ValueError(f"eps must lie in (0, 1), got {eps}")
     _check_samples(sigmas, deltas, ray_indices, num_rays)
     if fused and ray_indices is not None:
-        from . import kernels_termination  # imports this module: imported at first use
-
-        out = kernels_termination.weights_and_termination(sigmas, deltas, eps, ray_indices)
+        out = _termination.weights_and_termination(sigmas, deltas, eps, ray_indices)
         if out is not None:
             return out
     tau = _optical_depth(sigmas, deltas)
