@@ -26,7 +26,6 @@ from torch import nn
 
 from . import kernels_termination as _termination
 from ._checks import check_tensor
-from .kernels_termination import TAU_MAX as _TAU_MAX
 
 __all__ = [
     "volume_weights",
@@ -74,8 +73,8 @@ def _optical_depth(sigmas, deltas):
     dtype = _compute_dtype(torch.promote_types(sigmas.dtype, deltas.dtype))
     # sigma = inf (e.g. a float16 overflow upstream) becomes a huge finite density, and tau is capped,
     # so a zero-length interval gives 0 (not inf * 0 = NaN) and gradients stay finite
-    sig = torch.nan_to_num(sigmas.to(dtype).clamp_min(0.0), nan=0.0, posinf=_TAU_MAX)
-    return (sig * deltas.to(dtype).clamp_min(0.0)).clamp(max=_TAU_MAX)
+    sig = torch.nan_to_num(sigmas.to(dtype).clamp_min(0.0), nan=0.0, posinf=_termination.TAU_MAX)
+    return (sig * deltas.to(dtype).clamp_min(0.0)).clamp(max=_termination.TAU_MAX)
 
 
 def _exclusive_cumsum(tau, ray_indices=None, num_rays=None):

@@ -178,7 +178,7 @@ def capture_with_settings(photos, camera, tag: TagSettings, image: ImageSettings
             raise ValueError("--refine-intrinsics refines the tag path's camera; --poses sfm refines its own "
                              "in the bundle adjustment: give one of them")
         return capture_from_sfm(paths, camera, tag, image, split, poses, progress, started)
-    if not tag.poses:
+    if not tag.can_pose:
         raise ValueError("no tag size (the tag's side in metres) and no board: the tag cannot pose the photos "
                          "(a tagless capture takes its poses from structure-from-motion: --poses sfm)")
     detected = detect_photos(paths, camera, tag, progress=progress)
@@ -226,7 +226,7 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     agreement = exposure_check(images.images, layout.c2ws, images.K, layout.box["aabb"])
     parts = CaptureParts(detected=sp.detected, posed=sp.posed, images=images, layout=layout, agreement=agreement)
     warnings = capture_warnings(parts, split.min_frames)
-    if sp.tagless and not tag.poses:
+    if sp.tagless and not tag.can_pose:
         seen = sum(1 for r in sp.detected.records if r["detections"])
         if seen:
             warnings.append(f"tag {tag.tag_id} seen in {seen} photo(s), but no tag size was given: the world's "

@@ -71,7 +71,7 @@ class TagSettings:
     fix_flips: bool = True
 
     @property
-    def poses(self) -> bool:
+    def can_pose(self) -> bool:
         """Whether a tag (or the board) can pose a photo: a size or a board was given."""
         return self.board is not None or self.tag_size is not None
 

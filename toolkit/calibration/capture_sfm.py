@@ -95,7 +95,7 @@ def sfm_check(tag_frames, names, c2ws, bound: dict = DISAGREEMENT_BOUND) -> dict
 
 def _tag_poses(detected: DetectedPhotos, tag: TagSettings) -> PosedFrames | None:
     """The tag's posed frames, or None when no photo has a usable tag (or no tag size was given)."""
-    if not detected.records or not tag.poses:
+    if not detected.records or not tag.can_pose:
         return None
     try:
         return pose_frames(detected, tag)
