@@ -142,7 +142,7 @@ def sample_pdf(
     weights: torch.Tensor,
     num_samples: int,
     deterministic: bool = False,
-    padding: float = 0.0,
+    padding: float | torch.Tensor = 0.0,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """Inverse-transform sampling of a piecewise-constant PDF along each ray.
@@ -157,7 +157,8 @@ def sample_pdf(
         weights: ``(N, S)`` non-negative weights (detached: no gradient flows to them).
         num_samples: ``M`` samples per ray.
         deterministic: midpoints instead of random strata.
-        padding: added to every weight before normalising (nerfstudio uses 0.01).
+        padding: added to every weight before normalising (nerfstudio uses 0.01); a tensor
+            ``(N, S)`` pads each bin by its own amount (0: the bin gets only its weight).
 
     Returns:
         ``(N, M)`` sample positions in ``[bins_0, bins_S]``.
@@ -178,6 +179,8 @@ def sample_pdf(
     dtype, dev = bins.dtype, bins.device
     if S == 0 or num_samples == 0:
         return bins[:, :1].expand(N, num_samples).clone()
+    if torch.is_tensor(padding) and padding.shape != weights.shape:
+        raise ValueError(f"a padding tensor must have the weights' shape {tuple(weights.shape)}, got {tuple(padding.shape)}")
     w = torch.nan_to_num(weights.detach().to(dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0) + padding
     total = w.sum(dim=-1, keepdim=True)
     tiny = torch.finfo(dtype).tiny
@@ -206,7 +209,9 @@ class PDFSampler(nn.Module):
 
     Draws ``M`` positions from the coarse weights with :func:`sample_pdf` (random while training,
     deterministic in eval mode) and, with ``include_coarse=True``, merges them with the coarse bin
-    edges, so the fine pass gets ``S + M`` contiguous intervals (NeRF's 64 + 128).
+    edges, so the fine pass gets ``S + M`` contiguous intervals (NeRF's 64 + 128). When the coarse
+    samples carry a filter's mask, only the kept bins are padded: a bin the filter found empty
+    (an empty occupancy cell) gets no fine samples, as it would get no evaluation.
 
     Args:
         num_samples: ``M``.
@@ -234,7 +239,8 @@ class PDFSampler(nn.Module):
         _check_flat_rays(rays)
         bins = coarse.edges
         M = self.num_samples if self.include_coarse else self.num_samples + 1
-        t = sample_pdf(bins, weights, M, deterministic=not self.training, padding=self.padding, generator=generator)
+        padding = self.padding if coarse.mask is None else self.padding * coarse.mask.to(bins.dtype)
+        t = sample_pdf(bins, weights, M, deterministic=not self.training, padding=padding, generator=generator)
         if self.include_coarse:
             t = torch.sort(torch.cat([bins, t], dim=-1), dim=-1).values
         return RaySamples.from_edges(rays, t.detach())

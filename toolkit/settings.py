@@ -157,6 +157,12 @@ _DECLARED = (
     Setting("view_dependent", True, "bool", "colour depends on the view direction (false: diffuse)"),
     Setting("num_samples", 64, "int", "stratified samples a ray (fast: over the box-clipped interval)", low=1),
     Setting("num_fine_samples", 128, "int", "PDF samples a ray of the fine pass", low=1),
+    Setting("coarse_width", None, "int", "hidden units a layer of the coarse pass's MLP, whose weights place "
+            "the fine samples (null: width)", low=1, nullable=True, null="width"),
+    Setting("coarse_depth", None, "int", "hidden layers of the coarse pass's MLP (null: depth)", low=1, nullable=True,
+            null="depth"),
+    Setting("merge_coarse_samples", True, "bool", "the fine pass evaluates the coarse samples too (NeRF's 64 + "
+            "128; false: only its PDF samples, as behind a proposal network)"),
     Setting("background", None, "rgb", "the constant colour behind the scene", nullable=True),
     Setting("background_lr", 0.1, "float", "the background field's lr: its tables learn at a voxel grid's lr, "
             "not the network's", positive=True),
@@ -257,7 +263,8 @@ _VOXEL = ("aabb", "resolution", "sh_degree", "view_sh_degree", "view_resolution"
 #: and evaluates in checkpointed chunks to bound its memory
 PRESETS: dict[str, tuple[tuple, dict]] = {
     "vanilla": (_MLP, {}),
-    "hierarchical": (_MLP + ("num_fine_samples",), {"grad_chunk": 131072}),
+    "hierarchical": (_MLP + ("num_fine_samples", "coarse_width", "coarse_depth",
+                                   "merge_coarse_samples"), {"grad_chunk": 131072}),
     "fast": (_VOXEL, {"num_samples": 192, "occupancy_warmup_steps": 64, "lr": 0.1, "lr_final": 0.01}),
 }
 
@@ -266,7 +273,7 @@ def preset_defaults(name: str) -> dict:
     """The default config of preset ``name`` (a fresh dict, in the preset's order).
 
     Example:
-        >>> list(preset_defaults("hierarchical"))[-1], preset_defaults("hierarchical")["grad_chunk"]
+        >>> list(preset_defaults("hierarchical"))[-4], preset_defaults("hierarchical")["grad_chunk"]
         ('num_fine_samples', 131072)
     """
     names, overrides = PRESETS[name]

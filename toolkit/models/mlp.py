@@ -54,6 +54,8 @@ class RadianceFieldModel(SampledModel):
         num_samples: stratified samples per ray.
         fine_field: optional second field for the hierarchical pass (``None``: single pass).
         num_fine_samples: PDF samples of the fine pass.
+        merge_coarse_samples: the fine pass evaluates the coarse samples' intervals too (NeRF's
+            ``S + M``); ``False``: only the ``M`` PDF samples.
         sample_filter: optional module ``filter(rays, samples) -> (rays, samples)`` that may clip the
             rays (``near``/``far``) and set ``samples.mask`` (empty-space skipping). An
             :class:`~toolkit.occupancy.OccupancyGrid` is also refreshed by :meth:`before_step`.
@@ -95,6 +97,7 @@ class RadianceFieldModel(SampledModel):
         num_samples: int = 64,
         fine_field: Optional[nn.Module] = None,
         num_fine_samples: int = 128,
+        merge_coarse_samples: bool = True,
         sample_filter: Optional[nn.Module] = None,
         background: Optional[Iterable[float]] = None,
         background_field: Optional[nn.Module] = None,
@@ -112,7 +115,8 @@ class RadianceFieldModel(SampledModel):
         self._early_stop_skip_until = {"coarse": 0, "fine": 0}
         self.early_stop_drop = {}  # per pass: the share of samples its last pre-pass dropped
         self.fine_field = fine_field
-        self.pdf_sampler = PDFSampler(num_fine_samples) if fine_field is not None else None
+        self.pdf_sampler = PDFSampler(num_fine_samples, include_coarse=merge_coarse_samples) \
+            if fine_field is not None else None
         if not background_lr_scale > 0:
             raise ValueError(f"background_lr_scale must be > 0, got {background_lr_scale}")
         self.background_lr_scale = float(background_lr_scale)
@@ -180,14 +184,17 @@ class RadianceFieldModel(SampledModel):
         return losses
 
 
-def _nerf_field(cfg: dict) -> NeRFField:
+def _nerf_field(cfg: dict, width: Optional[int] = None, depth: Optional[int] = None) -> NeRFField:
+    """The config's NeRF field, ``width`` x ``depth`` when given (``None``: the config's own)."""
     center, scale = field_frame(cfg["aabb"], cfg["field_extent"])
+    width = cfg["width"] if width is None else width
+    depth = cfg["depth"] if depth is None else depth
     return NeRFField(
         position_frequencies=cfg["position_frequencies"],
         direction_frequencies=cfg["direction_frequencies"],
-        width=cfg["width"],
-        depth=cfg["depth"],
-        skips=tuple(s for s in cfg["skips"] if 0 < s < cfg["depth"]),  # a skip past the last layer is dropped
+        width=width,
+        depth=depth,
+        skips=tuple(s for s in cfg["skips"] if 0 < s < depth),  # a skip past the last layer is dropped
         density_activation=cfg["density_activation"],
         view_dependent=cfg["view_dependent"],
         center=center,
@@ -229,10 +236,11 @@ def _build_vanilla(cfg: dict) -> RadianceFieldModel:
 def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
     grid = occupancy_filter(cfg)
     return RadianceFieldModel(
-        _nerf_field(cfg),
+        _nerf_field(cfg, cfg.get("coarse_width"), cfg.get("coarse_depth")),
         num_samples=cfg["num_samples"],
         fine_field=_nerf_field(cfg),
         num_fine_samples=cfg["num_fine_samples"],
+        merge_coarse_samples=cfg.get("merge_coarse_samples", True),
         **_background_settings(cfg),
         **_filter_settings(cfg, grid),
     )
