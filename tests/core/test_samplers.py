@@ -197,6 +197,33 @@ def test_pdf_sampler_concentrates_where_the_weight_is():
     torch.testing.assert_close(fine.t_starts, fine2.t_starts, rtol=0, atol=0)
 
 
+def test_pdf_sampler_pads_only_the_bins_a_filter_kept():
+    """A bin the sample filter masked (an empty occupancy cell) gets no fine sample, however
+    large the padding: its share goes to the kept bins in proportion to weight + padding."""
+    rays = _rays(3)
+    coarse = StratifiedSampler(8, jitter=False)(rays)
+    w = torch.zeros(3, 8, dtype=D64)
+    w[1, 5] = 1.0
+    mask = torch.zeros(3, 8, dtype=torch.bool)
+    mask[:, 2] = mask[:, 5] = True  # bins [3.0, 3.5] and [4.5, 5.0] kept
+    edges = coarse.edges
+    for train in (False, True):
+        fine = PDFSampler(400, include_coarse=False, padding=0.5).train(train)(
+            rays, coarse.with_mask(mask), w, generator=torch.Generator().manual_seed(0))
+        t = fine.t_mids
+        in_kept = ((t >= edges[:, 2:3]) & (t <= edges[:, 3:4])) | ((t >= edges[:, 5:6]) & (t <= edges[:, 6:7]))
+        assert float(in_kept.double().mean()) > 0.99  # (the intervals' midpoints straddle a gap only once)
+        # ray 0: no weight, equal padding on the two kept bins; ray 1: (0.5, 1.5) / 2
+        in_5 = (t >= edges[:, 5:6]).double().mean(dim=1)
+        assert float(in_5[0]) == pytest.approx(0.5, abs=0.02)
+        assert float(in_5[1]) == pytest.approx(0.75, abs=0.02)
+    # without a mask every bin is padded
+    fine = PDFSampler(400, include_coarse=False, padding=0.5).eval()(rays, coarse, w)
+    assert float((fine.t_mids[0] < edges[0, 2]).double().mean()) == pytest.approx(0.25, abs=0.02)
+    with pytest.raises(ValueError, match="padding tensor"):
+        sample_pdf(edges, w, 4, padding=torch.ones(3, 7, dtype=D64))
+
+
 # ---------------------------------------------------------------------------------------------
 # StratifiedSampler
 
