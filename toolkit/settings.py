@@ -156,13 +156,14 @@ _DECLARED = (
     Setting("density_activation", "relu", "str", "the density head's activation", choices=("relu", "softplus")),
     Setting("view_dependent", True, "bool", "colour depends on the view direction (false: diffuse)"),
     Setting("num_samples", 64, "int", "stratified samples a ray (fast: over the box-clipped interval)", low=1),
-    Setting("num_fine_samples", 128, "int", "PDF samples a ray of the fine pass", low=1),
+    Setting("num_fine_samples", 8, "int", "PDF samples a ray of the fine pass (the seeds': 128, with the coarse "
+            "samples merged in)", low=1),
     Setting("coarse_width", None, "int", "hidden units a layer of the coarse pass's MLP, whose weights place "
-            "the fine samples (null: width)", low=1, nullable=True, null="width"),
-    Setting("coarse_depth", None, "int", "hidden layers of the coarse pass's MLP (null: depth)", low=1, nullable=True,
-            null="depth"),
-    Setting("merge_coarse_samples", True, "bool", "the fine pass evaluates the coarse samples too (NeRF's 64 + "
-            "128; false: only its PDF samples, as behind a proposal network)"),
+            "the fine samples (null: half of width)", low=1, nullable=True, null="half of width"),
+    Setting("coarse_depth", None, "int", "hidden layers of the coarse pass's MLP (null: half of depth)", low=1,
+            nullable=True, null="half of depth"),
+    Setting("merge_coarse_samples", False, "bool", "the fine pass evaluates the coarse samples too (the seeds' "
+            "64 + 128; false: only its PDF samples, as behind a proposal network)"),
     Setting("background", None, "rgb", "the constant colour behind the scene", nullable=True),
     Setting("background_lr", 0.1, "float", "the background field's lr: its tables learn at a voxel grid's lr, "
             "not the network's", positive=True),

@@ -37,10 +37,13 @@ def test_a_scene_k_times_smaller_renders_the_same_colours_and_k_times_the_depth(
         a = lego(_rays(), outputs=("rgb", "depth", "opacity"), generator=torch.Generator().manual_seed(1))
         b = small(_rays(k, shift), outputs=("rgb", "depth", "opacity"), generator=torch.Generator().manual_seed(1))
     assert float(a["opacity"].max()) > 0.05  # something is rendered at all
-    # float32 positions, through PE L=10 (2^9 pi a unit), differ by 1e-3 rad: colours to 2e-4
-    torch.testing.assert_close(b["rgb"], a["rgb"], atol=2e-4, rtol=0)
-    torch.testing.assert_close(b["opacity"], a["opacity"], atol=2e-4, rtol=0)
-    torch.testing.assert_close(b["depth"], a["depth"] * k, atol=2e-4 * k * 6, rtol=0)
+    # float32 positions, through PE L=10 (2^9 pi a unit), differ by 1e-3 rad: colours to 2e-4; the
+    # hierarchical fine samples are drawn over the coarse bins the grid kept, a per-cell decision that
+    # rounding flips for a sample on a cell's face (8e-5 apart even in float64): 1e-3
+    tol = 1e-3 if name == "hierarchical" else 2e-4
+    torch.testing.assert_close(b["rgb"], a["rgb"], atol=tol, rtol=0)
+    torch.testing.assert_close(b["opacity"], a["opacity"], atol=tol, rtol=0)
+    torch.testing.assert_close(b["depth"], a["depth"] * k, atol=tol * k * 6, rtol=0)
 
 
 def test_in_a_box_ten_times_smaller_the_density_is_ten_times_the_networks():

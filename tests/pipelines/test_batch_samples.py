@@ -31,10 +31,12 @@ def _rays(n):
 def test_the_mlp_presets_count_every_pass():
     vanilla = build_model(dict(TINY))
     hierarchical = build_model(dict(TINY, model="hierarchical", num_fine_samples=8))
-    vanilla(_rays(5))
-    hierarchical(_rays(5))
+    merged = build_model(dict(TINY, model="hierarchical", num_fine_samples=8, merge_coarse_samples=True))
+    for model in (vanilla, hierarchical, merged):
+        model(_rays(5))
     assert vanilla.samples_evaluated() == 5 * 4
-    assert hierarchical.samples_evaluated() == 5 * (4 + 4 + 8)  # the fine pass sees the coarse samples too
+    assert hierarchical.samples_evaluated() == 5 * (4 + 8)
+    assert merged.samples_evaluated() == 5 * (4 + 4 + 8)  # the fine pass sees the coarse samples too
     with_filter = build_model(dict(TINY, occupancy=True, occupancy_resolution=4, aabb=[-1, -1, -1, 1, 1, 1]))
     with_filter.sample_filter.occupied.zero_()  # nothing occupied: no sample reaches the field
     with_filter(_rays(5))

@@ -7,8 +7,10 @@ Masked samples cost nothing: the field runs only on the unmasked positions, and 
 zero density.
 
 Presets (:data:`MLP_PRESETS`, registered in :mod:`toolkit.models.registry`): ``vanilla`` (the CS180
-reference: PE 10/4, 8x256 with a skip at 4, 64 stratified samples) and ``hierarchical`` (adds 128 PDF
-samples and a fine field).
+reference: PE 10/4, 8x256 with a skip at 4, 64 stratified samples) and ``hierarchical`` (a coarse
+network half the size, 4x128, whose weights place 8 PDF samples a ray for the 8x256 fine network;
+the seeds' two equal networks with 64 + 128 fine samples are ``coarse_width=256, coarse_depth=8,
+num_fine_samples=128, merge_coarse_samples=true``).
 
 Both presets filter their samples by default with the same :class:`~toolkit.occupancy.OccupancyGrid`
 the ``fast`` preset uses (``occupancy: true``): rays are clipped to the scene box (``aabb``), samples
@@ -36,7 +38,7 @@ from ..samplers import PDFSampler, RaySamples
 from ..settings import NERF_DEFAULTS, preset_defaults
 from .parts import SampledModel, background_parts, occupancy_grid, query_field
 
-__all__ = ["query_field", "RadianceFieldModel", "occupancy_filter", "MLP_PRESETS", "NERF_DEFAULTS"]
+__all__ = ["query_field", "RadianceFieldModel", "occupancy_filter", "coarse_size", "MLP_PRESETS", "NERF_DEFAULTS"]
 
 
 EARLY_STOP_RETRY = 16  # steps a pass skips a pre-pass that did not pay before measuring again
@@ -131,9 +133,14 @@ class RadianceFieldModel(SampledModel):
         return groups
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
-        """The density ``(...)`` of the final pass's field at world ``positions`` ``(..., 3)``."""
+        """The density ``(...)`` the model renders at world ``positions`` ``(..., 3)``: its final pass's
+        field's, and 0 in the cells an occupancy grid marks empty, where the renderer never evaluates
+        the field (a fine field that sees only the PDF samples is untrained there)."""
         field = self.fine_field if self.fine_field is not None else self.field
-        return field.density(positions)
+        sigma = field.density(positions)
+        if isinstance(self.sample_filter, OccupancyGrid):
+            sigma = torch.where(self.sample_filter.lookup(positions), sigma, torch.zeros_like(sigma))
+        return sigma
 
     def filter_samples(self, field, rays: RayBundle, samples: RaySamples, name: str = "coarse") -> tuple[RayBundle, RaySamples]:
         """Apply the sample filter, then (training, when it pays) early termination by ``field``'s density."""
@@ -233,22 +240,40 @@ def _build_vanilla(cfg: dict) -> RadianceFieldModel:
                               **_filter_settings(cfg, grid))
 
 
+def coarse_size(cfg: dict) -> tuple[int, int]:
+    """The hierarchical coarse network's ``(width, depth)``: the config's, or half the fine network's.
+
+    Example:
+        >>> coarse_size({"width": 256, "depth": 8, "coarse_width": None, "coarse_depth": None})
+        (128, 4)
+        >>> coarse_size({"width": 16, "depth": 1, "coarse_width": 64, "coarse_depth": None})
+        (64, 1)
+    """
+    width, depth = cfg.get("coarse_width"), cfg.get("coarse_depth")
+    return (-(-cfg["width"] // 2) if width is None else width, max(cfg["depth"] // 2, 1) if depth is None else depth)
+
+
 def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
     grid = occupancy_filter(cfg)
     return RadianceFieldModel(
-        _nerf_field(cfg, cfg.get("coarse_width"), cfg.get("coarse_depth")),
+        _nerf_field(cfg, *coarse_size(cfg)),
         num_samples=cfg["num_samples"],
         fine_field=_nerf_field(cfg),
         num_fine_samples=cfg["num_fine_samples"],
-        merge_coarse_samples=cfg.get("merge_coarse_samples", True),
+        merge_coarse_samples=cfg["merge_coarse_samples"],
         **_background_settings(cfg),
         **_filter_settings(cfg, grid),
     )
 
 
 # what a config written before a setting existed means by its absence (a checkpoint of the reference
-# path, from before the MLP presets had a sample filter, is rebuilt without one)
+# path, from before the MLP presets had a sample filter, is rebuilt without one); a function of the
+# stored config where the old model's value depended on it
 MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0, "field_extent": None}
+#: a hierarchical checkpoint from before the coarse network had its own size: two equal networks,
+#: the fine pass over the coarse samples too
+HIERARCHICAL_LEGACY_SETTINGS = {"coarse_width": lambda cfg: cfg.get("width", 256),
+                                "coarse_depth": lambda cfg: cfg.get("depth", 8), "merge_coarse_samples": True}
 
 # the presets' defaults are declared in toolkit.settings (PRESETS), with every setting's doc and range
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {

@@ -14,7 +14,7 @@ from typing import Callable, Optional
 
 from torch import nn
 
-from .mlp import MLP_LEGACY_SETTINGS, MLP_PRESETS
+from .mlp import HIERARCHICAL_LEGACY_SETTINGS, MLP_LEGACY_SETTINGS, MLP_PRESETS
 from .voxel import VOXEL_PRESETS
 
 __all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model", "stored_config"]
@@ -25,7 +25,8 @@ MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRES
 # and the floor was matte before it reflected; the fast model was diffuse before its view grid)
 _BACKGROUND_LEGACY = {"outer_contraction": 1.0, "reflection_resolution": 0}
 LEGACY_SETTINGS: dict[str, dict] = {"vanilla": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY},
-                                    "hierarchical": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY},
+                                    "hierarchical": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY,
+                                                     **HIERARCHICAL_LEGACY_SETTINGS},
                                     "fast": {**_BACKGROUND_LEGACY, "view_sh_degree": 0}}
 
 
@@ -45,13 +46,15 @@ def stored_config(config: dict, state: Optional[dict] = None) -> dict:
         True
         >>> stored_config({"model": "fast", "background_model": "room"})["outer_contraction"]
         1.0
+        >>> stored_config({"model": "hierarchical", "width": 64})["coarse_width"]
+        64
     """
     if not isinstance(config, dict):
         return config
     legacy = dict(LEGACY_SETTINGS.get(config.get("model"), {}))
     if "occupancy" in legacy and isinstance(state, dict):
         legacy["occupancy"] = any(str(k).startswith("sample_filter.") for k in state)
-    return {**{k: v for k, v in legacy.items() if k not in config}, **config}
+    return {**{k: v(config) if callable(v) else v for k, v in legacy.items() if k not in config}, **config}
 
 
 def register_model(name: str, defaults: dict, builder: Callable[[dict], nn.Module]) -> None:
@@ -71,7 +74,7 @@ def model_config(name: str, **overrides) -> dict:
 
     Example:
         >>> model_config("vanilla", width=128)["width"], model_config("hierarchical")["num_fine_samples"]
-        (128, 128)
+        (128, 8)
     """
     if name not in MODEL_PRESETS:
         raise ValueError(f"unknown model {name!r}; choose from {sorted(MODEL_PRESETS)}")
