@@ -272,8 +272,9 @@ def _build_hierarchical(cfg: dict) -> RadianceFieldModel:
 MLP_LEGACY_SETTINGS = {"occupancy": False, "batch_samples": 0, "field_extent": None}
 #: a hierarchical checkpoint from before the coarse network had its own size: two equal networks,
 #: the fine pass over the coarse samples too
-HIERARCHICAL_LEGACY_SETTINGS = {"coarse_width": lambda cfg: cfg.get("width", 256),
-                                "coarse_depth": lambda cfg: cfg.get("depth", 8), "merge_coarse_samples": True}
+HIERARCHICAL_LEGACY_SETTINGS = {"coarse_width": lambda cfg: cfg.get("width", NERF_DEFAULTS["width"]),
+                                "coarse_depth": lambda cfg: cfg.get("depth", NERF_DEFAULTS["depth"]),
+                                "merge_coarse_samples": True}
 
 # the presets' defaults are declared in toolkit.settings (PRESETS), with every setting's doc and range
 MLP_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {
