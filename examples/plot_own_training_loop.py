@@ -80,8 +80,9 @@ def train_own_loop(dataset, settings, steps, seed=0):
     losses = []
     model.train()
     for step in range(1, steps + 1):
-        set_lr(optimizer, lr_at(cfg, step / steps))
-        model.before_step(step, optimizer)
+        fraction = step / steps  # the share of the run spent: the lr schedule and a late upsample follow it
+        set_lr(optimizer, lr_at(cfg, fraction))
+        model.before_step(step, optimizer, fraction)
         batch, colours = rays.sample(cfg["batch_rays"])
         loss = sum(model.loss_dict(model(batch, background=background, generator=generator), colours).values())
         optimizer.zero_grad(set_to_none=True)

@@ -47,6 +47,7 @@ class Setting:
     """One setting: its name, default, kind and allowed values, a one-line doc and its group.
 
     ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"str"``, ``"ints"`` (a list of integers),
+    ``"floats"`` (a list of numbers),
     ``"aabb"`` (a scene box) or ``"rgb"`` (a colour in [0, 1]). ``low``/``high`` bound a number
     (or each integer of a list); ``positive`` asks for a number > 0; ``choices`` lists a string's
     values; ``nullable`` lets it be ``None`` (``null``: what that means). ``length`` fixes a list's
@@ -78,14 +79,16 @@ class Setting:
     def expected(self) -> str:
         """What a value must be, as an error message says it ("an integer >= 1")."""
         bound = (f" >= {self.low}" if self.kind in ("int", "ints") else f" >= {self.low:g}") if self.low is not None else ""
+        bound = " > 0" if self.positive else bound
         bound += f" and <= {self.high}" if self.high is not None else ""
         if self.kind == "int":
             what = "an integer" + bound
         elif self.kind == "float":
             what = "a positive number" if self.positive else "a number" + bound
-        elif self.kind == "ints":
+        elif self.kind in ("ints", "floats"):
             count = f"{self.length} " if self.length else ""
-            what = f"a list of {count}{self.items} (integers{bound})" if self.items else f"a list of {count}integers{bound}"
+            noun = "integers" if self.kind == "ints" else "numbers"
+            what = f"a list of {count}{self.items} ({noun}{bound})" if self.items else f"a list of {count}{noun}{bound}"
         else:
             what = {"bool": "true or false", "aabb": "6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax] with max > min",
                     "rgb": "[r, g, b] in [0, 1]"}.get(self.kind) or (
@@ -96,7 +99,7 @@ class Setting:
         """The allowed values, short, for help and docs ("integer >= 1", "relu | softplus")."""
         if self.choices:
             text = " | ".join(self.choices)
-        elif self.kind in ("int", "float", "ints"):
+        elif self.kind in ("int", "float", "ints", "floats"):
             text = self.expected().split(" or null")[0].removeprefix("an ").removeprefix("a ")
         else:
             text = {"bool": "true | false", "aabb": "[x0, y0, z0, x1, y1, z1]", "rgb": "[r, g, b] in [0, 1]"}.get(self.kind, "string")
@@ -136,6 +139,8 @@ _CHECKS: dict[str, Callable[[Setting, Any], bool]] = {
     "bool": lambda s, v: isinstance(v, bool),
     "str": lambda s, v: isinstance(v, str) and (not s.choices or v in s.choices),
     "ints": lambda s, v: isinstance(v, list) and all(_number(x, True) and _in_range(s, x) for x in v)
+    and (not s.length or len(v) == s.length) and (not s.distinct or len(set(v)) == len(v)),
+    "floats": lambda s, v: isinstance(v, list) and all(_number(x) and _in_range(s, x) for x in v)
     and (not s.length or len(v) == s.length) and (not s.distinct or len(set(v)) == len(v)),
     "aabb": _box,
     "rgb": lambda s, v: isinstance(v, list) and len(v) == 3 and all(_number(x) and 0 <= x <= 1 for x in v),
@@ -202,6 +207,9 @@ _DECLARED = (
             "resolution: no coarse start)", low=0, high=512),
     Setting("upsample_steps", [150], "ints", "steps at which the grids grow towards resolution (coarse-to-fine, "
             "as DVGO and Plenoxels do)", low=1, items="distinct steps", distinct=True),
+    Setting("upsample_fractions", [], "floats", "shares of the run's budget (steps or minutes) at which the grids "
+            "grow again, after upsample_steps: a late upsample that lands at the same point of a run on a "
+            "slow machine and a fast one", positive=True, high=1.0, items="distinct shares", distinct=True),
     Setting("shrink_step", 600, "int", "step at which the box shrinks onto the occupied region, finer voxels "
             "once surfaces have settled (0: never)", low=0),
     Setting("shrink_alpha", 0.1, "float", "a cell is kept by the shrink if one voxel there is this opaque "
@@ -253,7 +261,7 @@ _MLP = ("position_frequencies", "direction_frequencies", "width", "depth", "skip
         "occupancy_update_every", "occupancy_warmup_steps", "occupancy_update_fraction", "early_stop_eps",
         "early_stop_min_drop", "grad_chunk", "batch_rays", "batch_samples", "lr", "lr_final")
 _VOXEL = ("aabb", "resolution", "sh_degree", "view_sh_degree", "view_resolution", "view_lr_scale", "coarse_resolution",
-          "upsample_steps", "shrink_step", "shrink_alpha", "shrink_margin", "box_density_scale", "box_initial_density",
+          "upsample_steps", "upsample_fractions", "shrink_step", "shrink_alpha", "shrink_margin", "box_density_scale", "box_initial_density",
           "num_samples", "occupancy_resolution", "occupancy_alpha_threshold", "occupancy_decay", "occupancy_update_every",
           "occupancy_warmup_steps", "warmup_samples", "sparsity_weight", "tv_weight", "tv_color_weight", "tv_vertices",
           "early_stop_eps", "background", *(s.name for s in _DECLARED if s.group == _B), "batch_rays", "lr", "lr_final",
@@ -414,7 +422,7 @@ def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[
         if k == "model":
             continue
         check_setting(k, v, defaults.get(k), where)
-        if k == "upsample_steps" and not v and starts_coarse(cfg):
+        if k == "upsample_steps" and not v and not cfg.get("upsample_fractions") and starts_coarse(cfg):
             raise ToolkitError(f"{where}upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
     check_lr_pair(cfg, where)
     if build is not None:

@@ -102,6 +102,47 @@ def test_upsample_schedule_is_geometric_and_restarts_adam_on_the_tables():
         build_model(dict(TINY, coarse_resolution=8, upsample_steps=[]))
 
 
+def test_an_upsample_by_share_of_the_budget_comes_when_that_share_is_spent_and_only_once():
+    model = build_model(dict(TINY, coarse_resolution=8, upsample_steps=[2], upsample_fractions=[0.5]))
+    mid = round(512 * 8 ** 0.5)
+    seen = []
+    for step, fraction in [(1, 0.1), (2, 0.2), (3, 0.49), (4, 0.5), (5, 0.9), (6, None)]:
+        model.before_step(step, None, fraction)
+        seen.append(model.field.resolution[0] ** 3)
+    assert [abs(n / v - 1) < 0.1 for n, v in zip(seen, [512, mid, mid, 4096, 4096, 4096])] == [True] * 6
+    # a share reached before the step: the first event to come takes the first growth
+    early = build_model(dict(TINY, coarse_resolution=8, upsample_steps=[50], upsample_fractions=[0.25]))
+    early.before_step(3, None, 0.3)
+    assert abs(early.field.resolution[0] ** 3 / mid - 1) < 0.1
+    early.before_step(50, None, 0.4)
+    assert early.field.resolution == (16, 16, 16)
+    # a loop that passes no share never reaches it
+    none = build_model(dict(TINY, coarse_resolution=8, upsample_steps=[1], upsample_fractions=[0.5]))
+    for step in range(1, 5):
+        none.before_step(step)
+    assert abs(none.field.resolution[0] ** 3 / mid - 1) < 0.1
+    with pytest.raises(ValueError, match="upsample_fractions"):
+        build_model(dict(TINY, coarse_resolution=8, upsample_fractions=[0.5, 0.5]))
+    grows_by_share = build_model(dict(TINY, coarse_resolution=8, upsample_steps=[], upsample_fractions=[0.5]))
+    assert grows_by_share.upsample_events == 1
+
+
+def test_a_model_growing_by_share_resumes_exactly_without_growing_twice(tmp_path):
+    """Shares 0.3 and 0.6 of 6 steps: one growth before the checkpoint at step 3, one after it."""
+    ds = load_npz(make_demo_dataset(tmp_path / "demo.npz", size=16, n_train=6, n_val=1, n_test=1))
+    cfg = dict(TINY, coarse_resolution=10, upsample_steps=[], upsample_fractions=[0.3, 0.6],
+               occupancy_warmup_steps=0, batch_rays=128)
+    run = dict(val_every=100, progress=False, lr_decay_steps=6)
+    whole = train_nerf(ds, cfg, tmp_path / "whole", steps=6, **run)
+    part = train_nerf(ds, cfg, tmp_path / "parts", steps=3, **run)
+    assert 10 < part.model.field.resolution[0] < 16
+    resumed = train_nerf(ds, cfg, tmp_path / "parts", steps=6, resume=True, **run)
+    assert whole.model.field.resolution == (16, 16, 16)
+    a, b = whole.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
 def test_a_resampled_model_checkpoints_and_resumes_exactly(tmp_path):
     """Upsample at steps 2 and 5: 3 steps + resume for 3 more == 6 steps in one run, bit for bit."""
     ds = load_npz(make_demo_dataset(tmp_path / "demo.npz", size=16, n_train=6, n_val=1, n_test=1))

@@ -80,7 +80,7 @@ class _Carving(Model):
         self.colour = torch.nn.Parameter(torch.zeros(3))
         self.step, self.rays = 0, 0
 
-    def before_step(self, step, optimizer=None):
+    def before_step(self, step, optimizer=None, fraction=None):
         self.step = step
 
     def forward(self, rays, outputs=("rgb",), background=None, generator=None):

@@ -15,7 +15,9 @@ never by probing attributes:
 ``model.param_groups(lr)``                              optimiser groups (``lr`` is the schedule's)
 ``model.make_optimizer(lr)``                            the optimiser the trainer uses over those
                                                         groups (:class:`~toolkit.optim.RowSparseAdam`)
-``model.before_step(step, optimizer)``                  called before each training step (1-based)
+``model.before_step(step, optimizer, fraction)``        called before each training step (1-based);
+                                                        ``fraction``: the share of the run's budget
+                                                        spent (``None`` where a loop has no budget)
 ``model.loss_dict(outputs, target)``                    named scalar losses; the trainer sums them
 ``model.render_rays(rays, outputs, chunk)``             no-grad chunked render of any bundle shape
 ``model.render_image(cameras, index, near, far, ...)``  one camera's ``(H, W, C)`` images
@@ -91,10 +93,12 @@ class Model(nn.Module):
             g["base_lr_scale"] = g["lr"] / lr
         return RowSparseAdam(groups, lr=lr)
 
-    def before_step(self, step: int, optimizer=None) -> None:
+    def before_step(self, step: int, optimizer=None, fraction: Optional[float] = None) -> None:
         """Training hook, called before step ``step`` (1-based). Nothing by default.
 
         ``optimizer``: the trainer's, for a model that resizes its parameters (and so their moments).
+        ``fraction``: how much of the run's budget is spent (:func:`toolkit.schedule.budget_fraction`),
+        for what a model schedules by share of the run rather than by step.
         """
 
     def loss_dict(self, outputs: dict, target: torch.Tensor) -> dict:

@@ -157,7 +157,7 @@ class RadianceFieldModel(SampledModel):
                 self._early_stop_skip_until[name] = self.step + EARLY_STOP_RETRY
         return rays, samples
 
-    def before_step(self, step: int, optimizer=None) -> None:
+    def before_step(self, step: int, optimizer=None, fraction=None) -> None:
         """Training hook: refresh an occupancy-grid filter on its schedule from the (coarse) field's density."""
         self.step = int(step)
         if isinstance(self.sample_filter, OccupancyGrid):

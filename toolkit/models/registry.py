@@ -22,12 +22,13 @@ __all__ = ["MODEL_PRESETS", "register_model", "model_config", "build_model", "st
 MODEL_PRESETS: dict[str, tuple[dict, Callable[[dict], nn.Module]]] = {**MLP_PRESETS, **VOXEL_PRESETS}
 # per preset: settings added after checkpoints of it were written, and the value their absence means
 # (every preset's room outside the box: the contraction's unit was the box before it was a setting,
-# and the floor was matte before it reflected; the fast model was diffuse before its view grid)
+# and the floor was matte before it reflected; the fast model was diffuse before its view grid,
+# and its grids grew only at upsample_steps before upsample_fractions)
 _BACKGROUND_LEGACY = {"outer_contraction": 1.0, "reflection_resolution": 0}
 LEGACY_SETTINGS: dict[str, dict] = {"vanilla": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY},
                                     "hierarchical": {**MLP_LEGACY_SETTINGS, **_BACKGROUND_LEGACY,
                                                      **HIERARCHICAL_LEGACY_SETTINGS},
-                                    "fast": {**_BACKGROUND_LEGACY, "view_sh_degree": 0}}
+                                    "fast": {**_BACKGROUND_LEGACY, "view_sh_degree": 0, "upsample_fractions": []}}
 
 
 def stored_config(config: dict, state: Optional[dict] = None) -> dict:

@@ -75,7 +75,8 @@ class VoxelModel(SampledModel):
         density_lr_scale: the density table's lr relative to the other tables'.
         sparse_adam: the grid tables' Adam skips the rows no sample of a step touched.
         final_resolution: coarse-to-fine: the grids grow from the field's resolution to about
-            ``prod(final_resolution)`` vertices (cubic voxels over the current box) at ``upsample_steps``.
+            ``prod(final_resolution)`` vertices (cubic voxels over the current box) at ``upsample_steps``
+            and at ``upsample_fractions`` (shares of the run's budget, passed to :meth:`before_step`).
         shrink_step: the step at which the box shrinks onto the occupied region (:meth:`shrink_box`; 0: never).
         shrink_alpha, shrink_margin: what counts as occupied there (one voxel at least this opaque)
             and the padding in occupancy cells.
@@ -92,7 +93,8 @@ class VoxelModel(SampledModel):
                  background: Optional[Iterable[float]] = None, grid_lr_scale: float = 1.0, warmup_samples: int = 0,
                  sparsity_weight: float = 0.0, background_field: Optional[nn.Module] = None,
                  tv_weight: float = 0.0, tv_color_weight: float = 0.0, tv_vertices: int = 65536,
-                 final_resolution=None, upsample_steps: Sequence[int] = (), shrink_step: int = 0,
+                 final_resolution=None, upsample_steps: Sequence[int] = (), upsample_fractions: Sequence[float] = (),
+                 shrink_step: int = 0,
                  shrink_alpha: float = 0.1, shrink_margin: int = 2, density_lr_scale: float = 1.0, sparse_adam: bool = False,
                  view_lr_scale: float = 1.0):
         if not isinstance(field, VoxelField):
@@ -116,14 +118,17 @@ class VoxelModel(SampledModel):
         self.view_lr_scale = check_positive_number("view_lr_scale", view_lr_scale)
         self.sparse_adam = bool(sparse_adam)
         # coarse-to-fine: the grids' vertex count grows geometrically from the field's start to
-        # prod(final_resolution) at the upsample steps; the box may shrink once onto the occupied region
+        # prod(final_resolution) at the upsample events; the box may shrink once onto the occupied region
         self.start_vertices = math.prod(field.resolution)
         self.final_vertices = math.prod(resolution3(final_resolution)) if final_resolution is not None else self.start_vertices
         self.upsample_steps = sorted(check_nonnegative_int("upsample_steps", int(t)) for t in upsample_steps)
         if len(set(self.upsample_steps)) != len(self.upsample_steps) or 0 in self.upsample_steps:
             raise ValueError(f"upsample_steps must be distinct steps >= 1, got {list(upsample_steps)}")
-        if self.final_vertices != self.start_vertices and not self.upsample_steps:
-            raise ValueError("a final_resolution other than the field's needs upsample_steps")
+        self.upsample_fractions = sorted(float(f) for f in upsample_fractions)
+        if len(set(self.upsample_fractions)) != len(self.upsample_fractions) or not all(0 < f <= 1 for f in self.upsample_fractions):
+            raise ValueError(f"upsample_fractions must be distinct shares in (0, 1], got {list(upsample_fractions)}")
+        if self.final_vertices != self.start_vertices and not self.upsample_events:
+            raise ValueError("a final_resolution other than the field's needs upsample_steps or upsample_fractions")
         self.shrink_step = check_nonnegative_int("shrink_step", shrink_step)
         if not 0.0 < shrink_alpha < 1.0:
             raise ValueError(f"shrink_alpha must lie in (0, 1), got {shrink_alpha}")
@@ -274,25 +279,52 @@ class VoxelModel(SampledModel):
             losses["tv_color"] = self.tv_color_weight * self.field.color_grid.total_variation(self.tv_vertices or None)
         return losses
 
-    def before_step(self, step: int, optimizer: Optional[torch.optim.Optimizer] = None) -> None:
+    def before_step(self, step: int, optimizer: Optional[torch.optim.Optimizer] = None,
+                    fraction: Optional[float] = None) -> None:
         """Training hook: the coarse-to-fine events of ``step``, then the occupancy refresh on its schedule.
 
-        At ``shrink_step`` the box shrinks onto the occupied region (:meth:`shrink_box`); at each of
-        ``upsample_steps`` the grids get more vertices (:meth:`upsample`). Both resample the tables
-        in place; given the ``optimizer``, its state of the two tables is dropped (Adam restarts on them).
-        Coarse sampling during the occupancy grid's warm-up.
+        At ``shrink_step`` the box shrinks onto the occupied region (:meth:`shrink_box`); once a step
+        of ``upsample_steps`` or a share of ``upsample_fractions`` is reached (``fraction``: how much
+        of the run's budget is spent; ``None`` reaches none of them) the grids get more vertices
+        (:meth:`upsample`). Both resample the tables in place; given the ``optimizer``, its state of
+        the two tables is dropped (Adam restarts on them). Coarse sampling during the occupancy
+        grid's warm-up.
         """
         if step == self.shrink_step:
             self.shrink_box(optimizer)
-        if step in self.upsample_steps:
-            self.upsample(self.upsample_steps.index(step) + 1, optimizer)
+        due = self.upsamples_due(step, fraction)
+        if due and self.grown_below(due):
+            self.upsample(due, optimizer)
         warm = step <= self.sample_filter.warmup_steps
         self.train_samples = self.warmup_samples if warm and self.warmup_samples else self.num_samples
         self.sample_filter.update(step, self.field.density)
 
+    @property
+    def upsample_events(self) -> int:
+        """How many times the grids grow over a run: ``len(upsample_steps) + len(upsample_fractions)``."""
+        return len(self.upsample_steps) + len(self.upsample_fractions)
+
+    def upsamples_due(self, step: int, fraction: Optional[float] = None) -> int:
+        """The upsample events reached by ``step`` and budget ``fraction``, in whichever order they came.
+
+        Example:
+            >>> m = build_voxel_model(dict(VOXEL_DEFAULTS, resolution=16, coarse_resolution=8, occupancy_resolution=4,
+            ...                            upsample_steps=[150], upsample_fractions=[0.5]))
+            >>> m.upsamples_due(149, 0.1), m.upsamples_due(150, 0.1), m.upsamples_due(150, 0.5), m.upsamples_due(20, 0.6)
+            (0, 1, 2, 1)
+        """
+        due = sum(s <= step for s in self.upsample_steps)
+        return due + (sum(f <= fraction for f in self.upsample_fractions) if fraction is not None else 0)
+
+    def grown_below(self, k: int) -> bool:
+        """Whether the grids hold fewer vertices than the ``k``-th upsample gives them (so it is still to
+        come: a resumed model that grew before its checkpoint does not grow twice)."""
+        between = math.sqrt(self.vertices_after(k - 1) * self.vertices_after(k))
+        return math.prod(self.field.resolution) < between
+
     def vertices_after(self, upsamples: int) -> int:
-        """The grids' vertex count after ``upsamples`` of the upsample steps (geometric from start to final)."""
-        k, K = upsamples, len(self.upsample_steps)
+        """The grids' vertex count after ``upsamples`` of the upsample events (geometric from start to final)."""
+        k, K = upsamples, self.upsample_events
         if K == 0 or k >= K:
             return self.final_vertices
         return round(self.start_vertices * (self.final_vertices / self.start_vertices) ** (k / K))
@@ -402,6 +434,7 @@ def build_voxel_model(cfg: dict) -> VoxelModel:
                       tv_weight=cfg["tv_weight"], grid_lr_scale=cfg["grid_lr_scale"],
                       tv_color_weight=cfg["tv_color_weight"], tv_vertices=cfg["tv_vertices"],
                       final_resolution=cfg["resolution"], upsample_steps=cfg["upsample_steps"] if coarse else (),
+                      upsample_fractions=cfg["upsample_fractions"] if coarse else (),
                       shrink_step=cfg["shrink_step"], shrink_alpha=cfg["shrink_alpha"], shrink_margin=cfg["shrink_margin"],
                       density_lr_scale=cfg["density_lr_scale"], sparse_adam=cfg["sparse_adam"],
                       view_lr_scale=cfg["view_lr_scale"])

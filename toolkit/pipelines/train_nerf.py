@@ -216,7 +216,7 @@ def train_step(state: TrainState, opts: TrainOptions, callbacks: Callbacks, rank
     fraction = budget_fraction(state.step, state.seconds, *opts.schedule)
     state.lr = set_lr(state.optimizer, lr_at(state.cfg, fraction))
     callbacks.before_step(state, fraction)
-    state.model.before_step(state.step, state.optimizer)
+    state.model.before_step(state.step, state.optimizer, fraction)
     with value_checks(False):  # the sampler's images and cameras were checked when it was built
         rays, target = state.sampler.sample(state.batch)
         rays = callbacks.rays(state, rays, state.sampler.cameras)
