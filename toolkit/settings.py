@@ -196,20 +196,22 @@ _DECLARED = (
     Setting("grad_chunk", 0, "int", "evaluate more samples than this under autograd in checkpointed chunks "
             "(bounds training memory; 0: never)", low=0),
     # the voxel field (preset fast)
-    Setting("resolution", 128, "int", "grid vertices a side at the end of coarse-to-fine", low=1, high=512),
+    Setting("resolution", 192, "int", "grid vertices a side at the end of coarse-to-fine", low=1, high=512),
     Setting("sh_degree", 0, "int", "spherical-harmonic degree of the colour grid (0: diffuse)", low=0, high=2),
     Setting("view_sh_degree", 2, "int", "SH bands of the view grid, added once a ray at its mean depth "
             "(deferred, as SNeRG does; 0: diffuse)", low=0, high=2),
     Setting("view_resolution", 32, "int", "view grid vertices a side", low=2),
     Setting("view_lr_scale", 0.03, "float", "the view grid's lr relative to lr: higher, it learns direction "
             "where it should learn colour", positive=True),
-    Setting("coarse_resolution", 64, "int", "grids start at this many vertices a side (0, or not below "
+    Setting("coarse_resolution", 85, "int", "grids start at this many vertices a side (0, or not below "
             "resolution: no coarse start)", low=0, high=512),
     Setting("upsample_steps", [150], "ints", "steps at which the grids grow towards resolution (coarse-to-fine, "
-            "as DVGO and Plenoxels do)", low=1, items="distinct steps", distinct=True),
-    Setting("upsample_fractions", [], "floats", "shares of the run's budget (steps or minutes) at which the grids "
-            "grow again, after upsample_steps: a late upsample that lands at the same point of a run on a "
-            "slow machine and a fast one", positive=True, high=1.0, items="distinct shares", distinct=True),
+            "as DVGO and Plenoxels do; the vertex count grows geometrically over these and upsample_fractions)",
+            low=1, items="distinct steps", distinct=True),
+    Setting("upsample_fractions", [0.35], "floats", "shares of the run's budget (steps or minutes) at which the "
+            "grids grow again, once the field has settled: the same point of a run on a slow machine and a fast "
+            "one (85^3 -> 128^3 at step 150 -> 192^3 at 0.35)", positive=True, high=1.0, items="distinct shares",
+            distinct=True),
     Setting("shrink_step", 600, "int", "step at which the box shrinks onto the occupied region, finer voxels "
             "once surfaces have settled (0: never)", low=0),
     Setting("shrink_alpha", 0.1, "float", "a cell is kept by the shrink if one voxel there is this opaque "
@@ -411,10 +413,10 @@ def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[
     Example:
         >>> validate_config(dict(preset_defaults("vanilla"), model="vanilla", width=16))["width"]
         16
-        >>> validate_config(dict(preset_defaults("fast"), model="fast", upsample_steps=[]))
+        >>> validate_config(dict(preset_defaults("fast"), model="fast", upsample_steps=[], upsample_fractions=[]))
         Traceback (most recent call last):
         ...
-        toolkit.errors.ToolkitError: --set upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)
+        toolkit.errors.ToolkitError: --set upsample_steps=[] and upsample_fractions=[] need coarse_resolution=0 too (a coarse grid that never grows)
     """
     if defaults is None:
         defaults = preset_defaults(cfg["model"]) if cfg.get("model") in PRESETS else {}
@@ -423,7 +425,8 @@ def validate_config(cfg: dict, defaults: Optional[dict] = None, build: Optional[
             continue
         check_setting(k, v, defaults.get(k), where)
         if k == "upsample_steps" and not v and not cfg.get("upsample_fractions") and starts_coarse(cfg):
-            raise ToolkitError(f"{where}upsample_steps=[] needs coarse_resolution=0 too (a coarse grid that never grows)")
+            raise ToolkitError(f"{where}upsample_steps=[] and upsample_fractions=[] need coarse_resolution=0 too "
+                               "(a coarse grid that never grows)")
     check_lr_pair(cfg, where)
     if build is not None:
         try:

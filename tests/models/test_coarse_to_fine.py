@@ -15,7 +15,7 @@ from toolkit.models.voxel import resolution_for
 from toolkit.pipelines.train_nerf import train_nerf
 from toolkit.rays import RayBundle
 
-TINY = {"model": "fast", "resolution": 16, "occupancy_resolution": 8, "num_samples": 32}
+TINY = {"model": "fast", "resolution": 16, "occupancy_resolution": 8, "num_samples": 32, "upsample_fractions": []}
 
 
 def _rays(n=256, seed=0):
@@ -188,25 +188,27 @@ def test_a_shrunk_model_loads_into_a_fresh_build_with_its_optimizer():
 
 def test_the_preset_starts_coarse_unless_its_resolution_is_already_coarse():
     model = build_model({"model": "fast"})
-    assert model.field.resolution == (64, 64, 64) and model.upsample_steps == [150]
-    assert model.final_vertices == 128 ** 3
-    small = build_model(TINY)  # 16^3 is below the 64^3 start: no coarse stage
-    assert small.field.resolution == (16, 16, 16) and small.upsample_steps == []
+    assert model.field.resolution == (85, 85, 85) and model.upsample_steps == [150] and model.upsample_fractions == [0.35]
+    assert model.final_vertices == 192 ** 3 and abs(model.vertices_after(1) / 128 ** 3 - 1) < 0.01
+    small = build_model(dict(TINY, upsample_fractions=[0.35]))  # 16^3 is below the 85^3 start: no coarse stage
+    assert small.field.resolution == (16, 16, 16) and small.upsample_steps == [] and small.upsample_fractions == []
     groups = small.param_groups(0.1)
     assert groups[0]["params"][0] is small.field.density_grid.table and groups[0]["lr"] == pytest.approx(0.3)
 
 
 def test_the_command_line_rejects_a_coarse_start_that_never_grows():
-    """`--set upsample_steps=[]` with a coarse start below the final grid is a clear error; without one it is fine."""
+    """`--set upsample_steps=[] upsample_fractions=[]` with a coarse start below the final grid is a clear error;
+    without one, or with either kind of upsample left, it is fine."""
     from toolkit.errors import ToolkitError
     from toolkit.models import model_config
     from toolkit.models.voxel import starts_coarse
     from toolkit.pipelines.commands import validate_config
 
     with pytest.raises(ToolkitError, match="coarse_resolution=0"):
-        validate_config(model_config("fast", upsample_steps=[]))
-    for ok in ({"coarse_resolution": 0}, {"coarse_resolution": 128}, {"resolution": 64}):
-        cfg = model_config("fast", upsample_steps=[], **ok)
+        validate_config(model_config("fast", upsample_steps=[], upsample_fractions=[]))
+    validate_config(model_config("fast", upsample_steps=[]))  # it grows at 0.35 of the budget alone
+    for ok in ({"coarse_resolution": 0}, {"coarse_resolution": 192}, {"resolution": 64}):
+        cfg = model_config("fast", upsample_steps=[], upsample_fractions=[], **ok)
         assert not starts_coarse(cfg)
         validate_config(cfg)
     assert starts_coarse(model_config("fast"))

@@ -16,7 +16,7 @@ from toolkit.models import build_model
 from toolkit.rays import RayBundle
 
 TINY = {"model": "fast", "resolution": 16, "coarse_resolution": 0, "occupancy_resolution": 8, "num_samples": 32,
-        "view_sh_degree": 1, "view_resolution": 6}
+        "view_sh_degree": 1, "view_resolution": 6, "upsample_fractions": []}
 
 
 def _rays(n=64, seed=0):

@@ -23,7 +23,8 @@ def demo_config(model: str | None = None, size: int = 64) -> dict:
     The grid's voxels are no smaller than a pixel: the box fills about the frame's width, and the
     model shrinks it onto the scene (about 3/4 of its side), so the grid ends with 3/4 as many
     vertices a side as the ``size`` x ``size`` images have pixels. A finer grid has voxels the 40
-    training views cannot pin down, and fits them while new views get worse.
+    training views cannot pin down, and fits them while new views get worse. It reaches that grid in one
+    upsample (no late one: ``upsample_fractions=[]``), the schedule ``demo_resolution.py`` measured.
 
     Example:
         >>> small = demo_config("small")
@@ -35,7 +36,7 @@ def demo_config(model: str | None = None, size: int = 64) -> dict:
     """
     if (model or "fast") == "fast" and "fast" in MODEL_PRESETS:
         vertices = max(3 * size // 4, 8)
-        return model_config("fast", resolution=vertices, coarse_resolution=max(vertices // 2, 4))
+        return model_config("fast", resolution=vertices, coarse_resolution=max(vertices // 2, 4), upsample_fractions=[])
     if model not in (None, "fast", "small"):
         return model_config(model)
     return model_config("vanilla", width=128, depth=4, skips=[2], num_samples=48, batch_rays=1024, lr=2e-3, lr_final=2e-4,
