@@ -9,7 +9,9 @@ then times the all-reduce of the same bytes alone after a barrier (``pure_allred
 reports the medians.
 
 It also writes the communication each preset's *default* model needs a step (bytes all-reduced, the
-ring all-reduce's traffic per rank, and the seconds that takes at 10 and 100 Gbit/s).
+ring all-reduce's traffic per rank, and the seconds that takes at 10 and 100 Gbit/s); a model whose
+grids grow over a run is counted at its final grid, which most of a run's steps use
+(``--comm-only``: that table alone).
 
 On a 2-core machine this cannot show scaling: both configurations share the same two cores, so
 (b) can at best match (a); what it measures is the overhead of being distributed (the
@@ -19,6 +21,7 @@ Usage (from the repository root)::
 
     python benchmarks/distributed_throughput.py                    # all presets, CSV in benchmarks/results/
     python benchmarks/distributed_throughput.py --presets fast --steps 20
+    python benchmarks/distributed_throughput.py --comm-only                                # the communication table
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ def comm_table() -> list[dict]:
     rows = []
     for name in sorted(MODEL_PRESETS):
         model = build_model({"model": name})
+        if getattr(model, "upsample_events", 0):
+            model.upsample(model.upsample_events)  # the final grid
         nbytes = GradientAllReduce(model.parameters()).bytes_per_step
         row = {"preset": name, "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
                "bytes_per_step": nbytes}
@@ -157,6 +162,7 @@ def main() -> None:
     p.add_argument("--ddp", action="store_true", help="also time DistributedDataParallel instead of the explicit all-reduce")
     p.add_argument("--configs", nargs="+", help="only these of 1x1 1x2 2x1 2x1-ddp (default: all)")
     p.add_argument("--tag", default="distributed_throughput")
+    p.add_argument("--comm-only", action="store_true", help="write the communication table (distributed_comm.csv) and stop")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--preset", help=argparse.SUPPRESS)
     p.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
@@ -173,6 +179,8 @@ def main() -> None:
         w.writeheader()
         w.writerows(comm)
     print(json.dumps(comm, indent=1))
+    if args.comm_only:
+        return
     rows = []
     for preset in args.presets:
         steps = args.steps or STEPS[preset]

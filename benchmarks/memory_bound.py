@@ -3,14 +3,17 @@
 Measures, in one process and run:
 
 1. the machine: streaming bandwidth (a 256 MB copy, read + write) and the rate of random trilinear
-   gathers and scatter-adds from/into a 128^3 table (the corners of random points, as
+   gathers and scatter-adds from/into a table of the trained grid's size (the corners of random points, as
    ``grid_corners`` makes them), for 1 channel (density) and the colour grid's channels, by torch's
    ``index_select`` / ``index_add_`` and by the fused kernel (:mod:`toolkit.kernels`) where it
    builds; the floor takes the faster of the two (the fused kernel's rate is itself a
    measurement of what this machine's random access allows, not the hardware's limit);
 2. the step: the fast model trained ``--warmup`` steps on Lego (so the occupancy grid has carved the
    box), then ``--steps`` steps timed, counting the samples whose density is looked up, those whose
-   colour is, and the table rows the optimiser moves;
+   colour is, and the table rows the optimiser moves. Its schedule is that of a run of ``--warmup +
+   --steps`` steps (``before_step`` gets the share spent), so the default's late upsample comes
+   during the warm-up and the steps timed are those of its final grid, as most of a run's are; the
+   gathers and scatters of point 1 are measured on a table of that grid's size;
 3. the floor: each sample's 8 corner reads at the measured gather rate, their gradient at the
    scatter rate, the optimiser's rows streamed (parameter, gradient and two moments, read and
    written) at the measured bandwidth. The step's time over that floor is the ratio
@@ -43,22 +46,23 @@ def best_of(fn, reps: int = 5) -> float:
     return best
 
 
-def machine(channels: list, samples: int = 2 ** 19, res: int = 128) -> dict:
-    """Streaming GB/s and random trilinear gathers / scatter-adds a second (corner reads, M a second)."""
+def machine(channels: list, samples: int = 2 ** 19, res=(128, 128, 128)) -> dict:
+    """Streaming GB/s and random trilinear gathers / scatter-adds a second (corner reads, M a second),
+    on a table of ``res`` vertices."""
     import torch
 
     from toolkit.encodings import grid_corners
 
     a, b = torch.rand(2 ** 26), torch.empty(2 ** 26)
     stream = 2 * a.numel() * 4 / best_of(lambda: b.copy_(a)) / 1e9
-    idx, w = grid_corners(torch.rand(samples, 3), (res, res, res))
+    idx, w = grid_corners(torch.rand(samples, 3), tuple(res))
     flat = idx.reshape(-1)
     out = {"stream_gb_s": round(stream, 2)}
     from toolkit import kernels
     from toolkit.encodings import grid_interpolate
 
     for C in channels:
-        table = torch.rand(res ** 3, C)
+        table = torch.rand(res[0] * res[1] * res[2], C)
         src = torch.rand(flat.numel(), C)
         g = best_of(lambda: table.index_select(0, flat))
         s = best_of(lambda: torch.zeros_like(table).index_add_(0, flat, src))
@@ -104,8 +108,10 @@ def step_counts(args) -> dict:
 
     field.rgb_at = counted
 
+    total = args.warmup + args.steps
+
     def step(n):
-        model.before_step(n, opt)
+        model.before_step(n, opt, n / total)
         with value_checks(False):
             rays, target = sampler.sample(int(cfg["batch_rays"]))
         loss = sum(model.loss_dict(model(rays, outputs=("rgb",), generator=gen), target).values())
@@ -126,6 +132,7 @@ def step_counts(args) -> dict:
     seconds /= args.steps
     return {"step_s": round(seconds, 4), "density_samples": density // args.steps, "colour_samples": counts["colour"] // args.steps,
             "rows_moved": rows // args.steps, "table_rows": field.density_grid.table.shape[0],
+            "resolution": list(field.resolution),
             "colour_channels": field.color_grid.out_dim, "sparse_adam": bool(model.sparse_adam)}
 
 
@@ -158,7 +165,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     with recorded(out / f"{args.tag}_reference.json") as ref:
         s = step_counts(args)
-        m = machine([1, s["colour_channels"]])
+        m = machine([1, s["colour_channels"]], res=s["resolution"])
         f = floor(m, s)
     result = {"machine": m, "step": s, "floor": f, "reference": ref}
     (out / f"{args.tag}.json").write_text(json.dumps(result, indent=1) + "\n")
