@@ -21,7 +21,7 @@ Measures, in one process and run:
 
 Writes ``<out>/memory_bound.json`` with the machine's reference throughputs beside.
 
-Usage: ``python benchmarks/memory_bound.py --warmup 300 --steps 20``
+Usage: ``python benchmarks/memory_bound.py --warmup 1000 --steps 20`` (``--set sparse_adam=true``: other settings)
 """
 
 from __future__ import annotations
@@ -35,6 +35,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def parse_setting(kv: str) -> tuple:
+    """``"sparse_adam=true"`` -> ``("sparse_adam", True)`` (a value that is not JSON stays a string)."""
+    key, _, value = kv.partition("=")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def best_of(fn, reps: int = 5) -> float:
@@ -92,7 +101,7 @@ def step_counts(args) -> dict:
 
     torch.manual_seed(0)
     ds = load_dataset(args.data)
-    cfg = model_config("fast")
+    cfg = model_config("fast", **dict(parse_setting(kv) for kv in args.set))
     model = build_model(cfg)
     opt = model.make_optimizer(float(cfg["lr"]))
     train = ds.split("train")
@@ -158,6 +167,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--tag", default="memory_bound")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="fast settings, values as JSON (sparse_adam=true)")
     args = p.parse_args()
     from reference_throughput import recorded
 
