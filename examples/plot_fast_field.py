@@ -68,7 +68,7 @@ if smoke:
                            occupancy_warmup_steps=2, occupancy_update_every=2)
     configs["small"].update(width=32, depth=2, skips=[], num_samples=16, batch_rays=256)
 else:
-    configs["fast"].update(resolution=96, batch_rays=2048)
+    configs["fast"].update(resolution=96, coarse_resolution=48, batch_rays=2048)  # 48^3 -> 68^3 at step 150 -> 96^3 at 0.35
 results = {}
 for name, cfg in configs.items():
     r = train_nerf(dataset, cfg, out / name, steps=6 if smoke else None, minutes=None if smoke else args.seconds / 60,
