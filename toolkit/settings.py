@@ -125,6 +125,12 @@ def _in_range(s: Setting, v) -> bool:
     return (v > 0 if s.positive else s.low is None or v >= s.low) and (s.high is None or v <= s.high)
 
 
+def _numbers(s: Setting, v, integer: bool) -> bool:
+    """A list of numbers (integers if ``integer``), each in range, of the setting's length, distinct if asked."""
+    return (isinstance(v, list) and all(_number(x, integer) and _in_range(s, x) for x in v)
+            and (not s.length or len(v) == s.length) and (not s.distinct or len(set(v)) == len(v)))
+
+
 def _box(s: Setting, v) -> bool:
     try:
         check_aabb(v)
@@ -138,10 +144,8 @@ _CHECKS: dict[str, Callable[[Setting, Any], bool]] = {
     "float": lambda s, v: _number(v) and _in_range(s, v),
     "bool": lambda s, v: isinstance(v, bool),
     "str": lambda s, v: isinstance(v, str) and (not s.choices or v in s.choices),
-    "ints": lambda s, v: isinstance(v, list) and all(_number(x, True) and _in_range(s, x) for x in v)
-    and (not s.length or len(v) == s.length) and (not s.distinct or len(set(v)) == len(v)),
-    "floats": lambda s, v: isinstance(v, list) and all(_number(x) and _in_range(s, x) for x in v)
-    and (not s.length or len(v) == s.length) and (not s.distinct or len(set(v)) == len(v)),
+    "ints": lambda s, v: _numbers(s, v, True),
+    "floats": lambda s, v: _numbers(s, v, False),
     "aabb": _box,
     "rgb": lambda s, v: isinstance(v, list) and len(v) == 3 and all(_number(x) and 0 <= x <= 1 for x in v),
 }
