@@ -37,15 +37,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
-def parse_setting(kv: str) -> tuple:
-    """``"sparse_adam=true"`` -> ``("sparse_adam", True)`` (a value that is not JSON stays a string)."""
-    key, _, value = kv.partition("=")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def best_of(fn, reps: int = 5) -> float:
     best = float("inf")
     for _ in range(reps):
@@ -98,10 +89,11 @@ def step_counts(args) -> dict:
     from toolkit import value_checks
     from toolkit.data import PixelRaySampler, load_dataset
     from toolkit.models import build_model, model_config
+    from fast_step_profile import parse_set
 
     torch.manual_seed(0)
     ds = load_dataset(args.data)
-    cfg = model_config("fast", **dict(parse_setting(kv) for kv in args.set))
+    cfg = model_config("fast", **parse_set(args.set))
     model = build_model(cfg)
     opt = model.make_optimizer(float(cfg["lr"]))
     train = ds.split("train")
