@@ -230,3 +230,41 @@ def test_capture_again_replaces_the_frames(mouse_video, capsys):
     names = sorted(os.listdir(frames))
     assert len(names) == 6 and "frame_999999.jpg" not in names
     assert not [n for n in os.listdir(d) if n.startswith(".again.frames")], "the temporary folder was left"
+
+
+# ------------------------------------------------------------------------------ calibration from a video
+def test_calibrate_from_a_video(av, tmp_path, capsys):
+    """``toolkit calibrate VIDEO``: the synthetic calibration set (known K) as a video stored sideways,
+    three frames a photo of which two are blurred; the sharp frames are kept, turned upright, and the
+    calibration meets the bars the photos themselves meet (tests/calibration/test_calibration_calibrate.py)."""
+    from calibration_fixtures import BOARD_SPEC, calibration_set
+
+    s = calibration_set()
+    video = tmp_path / "sheet.mp4"
+    sharpest = V.video_from_photos(s["paths"], video, width=s["width"], blur_sigmas=(2.5, 0.0, 1.5), rotation_deg=90)
+    rc, out, err = run_cli(["calibrate", video, "--tag-size", BOARD_SPEC["marker_size"], "--max-frames",
+                            len(s["paths"]), "--out", tmp_path / "camera.json", "--quiet"], capsys)
+    assert rc == 0, err
+    cam = json.loads((tmp_path / "camera.json").read_text())
+    assert [f["index"] for f in cam["video"]["frames"]] == sharpest
+    assert cam["video"]["rotation_deg"] == 90 and cam["image_size"] == [s["width"], s["height"]]
+    assert sorted(os.listdir(tmp_path / "camera.frames")) == [f["file"] for f in cam["video"]["frames"]]
+    assert len(cam["photos"]) == len(s["paths"]) and cam["skipped"] == []
+    K, K_gt = np.array(cam["K"]), s["K"]
+    assert abs(K[0, 0] / K_gt[0, 0] - 1) < 0.005 and abs(K[1, 1] / K_gt[1, 1] - 1) < 0.005, K
+    assert abs(K[0, 2] - K_gt[0, 2]) < 2.0 and abs(K[1, 2] - K_gt[1, 2]) < 2.0, K
+    assert cam["rms_px"] < 0.5
+    assert "video" in out and "camera.frames" in out and "calibrated" in out
+
+
+def test_calibrate_refuses_a_video_without_tags(av, tmp_path, capsys):
+    """A video that shows no tag: one error line naming the cause, and no frames folder or camera left."""
+    video = tmp_path / "walk.mp4"
+    V.write_video(video, [_scene(seed=i) for i in range(4)], fps=2)
+    rc, _, err = run_cli(["calibrate", video, "--tag-size", "0.04", "--out", tmp_path / "camera.json", "--quiet"],
+                         capsys)
+    assert rc == 2 and len(err) == 1 and "usable photo" in err[0], err
+    assert sorted(os.listdir(tmp_path)) == ["walk.mp4"], "a failed calibration left files behind"
+    rc, _, err = run_cli(["calibrate", video, tmp_path / "more.jpg", "--tag-size", "0.04",
+                          "--out", tmp_path / "camera.json"], capsys)
+    assert rc == 2 and "calibrate: give one video alone" in err[0], err

@@ -25,7 +25,7 @@ Example:
 """
 
 from .board import grid_board, infer_board, load_board, tag_object_points
-from .calibrate import CalibrationResult, calibrate_camera, calibrate_photos
+from .calibrate import CalibrationResult, calibrate_camera, calibrate_photos, calibrate_video
 from .camera_io import load_camera, save_camera
 from .capture import capture_dataset, capture_video, capture_with_settings, coverage, near_far, pose_outliers, \
     save_dataset, save_report, split_indices
@@ -39,7 +39,7 @@ from .video import extract_frames
 
 __all__ = [
     "grid_board", "infer_board", "load_board", "tag_object_points",
-    "CalibrationResult", "calibrate_camera", "calibrate_photos",
+    "CalibrationResult", "calibrate_camera", "calibrate_photos", "calibrate_video",
     "load_camera", "save_camera",
     "capture_dataset", "capture_video", "capture_with_settings", "coverage", "near_far", "pose_outliers", "save_dataset", "save_report",
     "split_indices", "TagSettings", "ImageSettings", "SplitSettings",

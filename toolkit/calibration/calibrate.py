@@ -24,9 +24,10 @@ from .detection import TagDetection, get_dictionary
 from .photos import common_size, detect_in_photos, duplicate_warning, list_images, unique_photos
 from .uncertainty import MAX_FOCAL_STD, centre_offset, focal_uncertainty, intrinsics_std, tilt_check, view_tilts
 from .undistort import distortion_validity
+from .video import DEFAULT_MAX_FRAMES, extracted_frames
 
 __all__ = ["MODELS", "CalibrationResult", "calibrate_camera", "held_out_error", "compare_models", "choose_model",
-           "calibrate_photos", "calibrate_records"]
+           "calibrate_photos", "calibrate_video", "calibrate_records"]
 
 
 @dataclass
@@ -502,6 +503,35 @@ def calibrate_photos(
                warnings=[duplicate_warning(d) for d in duplicates] + cam["warnings"],
                timing_s_per_photo={"detect": round((t1 - t0) / n, 4),
                                    "calibrate": round((time.perf_counter() - t1) / n, 4)})
+    return cam
+
+
+def calibrate_video(video, frames_dir, max_frames: int = DEFAULT_MAX_FRAMES, progress: bool = False,
+                    **options) -> dict:
+    """:func:`calibrate_photos` of a video of the tags: the sharpest frame of each window, upright,
+    written to ``frames_dir`` as JPEGs (:func:`~toolkit.calibration.video.extracted_frames`, at most
+    ``max_frames``; the folder is filled only when the calibration succeeds), then calibrated like
+    photos (``options``: :func:`calibrate_photos`'s ``tag_size``, ``board``, ``model``, ...).
+
+    Returns:
+        the camera.json content, with ``video`` (the kept frames in order, their source index, time
+        and sharpness, the rotation applied: :meth:`~toolkit.calibration.video.VideoFrames.report`).
+
+    Raises:
+        ValueError: a bad ``frames_dir``, an unreadable video, or what :func:`calibrate_photos` raises;
+        ImportError: PyAV is not installed (how to install it).
+
+    Example:
+        >>> import os, tempfile
+        >>> d = tempfile.mkdtemp(); _ = open(os.path.join(d, "notes.txt"), "w").write("mine")
+        >>> calibrate_video("sheet.mp4", d, tag_size=0.06)
+        Traceback (most recent call last):
+        ...
+        ValueError: frames folder '...' holds files that are not extracted frames (notes.txt): give another --frames-dir
+    """
+    with extracted_frames(video, frames_dir, max_frames=max_frames, progress=progress) as frames:
+        cam = calibrate_photos(frames.paths, progress=progress, **options)
+    cam["video"] = frames.report(video, frames_dir)
     return cam
 
 

@@ -42,8 +42,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import replace
 
@@ -62,7 +60,7 @@ from .consistency import exposure_check
 from .photos import list_images
 from .poses import pose_outliers
 from .refine_intrinsics import refine_capture_camera
-from .video import DEFAULT_MAX_FRAMES, check_frames_dir, extract_frames
+from .video import DEFAULT_MAX_FRAMES, extracted_frames, frames_dir_for
 
 __all__ = ["capture_dataset", "capture_with_settings", "capture_from_sfm", "capture_video", "frames_dir_for",
            "TagSettings", "ImageSettings", "SplitSettings", "PoseSettings",
@@ -252,17 +250,6 @@ def capture_from_sfm(paths, camera, tag: TagSettings, image: ImageSettings, spli
     return data, report
 
 
-def frames_dir_for(out) -> str:
-    """The folder a video's frames are written to beside its dataset: ``data.npz`` -> ``data.frames``.
-
-    Example:
-        >>> frames_dir_for("out/data.npz")
-        'out/data.frames'
-    """
-    root, ext = os.path.splitext(os.fspath(out))
-    return (root if ext.lower() == ".npz" else os.fspath(out)) + ".frames"
-
-
 def capture_video(video, camera, frames_dir, max_frames: int = DEFAULT_MAX_FRAMES, progress: bool = False,
                   **groups) -> tuple:
     """:func:`capture_with_settings` of a video: the sharpest frame of each window, upright, written to
@@ -290,22 +277,9 @@ def capture_video(video, camera, frames_dir, max_frames: int = DEFAULT_MAX_FRAME
         ...
         ValueError: frames folder '...' holds files that are not extracted frames (notes.txt): give another --frames-dir
     """
-    target = os.path.abspath(check_frames_dir(frames_dir))
-    parent = os.path.dirname(target)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(target)}.")
-    try:
-        frames = extract_frames(video, tmp, max_frames=max_frames, progress=progress)
+    with extracted_frames(video, frames_dir, max_frames=max_frames, progress=progress) as frames:
         data, report = capture_with_settings(frames.paths, camera, progress=progress, **groups)
-        if os.path.isdir(target):
-            shutil.rmtree(target)  # an earlier extraction only (check_frames_dir)
-        os.replace(tmp, target)
-    finally:
-        if os.path.isdir(tmp):
-            shutil.rmtree(tmp)
-    entry = frames.report(video)
-    entry["frames_dir"] = os.fspath(frames_dir)
-    report["video"] = entry
+    report["video"] = frames.report(video, frames_dir)
     return data, report
 
 

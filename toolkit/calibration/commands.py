@@ -90,7 +90,7 @@ def calibrate_command(args) -> int:
         ...
         toolkit.errors.ToolkitError: photos: no image files given
     """
-    from .calibrate import calibrate_photos
+    from .calibrate import calibrate_photos, calibrate_video
     from .camera_io import save_camera
     from .photos import IMAGE_EXTENSIONS
 
@@ -100,14 +100,21 @@ def calibrate_command(args) -> int:
     board = _board_arg(args.board)
     if board is None and args.tag_size is None:
         raise ToolkitError("--tag-size is required (or give --board with the layout)")
+    video = _video_input(args, [p for p in (args.board, args.out) if p], "calibrate")
+    options = dict(tag_size=args.tag_size, dictionary=args.dictionary, board=board, max_side=args.max_side,
+                   min_sharpness=args.min_sharpness, fix_k3=not args.free_k3, progress=not args.quiet,
+                   infer_layout=not args.separate_tags, model=args.model)
     t0 = time.perf_counter()
     try:
-        cam = calibrate_photos(args.photos, tag_size=args.tag_size, dictionary=args.dictionary, board=board,
-                               max_side=args.max_side, min_sharpness=args.min_sharpness, fix_k3=not args.free_k3,
-                               progress=not args.quiet, infer_layout=not args.separate_tags, model=args.model)
-    except ValueError as exc:
+        if video is not None:
+            cam = calibrate_video(video, args.frames_dir, max_frames=args.max_frames, **options)
+        else:
+            cam = calibrate_photos(args.photos, **options)
+    except (ValueError, ImportError) as exc:
         raise ToolkitError(str(exc)) from None
     save_camera(args.out, cam)
+    if "video" in cam:
+        print(_video_line(cam["video"]))
     K = cam["K"]
     print(f"calibrated ({cam['target']}) from {len(cam['photos'])} photo(s) ({len(cam['skipped'])} skipped) in "
           f"{time.perf_counter() - t0:.1f} s: fx={K[0][0]:.2f} fy={K[1][1]:.2f} cx={K[0][2]:.2f} cy={K[1][2]:.2f} "
@@ -243,10 +250,7 @@ def capture_command(args) -> int:
 def _print_capture(report: dict, out: str, rpath: str, seconds: float) -> None:
     """What ``toolkit capture`` prints: the video's frames, the frames used, the box, skips, warnings."""
     if "video" in report:
-        v = report["video"]
-        print(f"video {v['file']}: {v['n_decoded']} frame(s) decoded, the sharpest of every {v['window']} kept: "
-              f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (turned {v['rotation_deg']} deg "
-              f"counter-clockwise) in {v['seconds']:.1f} s -> {v['frames_dir']}")
+        print(_video_line(report["video"]))
     cov = report["coverage"]
     print(f"{report['n_frames']} frame(s) used of {report['n_photos']} ({report['n_train']} train, "
           f"{report['n_val']} val, {report['n_test']} test poses), {report['image_size'][0]}x"
@@ -263,13 +267,19 @@ def _print_capture(report: dict, out: str, rpath: str, seconds: float) -> None:
         print(f"  warning: {w}")
 
 
-def _video_input(args, others) -> str | None:
-    """The capture's video when its input is one (a regular file with a video extension), with
+def _video_line(v: dict) -> str:
+    """The printed line of a video input: frames decoded and kept, their size and rotation, where."""
+    return (f"video {v['file']}: {v['n_decoded']} frame(s) decoded, the sharpest of every {v['window']} kept: "
+            f"{v['n_kept']} frame(s), {v['frame_size'][0]}x{v['frame_size'][1]} (turned {v['rotation_deg']} deg "
+            f"counter-clockwise) in {v['seconds']:.1f} s -> {v['frames_dir']}")
+
+
+def _video_input(args, others, command: str = "capture") -> str | None:
+    """The ``command``'s video when its input is one (a regular file with a video extension), with
     ``args.frames_dir`` resolved and checked; None for photos. Refuses a video among other inputs,
     a video that is not a regular file, a missing backend and an unusable frames folder."""
     from ..data.images import check_regular_file
-    from .capture import frames_dir_for
-    from .video import VIDEO_EXTENSIONS, check_frames_dir, require_av
+    from .video import VIDEO_EXTENSIONS, check_frames_dir, frames_dir_for, require_av
 
     named = [p for p in args.photos if os.fspath(p).lower().endswith(VIDEO_EXTENSIONS)]
     if not named:
@@ -277,7 +287,7 @@ def _video_input(args, others) -> str | None:
             raise ToolkitError("--frames-dir is for a video input; the inputs are photos")
         return None
     if len(args.photos) > 1:
-        raise ToolkitError(f"capture: give one video alone, or photos (got {len(args.photos)} inputs, "
+        raise ToolkitError(f"{command}: give one video alone, or photos (got {len(args.photos)} inputs, "
                            f"video {named[0]!r} among them)")
     video = os.fspath(check_regular_file(named[0], "video"))
     try:
@@ -401,6 +411,17 @@ def show_command(args) -> int:
     return 0
 
 
+def _video_arguments(p) -> None:
+    """``--max-frames`` and ``--frames-dir``, the options of a video input."""
+    from .video import DEFAULT_MAX_FRAMES
+
+    p.add_argument("--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES,
+                   help=f"video input: keep at most this many frames, the sharpest of each equal window "
+                        f"(default {DEFAULT_MAX_FRAMES})")
+    p.add_argument("--frames-dir", help="video input: folder the kept frames are written to as JPEGs "
+                                        "(default: beside --out, <name>.frames)")
+
+
 def register(subparsers) -> None:
     """Add the ``calibrate``, ``capture`` and ``show`` subcommands to an argparse ``subparsers``.
 
@@ -410,14 +431,14 @@ def register(subparsers) -> None:
         >>> p.parse_args(["calibrate", "photos/", "--tag-size", "0.04", "--out", "c.json"]).tag_size
         0.04
     """
-    from .video import DEFAULT_MAX_FRAMES
-
     p = subparsers.add_parser("calibrate", help="camera intrinsics and distortion from photos of ArUco tags",
                               description="Detect ArUco tags in every photo, calibrate (cv2.calibrateCamera) and "
                                           "write K, distortion, RMS and per-photo errors to a camera.json.")
-    p.add_argument("photos", nargs="+", help="photo files and/or folders")
+    p.add_argument("photos", nargs="+", help="photo files and/or folders; or one video of the tags "
+                                             "(.mp4 .mov .m4v .avi .mkv)")
     p.add_argument("--tag-size", type=positive_float, help="printed tag side in metres (black square, border included)")
     p.add_argument("--out", required=True, help="camera.json to write")
+    _video_arguments(p)
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
     p.add_argument("--board", help="JSON layout of a sheet of tags: {markers_x, markers_y, marker_size, "
                                    "separation, first_id} or {tags: {id: [[x,y,z] x4]}} (much more accurate)")
@@ -438,11 +459,7 @@ def register(subparsers) -> None:
     p.add_argument("photos", nargs="+", help="photo files and/or folders, in capture order; or one video "
                                              "(.mp4 .mov .m4v .avi .mkv)")
     p.add_argument("--camera", required=True, help="camera.json from `toolkit calibrate`")
-    p.add_argument("--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES,
-                   help=f"video input: keep at most this many frames, the sharpest of each equal window "
-                        f"(default {DEFAULT_MAX_FRAMES})")
-    p.add_argument("--frames-dir", help="video input: folder the kept frames are written to as JPEGs "
-                                        "(default: beside --out, <name>.frames)")
+    _video_arguments(p)
     p.add_argument("--tag-id", type=nonnegative_int, default=0)
     p.add_argument("--tag-size", type=positive_float, help="tag side in metres (not needed with --board; "
                                                            "without either, --poses sfm makes a tagless capture)")

@@ -18,9 +18,12 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import shutil
 import stat
+import tempfile
 from dataclasses import dataclass
 
 import cv2
@@ -28,7 +31,7 @@ import numpy as np
 
 __all__ = ["VIDEO_EXTENSIONS", "INSTALL_HINT", "DEFAULT_MAX_FRAMES", "VideoFrames", "is_video", "require_av",
            "laplacian_variance", "rotate_upright", "sharpest_in_windows", "video_info", "extract_frames",
-           "check_frames_dir", "write_video", "video_from_photos"]
+           "check_frames_dir", "frames_dir_for", "extracted_frames", "write_video", "video_from_photos"]
 
 #: The file extensions read as a video (case-insensitive).
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv")
@@ -64,9 +67,12 @@ class VideoFrames:
     size: tuple
     seconds: float
 
-    def report(self, video) -> dict:
-        """The capture report's ``video`` entry (JSON-ready) for the file ``video``."""
-        return {"file": os.fspath(video), "frames_dir": os.path.dirname(self.paths[0]) if self.paths else None,
+    def report(self, video, frames_dir=None) -> dict:
+        """The report's ``video`` entry (JSON-ready) for the file ``video``, its frames in
+        ``frames_dir`` (default: the folder they were written to)."""
+        if frames_dir is None:
+            frames_dir = os.path.dirname(self.paths[0]) if self.paths else None
+        return {"file": os.fspath(video), "frames_dir": None if frames_dir is None else os.fspath(frames_dir),
                 "n_decoded": self.n_decoded, "n_kept": len(self.paths), "window": self.window,
                 "fps": round(self.fps, 3), "rotation_deg": self.rotation_deg, "frame_size": list(self.size),
                 "order": "sequential", "seconds": round(self.seconds, 2),
@@ -335,6 +341,52 @@ def check_frames_dir(path) -> str:
             raise ValueError(f"frames folder {p!r} holds files that are not extracted frames ({listed}): "
                              "give another --frames-dir")
     return p
+
+
+def frames_dir_for(out) -> str:
+    """The folder a video's frames are written to beside the file made from them: ``data.npz`` ->
+    ``data.frames``, ``camera.json`` -> ``camera.frames``.
+
+    Example:
+        >>> frames_dir_for("out/data.npz"), frames_dir_for("camera.json"), frames_dir_for("out/data")
+        ('out/data.frames', 'camera.frames', 'out/data.frames')
+    """
+    return os.path.splitext(os.fspath(out))[0] + ".frames"
+
+
+@contextlib.contextmanager
+def extracted_frames(video, frames_dir, max_frames: int = DEFAULT_MAX_FRAMES, progress: bool = False):
+    """Extract ``video``'s frames (:func:`extract_frames`) for the ``with`` block, and keep them in
+    ``frames_dir`` only if the block ends without an error.
+
+    The frames are written to a temporary folder beside ``frames_dir`` and the block reads them
+    there. On success that folder replaces ``frames_dir``: an earlier extraction is removed, and
+    any other content is refused before the work starts (:func:`check_frames_dir`). On an error
+    the folder is removed and ``frames_dir`` is left as it was.
+
+    Yields:
+        the :class:`VideoFrames` of the temporary folder.
+
+    Example:
+        >>> d = tempfile.mkdtemp(); _ = open(os.path.join(d, "notes.txt"), "w").write("mine")
+        >>> with extracted_frames("walk.mp4", d) as frames:
+        ...     pass
+        Traceback (most recent call last):
+        ...
+        ValueError: frames folder '...' holds files that are not extracted frames (notes.txt): give another --frames-dir
+    """
+    target = os.path.abspath(check_frames_dir(frames_dir))
+    parent = os.path.dirname(target)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(target)}.")
+    try:
+        yield extract_frames(video, tmp, max_frames=max_frames, progress=progress)
+        if os.path.isdir(target):
+            shutil.rmtree(target)  # an earlier extraction only (check_frames_dir)
+        os.replace(tmp, target)
+    finally:
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp)
 
 
 def _is_frame_name(name: str) -> bool:
