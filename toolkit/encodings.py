@@ -278,15 +278,18 @@ class DenseGrid(nn.Module):
             ids = torch.arange(n, device=dev)
         else:
             ids = torch.randint(n, (int(num_vertices),), generator=generator).to(dev)
-        total = self.table.new_zeros(())
-        stride = 1
+        lows, highs, stride = [], [], 1
         for axis in range(self.in_dim - 1, -1, -1):
             coord = (ids // stride) % res[axis]
             ok = ids[coord < res[axis] - 1]
-            diff = self.table[ok + stride] - self.table[ok]
-            total = total + diff.square().sum() / max(ids.numel(), 1)
+            lows.append(ok)
+            highs.append(ok + stride)
             stride *= res[axis]
-        return total / self.out_dim
+        low = torch.cat(lows)
+        # one gather for every pair: each indexing of the table costs a table-sized gradient in backward
+        rows = self.table.index_select(0, torch.cat([low, *highs]))
+        diff = rows[low.numel():] - rows[:low.numel()]
+        return diff.square().sum() / max(ids.numel(), 1) / self.out_dim
 
 
 _PRIMES = (1, 2654435761, 805459861, 3674653429)

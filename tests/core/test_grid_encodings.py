@@ -91,6 +91,15 @@ def test_total_variation_matches_forward_differences():
     vol = g.table.detach().view(5, 6, 7, 3)
     expected = sum(torch.diff(vol, dim=a).square().sum() for a in range(3)) / (5 * 6 * 7) / 3
     torch.testing.assert_close(g.total_variation(), expected)
+    # its gradient is that of the definition
+    g.total_variation().backward()
+    ref = DenseGrid((5, 6, 7), 3, init_std=1.0)
+    with torch.no_grad():
+        ref.table.copy_(g.table)
+    vol = ref.table.view(5, 6, 7, 3)
+    (sum(torch.diff(vol, dim=a).square().sum() for a in range(3)) / (5 * 6 * 7) / 3).backward()
+    torch.testing.assert_close(g.table.grad, ref.table.grad)
+    vol = g.table.detach().view(5, 6, 7, 3)
     # a random subset estimates it without bias (mean of many draws within 3 %)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
