@@ -20,8 +20,6 @@ Usage (from the repository root; PyAV installed, ``pip install -e ".[video]"``):
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import os
 import platform
@@ -33,19 +31,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-
-def _calibrate(argv) -> tuple:
-    """``toolkit calibrate`` in-process: ``(seconds, stdout)``; raises on a non-zero exit."""
-    from toolkit.cli import main
-
-    out = io.StringIO()
-    t0 = time.perf_counter()
-    with contextlib.redirect_stdout(out):
-        rc = main([str(a) for a in argv])
-    if rc != 0:
-        raise SystemExit(f"toolkit calibrate failed ({rc}): {out.getvalue()}")
-    return time.perf_counter() - t0, out.getvalue()
+from video_capture import run_toolkit  # noqa: E402
 
 
 def pixel_disagreement(cam_a: dict, cam_b: dict, step: int = 16) -> dict:
@@ -107,13 +95,13 @@ def _measure(args, work: Path) -> dict:
     sharpest = video_from_photos(photos, video, width=args.video_width, rotation_deg=-90)
     make_s = time.perf_counter() - t0
     tag = ["--tag-size", "0.06", "--quiet"]
-    video_s, printed = _calibrate(["calibrate", video, *tag, "--max-frames", len(photos),
+    video_s, printed = run_toolkit(["calibrate", video, *tag, "--max-frames", len(photos),
                                    "--out", work / "video_camera.json"])
     cam_v = json.loads((work / "video_camera.json").read_text())
     size = tuple(cam_v["image_size"])
     _resized_photos(photos, work / "photos_small", size)
-    photos_s, _ = _calibrate(["calibrate", work / "photos_small", *tag, "--out", work / "photos_camera.json"])
-    full_s, _ = _calibrate(["calibrate", Path(args.data) / "calibration", *tag, "--out", work / "full_camera.json"])
+    photos_s, _ = run_toolkit(["calibrate", work / "photos_small", *tag, "--out", work / "photos_camera.json"])
+    full_s, _ = run_toolkit(["calibrate", Path(args.data) / "calibration", *tag, "--out", work / "full_camera.json"])
     cam_p = json.loads((work / "photos_camera.json").read_text())
     cam_f = _scaled(json.loads((work / "full_camera.json").read_text()), size[0])
     kept = [f["index"] for f in cam_v["video"]["frames"]]

@@ -61,8 +61,8 @@ def _pose_agreement(rv: dict, rp: dict, source: dict) -> dict:
             "val_photos": [f["file"] for f in rp["frames"] if f["split"] == "val"]}
 
 
-def _capture(argv) -> tuple:
-    """``toolkit capture`` in-process: ``(seconds, stdout)``; raises on a non-zero exit."""
+def run_toolkit(argv) -> tuple:
+    """A ``toolkit`` command in-process: ``(seconds, stdout)``; raises on a non-zero exit."""
     from toolkit.cli import main
 
     out = io.StringIO()
@@ -70,7 +70,7 @@ def _capture(argv) -> tuple:
     with contextlib.redirect_stdout(out):
         rc = main([str(a) for a in argv])
     if rc != 0:
-        raise SystemExit(f"toolkit capture failed ({rc}): {out.getvalue()}")
+        raise SystemExit(f"toolkit {argv[0]} failed ({rc}): {out.getvalue()}")
     return time.perf_counter() - t0, out.getvalue()
 
 
@@ -84,8 +84,8 @@ def _measure(args, work: Path) -> dict:
     sharpest = video_from_photos(photos, video, width=args.video_width, rotation_deg=-90)
     make_s = time.perf_counter() - t0
     common = ["--camera", args.camera, "--tag-id", "0", "--tag-size", "0.1", "--width", str(args.width), "--quiet"]
-    video_s, video_out = _capture(["capture", video, *common, "--out", work / "video.npz"])
-    photos_s, _ = _capture(["capture", Path(args.data) / "object", *common, "--out", work / "photos.npz"])
+    video_s, video_out = run_toolkit(["capture", video, *common, "--out", work / "video.npz"])
+    photos_s, _ = run_toolkit(["capture", Path(args.data) / "object", *common, "--out", work / "photos.npz"])
     rv = json.loads((work / "video.report.json").read_text())
     rp = json.loads((work / "photos.report.json").read_text())
     kept = [f["index"] for f in rv["video"]["frames"]]
